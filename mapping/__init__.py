@@ -1,0 +1,51 @@
+"""Pure numerical core: grid geometry, GP prior, camera model, Kalman map, ROI metrics, scalar fields.
+
+No I/O except :func:`mapping.fields.load_raster`, which decodes a raster file into an array.
+Index order and frames: see :mod:`mapping.grid`.
+"""
+
+from mapping.fields import gaussian_random_field, load_raster, normalise, resample_area
+from mapping.gp import FitResult, GPParams, Observations, fit_hyperparameters, matern32, prior_covariance
+from mapping.grid import GeoFrame, Grid
+from mapping.kalman import Belief, KalmanMap, predict_covariance, trace_reduction, update
+from mapping.metrics import (
+    ROI_THRESHOLD,
+    MapMetrics,
+    evaluate_map,
+    evaluation_roi,
+    mean_log_loss,
+    rmse,
+    roi_mask,
+    roi_trace,
+)
+from mapping.sensor import CameraModel, MeasurementModel
+
+__all__ = [
+    "ROI_THRESHOLD",
+    "Belief",
+    "CameraModel",
+    "FitResult",
+    "GPParams",
+    "GeoFrame",
+    "Grid",
+    "KalmanMap",
+    "MapMetrics",
+    "MeasurementModel",
+    "Observations",
+    "evaluate_map",
+    "evaluation_roi",
+    "fit_hyperparameters",
+    "gaussian_random_field",
+    "load_raster",
+    "matern32",
+    "mean_log_loss",
+    "normalise",
+    "predict_covariance",
+    "prior_covariance",
+    "resample_area",
+    "rmse",
+    "roi_mask",
+    "roi_trace",
+    "trace_reduction",
+    "update",
+]

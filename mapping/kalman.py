@@ -1,0 +1,151 @@
+"""Kalman-filter map: Gaussian belief over the grid, fused one image at a time (no motion model).
+
+With ``H`` non-zero only on the touched cells ``c`` (``H[:, c] = h``) and ``R = σ² I``:
+
+    U  = P[:, c] hᵀ                 [N, m]   (= P Hᵀ, only the touched columns are read)
+    S  = h U[c] + σ² I = L Lᵀ       [m, m]   (innovation covariance and its Cholesky factor)
+    W  = L⁻¹ Uᵀ                     [m, N]
+    P⁺ = P − Wᵀ W                    (= P − P Hᵀ S⁻¹ H P)
+    μ⁺ = μ + Wᵀ L⁻¹ (z − h μ[c])     (= μ + K (z − H μ))
+
+Numerical form: the *Cholesky-factored symmetric* update. ``Wᵀ W`` is computed as a symmetric rank-m product
+(BLAS ``syrk``), so ``P⁺`` is exactly symmetric whenever ``P`` is, and the subtracted term is PSD by
+construction; the innovation is never inverted explicitly. The Joseph form would cost O(N³) per update for a
+dense ``P``; this costs O(N² m). The covariance does not depend on ``z``, so planners call
+:func:`predict_covariance` (or the cheaper :func:`trace_reduction`) without a measurement.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg.lapack
+from numpy.typing import NDArray
+
+from mapping.gp import GPParams, prior_covariance
+from mapping.grid import FloatArray, Grid
+from mapping.sensor import CameraModel, MeasurementModel
+
+_potrf = scipy.linalg.lapack.dpotrf
+_trtrs = scipy.linalg.lapack.dtrtrs
+
+
+def _frozen(a: FloatArray) -> FloatArray:
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class Belief:
+    """Gaussian map belief ``N(mean, cov)``; its arrays are read-only so nobody can edit a shared state."""
+
+    mean: FloatArray
+    """``[N]`` posterior mean in flat index order."""
+    cov: FloatArray
+    """``[N, N]`` dense posterior covariance."""
+
+    @classmethod
+    def prior(cls, grid: Grid, params: GPParams) -> Belief:
+        """The GP prior ``N(μ₀ 1, K)``."""
+        return cls(_frozen(np.full(grid.n_cells, params.mean)), _frozen(prior_covariance(grid, params)))
+
+    @classmethod
+    def of(cls, mean: NDArray[np.floating], cov: NDArray[np.floating]) -> Belief:
+        """A belief from arrays (copied and frozen)."""
+        m = np.array(mean, dtype=np.float64)
+        p = np.array(cov, dtype=np.float64)
+        if m.ndim != 1 or p.shape != (m.size, m.size):
+            raise ValueError(f"belief: need mean [N] and cov [N, N], got {m.shape} and {p.shape}")
+        return cls(_frozen(m), _frozen(p))
+
+    @property
+    def variance(self) -> FloatArray:
+        """``[N]`` per-cell variance ``diag(P)``."""
+        return np.diagonal(self.cov)
+
+
+def _gain_factor(cov: FloatArray, model: MeasurementModel) -> tuple[FloatArray, FloatArray]:
+    """``(W [m, N], L [m, m])`` of the update above."""
+    # LAPACK directly: at 15×15 the wrappers' argument checking costs more than the arithmetic.
+    u = cov[:, model.cells] @ model.h.T
+    s = model.h @ u[model.cells]
+    s[np.diag_indices_from(s)] += model.noise_variance
+    chol, info = _potrf(s, lower=1, clean=1, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"kalman: innovation covariance is not positive definite (potrf info {info})")
+    w, info = _trtrs(chol, u.T, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"kalman: triangular solve failed (trtrs info {info})")
+    return w, chol
+
+
+def predict_covariance(cov: FloatArray, model: MeasurementModel) -> FloatArray:
+    """``P⁺ = P − P Hᵀ (H P Hᵀ + R)⁻¹ H P`` as a new read-only array (``P`` untouched)."""
+    if model.n_measurements == 0:
+        return cov
+    w, _ = _gain_factor(cov, model)
+    wt = w.T
+    return _frozen(cov - wt @ wt.T)
+
+
+def trace_reduction(cov: FloatArray, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> float:
+    """``Tr(P) − Tr(P⁺)`` over the cells in ``mask`` (all cells when ``None``), in O(N·m·k) without forming P⁺.
+
+    ``diag(Wᵀ W)_i = Σ_j W_ji²``, so the reduction is the squared norm of W's columns in the mask.
+    """
+    if model.n_measurements == 0:
+        return 0.0
+    w, _ = _gain_factor(cov, model)
+    if mask is not None:
+        w = w[:, mask]
+    return float(np.einsum("ij,ij->", w, w))
+
+
+def update(belief: Belief, model: MeasurementModel, z: NDArray[np.floating]) -> Belief:
+    """Fuse one image's values ``z [m]`` taken through ``model``; returns a new belief."""
+    z = np.asarray(z, dtype=np.float64)
+    if z.shape != (model.n_measurements,):
+        raise ValueError(f"kalman: measurement has shape {z.shape}, the model expects ({model.n_measurements},)")
+    if not np.all(np.isfinite(z)):
+        raise ValueError("kalman: measurement contains NaN or infinite values")
+    if model.n_measurements == 0:
+        return belief
+    w, chol = _gain_factor(belief.cov, model)
+    innovation = z - model.h @ belief.mean[model.cells]
+    white, _ = _trtrs(chol, innovation, lower=1)
+    wt = w.T
+    return Belief(_frozen(belief.mean + wt @ white), _frozen(belief.cov - wt @ wt.T))
+
+
+class KalmanMap:
+    """The mission map: a grid, a camera and the current belief, updated image by image.
+
+    A thin stateful wrapper around the pure functions above for the service and the harness; each update
+    replaces :attr:`belief` with a new read-only one, so beliefs handed out earlier never change.
+    """
+
+    def __init__(self, grid: Grid, camera: CameraModel, belief: Belief) -> None:
+        if belief.mean.shape != (grid.n_cells,):
+            raise ValueError(f"kalman: belief has {belief.mean.size} cells, the grid has {grid.n_cells}")
+        self.grid = grid
+        self.camera = camera
+        self.belief = belief
+
+    @classmethod
+    def from_prior(cls, grid: Grid, camera: CameraModel, params: GPParams) -> KalmanMap:
+        return cls(grid, camera, Belief.prior(grid, params))
+
+    def measurement_model(self, pose: tuple[float, float, float]) -> MeasurementModel:
+        """``H`` and ``R`` for an image taken at ``pose = (x_m, y_m, altitude_m)``."""
+        x, y, z = pose
+        return self.camera.measurement_model(self.grid, x, y, z)
+
+    def update(self, pose: tuple[float, float, float], z: NDArray[np.floating]) -> Belief:
+        """Fuse the values ``z`` of an image taken at ``pose``; returns (and keeps) the new belief."""
+        self.belief = update(self.belief, self.measurement_model(pose), z)
+        return self.belief
+
+    def predict_covariance(self, pose: tuple[float, float, float]) -> FloatArray:
+        """The covariance after an image at ``pose``, without a measurement and without changing the map."""
+        return predict_covariance(self.belief.cov, self.measurement_model(pose))

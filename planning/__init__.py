@@ -1,0 +1,1 @@
+"""Pure planning core: the planning problem, planners, and the evaluation harness."""

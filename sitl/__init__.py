@@ -1,0 +1,1 @@
+"""A simulated multicopter that speaks MAVLink like ArduPilot and PX4."""
