@@ -30,8 +30,15 @@ def test_centres_are_read_only():
         g.centres_m[0, 0] = 5.0
 
 
-@pytest.mark.parametrize("kwargs", [dict(rows=0, cols=3, resolution_m=1.0), dict(rows=2, cols=2.5, resolution_m=1.0),
-                                    dict(rows=2, cols=2, resolution_m=-1.0), dict(rows=2, cols=2, resolution_m=math.nan)])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(rows=0, cols=3, resolution_m=1.0),
+        dict(rows=2, cols=2.5, resolution_m=1.0),
+        dict(rows=2, cols=2, resolution_m=-1.0),
+        dict(rows=2, cols=2, resolution_m=math.nan),
+    ],
+)
 def test_bad_grid_is_rejected_with_a_sentence(kwargs):
     with pytest.raises(ValueError, match="grid: "):
         Grid(**kwargs)

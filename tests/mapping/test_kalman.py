@@ -108,7 +108,8 @@ def test_kalman_map_update_by_pose():
     after = kmap.update(pose, np.full(n, 0.2))
     assert kmap.belief is after and after is not before
     assert roi_trace(after.cov) < roi_trace(before.cov)
-    np.testing.assert_array_equal(kmap.predict_covariance(pose), predict_covariance(after.cov, kmap.measurement_model(pose)))
+    expected = predict_covariance(after.cov, kmap.measurement_model(pose))
+    np.testing.assert_array_equal(kmap.predict_covariance(pose), expected)
 
 
 def test_bad_measurements_are_rejected():

@@ -33,7 +33,9 @@ def test_metric_values_by_hand():
 def test_log_loss_divides_by_the_variance():
     # A confident wrong belief must be penalised more than an unsure one (the reference multiplied instead).
     truth = np.array([1.0])
-    assert mean_log_loss(np.array([0.0]), np.array([0.01]), truth) > mean_log_loss(np.array([0.0]), np.array([1.0]), truth)
+    confident = mean_log_loss(np.array([0.0]), np.array([0.01]), truth)
+    unsure = mean_log_loss(np.array([0.0]), np.array([1.0]), truth)
+    assert confident > unsure
 
 
 def test_empty_roi_gives_nan_not_an_error():
