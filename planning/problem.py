@@ -1,0 +1,346 @@
+"""The planning problem (paper §III, DESIGN §3): action lattice, flight-time cost, budget, state and reward.
+
+Positions are ``(x_m, y_m, z_m)`` in the map's local frame (:mod:`mapping.grid`): ``x`` east, ``y`` north from
+the map's south-west corner, ``z`` altitude above the map plane.
+
+- **Lattice** ``A``: every cell centre at each altitude level, ``A = L · N`` actions (``L`` levels, ``N`` cells),
+  index ``a = level · N + cell`` (altitude-major, cells in the grid's flat order).
+- **Cost** of a move of length ``d`` (3-D Euclidean, vertical moves included): flight time with the trapezoidal
+  speed profile (accelerate at ``a`` up to ``v``, cruise, brake at ``a``), plus a fixed per-measurement time
+  ``t_m`` (capture / hover)::
+
+      d_acc = min(d / 2, v² / (2a)),   t(d) = (d − 2 d_acc) / v + 2 √(2 d_acc / a),   c = t(d) + t_m
+
+  At the defaults (``a = 2 m/s²``, ``v = 2 m/s``, ``t_m = 0``): 1 m → 1.414 s, 5 m → 3.5 s, 11 m → 6.5 s.
+- **Valid next actions**: lattice points with ``0 < d ≤ radius_m`` and ``c ≤`` the remaining budget (seconds
+  compared with seconds). A zero-length move is not an action: it would re-measure the same footprint for free.
+- **Reward** of measuring at ``a`` from position ``p`` (paper eq. 5, with a deliberate denominator)::
+
+      r = (Tr_ROI(P⁻) − Tr_ROI(P⁺)) / (c(p, a) + c₀)
+
+  ``ROI = {i : μ_i + β P⁻_ii ≥ μ_th}`` (eq. 4) is taken from the belief *before* the step and held fixed for
+  the step. ``c₀ = reward_cost_offset_s`` (default 1 s, the offset the authors' code uses) stands for the
+  per-measurement overhead a real mission pays on top of the flight (image capture, settling, replanning
+  latency); it keeps the ratio finite for very short moves without changing which long moves are preferred.
+  Set it to 0 for eq. 5 exactly (costs are then > 0 because zero-length moves are excluded).
+
+Everything here is pure: no clocks, no I/O; randomness is a ``numpy.random.Generator`` passed in by the caller.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mapping import Belief, CameraModel, GPParams, Grid, MeasurementModel, roi_mask, trace_reduction
+from mapping.grid import FloatArray
+from planning.config import ConfigError, check_fields, setting
+
+Position = tuple[float, float, float]
+"""``(x_m, y_m, z_m)`` in the map's local frame."""
+
+IntArray = NDArray[np.intp]
+BoolArray = NDArray[np.bool_]
+
+HISTORY_DEPTH = 2
+"""How many previous ``(belief, position)`` steps a :class:`PlanningState` keeps (the paper's input history)."""
+
+_ZERO_MOVE_M = 1e-6
+
+
+@dataclass(frozen=True)
+class FlightModel:
+    """Trapezoidal speed profile of the multicopter between measurement positions."""
+
+    acceleration_m_s2: float = setting(2.0, gt=0.0)
+    """``a``: constant acceleration and deceleration, m/s²."""
+    max_speed_m_s: float = setting(2.0, gt=0.0)
+    """``v``: top speed, m/s."""
+    measurement_time_s: float = setting(0.0, ge=0.0)
+    """``t_m``: fixed time charged per measurement (capture, hover), seconds."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    def flight_time_s(self, distance_m: NDArray[np.floating] | float) -> FloatArray:
+        """``t(d)`` for distances of any shape (no per-measurement time)."""
+        d = np.asarray(distance_m, dtype=np.float64)
+        a, v = self.acceleration_m_s2, self.max_speed_m_s
+        d_acc = np.minimum(d / 2.0, v * v / (2.0 * a))
+        return (d - 2.0 * d_acc) / v + 2.0 * np.sqrt(2.0 * d_acc / a)
+
+    def cost_s(self, distance_m: NDArray[np.floating] | float) -> FloatArray:
+        """Budget charged for a measurement at the end of a move: ``t(d) + t_m``."""
+        return self.flight_time_s(distance_m) + self.measurement_time_s
+
+    def max_distance_m(self, time_s: float) -> float:
+        """The longest move whose flight time fits in ``time_s`` (inverse of ``t``)."""
+        a, v = self.acceleration_m_s2, self.max_speed_m_s
+        if time_s <= 0:
+            return 0.0
+        t_ramp = 2.0 * v / a  # accelerate to v and brake again
+        if time_s <= t_ramp:
+            return a * time_s * time_s / 4.0
+        return v * v / a + v * (time_s - t_ramp)
+
+
+def distances_m(origin_m: Position | NDArray[np.floating], points_m: NDArray[np.floating]) -> FloatArray:
+    """3-D Euclidean distances ``[...]`` from one position to points ``[..., 3]``."""
+    diff = np.asarray(points_m, dtype=np.float64) - np.asarray(origin_m, dtype=np.float64)
+    return np.sqrt(np.einsum("...k,...k->...", diff, diff))
+
+
+@dataclass(frozen=True)
+class Lattice:
+    """The discrete action set: every cell centre of ``grid`` at each altitude in ``altitudes_m``."""
+
+    grid: Grid
+    altitudes_m: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if not self.altitudes_m or any(not (math.isfinite(h) and h > 0) for h in self.altitudes_m):
+            raise ValueError(f"lattice: altitudes must be positive metres, got {self.altitudes_m!r}")
+        if len(set(self.altitudes_m)) != len(self.altitudes_m):
+            raise ValueError(f"lattice: altitudes must be distinct, got {self.altitudes_m!r}")
+
+    @property
+    def size(self) -> int:
+        """``A = L · N``."""
+        return len(self.altitudes_m) * self.grid.n_cells
+
+    @cached_property
+    def positions(self) -> FloatArray:
+        """``[A, 3]`` positions in metres, read-only; row ``a = level · N + cell``."""
+        xy = np.tile(self.grid.centres_m, (len(self.altitudes_m), 1))
+        z = np.repeat(np.asarray(self.altitudes_m, dtype=np.float64), self.grid.n_cells)
+        p = np.column_stack([xy, z])
+        p.setflags(write=False)
+        return p
+
+    def position(self, index: int) -> Position:
+        """The position of action ``index``."""
+        if not 0 <= index < self.size:
+            raise IndexError(f"lattice: action index {index} outside [0, {self.size})")
+        x, y, z = self.positions[index]
+        return (float(x), float(y), float(z))
+
+    def index_of(self, position_m: Position | NDArray[np.floating], tolerance_m: float = 1e-6) -> int | None:
+        """The action at ``position_m`` (within ``tolerance_m``), or ``None`` when it is not a lattice point."""
+        d = distances_m(position_m, self.positions)
+        a = int(np.argmin(d))
+        return a if d[a] <= tolerance_m else None
+
+    def cell_and_level(self, index: int | IntArray) -> tuple[IntArray, IntArray]:
+        """``(cell, level)`` of action indices."""
+        level, cell = np.divmod(np.asarray(index, dtype=np.intp), self.grid.n_cells)
+        return cell, level
+
+
+@dataclass(frozen=True)
+class ProblemConfig:
+    """Everything that defines a planning problem; the presets below are instances."""
+
+    grid: Grid = Grid(15, 15, 2.5)
+    """Map geometry: ``rows × cols`` cells of side ``resolution_m``."""
+    camera: CameraModel = CameraModel()
+    """Sensor footprint, noise and resolution."""
+    gp: GPParams = GPParams()
+    """Prior of the map belief (Matérn-3/2)."""
+    altitudes_m: tuple[float, ...] = setting((8.0, 14.0), gt=0.0, min_len=1)
+    """Altitude levels of the lattice, metres."""
+    flight: FlightModel = FlightModel()
+    """Speed profile and per-measurement time."""
+    budget_s: float = setting(150.0, gt=0.0)
+    """Mission budget ``B`` in seconds of effective mission time (flight + measurement + planning)."""
+    start_m: tuple[float, float, float] = (2.0, 2.0, 14.0)
+    """Where the vehicle is when the mission starts (no measurement is taken there)."""
+    radius_m: float = setting(11.0, gt=0.0)
+    """Valid next actions lie within this 3-D distance of the vehicle, metres."""
+    roi_threshold: float = 0.4
+    """``μ_th`` of the planning ROI ``μ_i + β P_ii ≥ μ_th``."""
+    roi_beta: float = setting(0.0, ge=0.0)
+    """``β`` of the planning ROI."""
+    reward_cost_offset_s: float = setting(1.0, ge=0.0)
+    """``c₀`` in the reward's denominator ``c + c₀`` (see the module docstring), seconds."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        if len(set(self.altitudes_m)) != len(self.altitudes_m):
+            raise ConfigError("altitudes_m", f"must be distinct, got {list(self.altitudes_m)}")
+        x, y, z = self.start_m
+        if not (self.grid.contains(x, y) and math.isfinite(z) and z > 0):
+            raise ConfigError(
+                "start_m",
+                f"must lie over the map (x in [0, {self.grid.width_m}], y in [0, {self.grid.height_m}] m) "
+                f"at a positive altitude, got {list(self.start_m)}",
+            )
+
+
+PRESETS: dict[str, ProblemConfig] = {
+    # Paper §V-B: 40 m square at 4 m, 200 actions.
+    "ablation": ProblemConfig(grid=Grid(10, 10, 4.0)),
+    # Paper §V-C: 37.5 m square at 2.5 m, 450 actions, ≈ 80–115 valid within 11 m.
+    "benchmark": ProblemConfig(grid=Grid(15, 15, 2.5)),
+}
+"""Named problems; both: budget 150 s, start (2, 2, 14) m, altitudes (8, 14) m, radius 11 m."""
+
+
+def preset(name: str) -> ProblemConfig:
+    """The named preset, or a one-line error listing the accepted names."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError("preset", f"must be one of {', '.join(sorted(PRESETS))}, got {name!r}") from None
+
+
+@dataclass(frozen=True)
+class PlanningState:
+    """What a planner sees; immutable (the belief's arrays are read-only)."""
+
+    belief: Belief
+    """Current map belief ``N(μ, P)``."""
+    position_m: Position
+    """Where the vehicle is (the last measurement, or the start)."""
+    budget_s: float
+    """Remaining budget, seconds of effective mission time."""
+    elapsed_s: float = 0.0
+    """Effective mission time spent so far, seconds."""
+    history: tuple[tuple[Belief, Position], ...] = ()
+    """Up to :data:`HISTORY_DEPTH` previous ``(belief, position)``, newest first."""
+
+    def advanced(self, belief: Belief, position_m: Position, spent_s: float) -> PlanningState:
+        """The state after moving to ``position_m``, fusing into ``belief`` and spending ``spent_s``."""
+        history = ((self.belief, self.position_m), *self.history)[:HISTORY_DEPTH]
+        return PlanningState(belief, tuple(float(v) for v in position_m),  # type: ignore[arg-type]
+                             self.budget_s - spent_s, self.elapsed_s + spent_s, history)
+
+    def charged(self, spent_s: float) -> PlanningState:
+        """The same state with ``spent_s`` more of the budget spent (e.g. planning time) without moving."""
+        return PlanningState(self.belief, self.position_m, self.budget_s - spent_s, self.elapsed_s + spent_s,
+                             self.history)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planner's answer: the next measurement position and the rest of its horizon."""
+
+    waypoints_m: tuple[Position, ...]
+    """Planned measurement positions, first = next; empty when nothing is reachable (mission over)."""
+
+    @property
+    def next_m(self) -> Position | None:
+        """The next measurement position, ``None`` when the plan is empty."""
+        return self.waypoints_m[0] if self.waypoints_m else None
+
+    @property
+    def done(self) -> bool:
+        return not self.waypoints_m
+
+    @classmethod
+    def of(cls, positions: NDArray[np.floating] | list[Position]) -> Plan:
+        """A plan from an ``[n, 3]`` array or a list of positions."""
+        return cls(tuple((float(p[0]), float(p[1]), float(p[2])) for p in np.asarray(positions).reshape(-1, 3)))
+
+
+class PlanningProblem:
+    """A :class:`ProblemConfig` with the derived lattice and per-action measurement models (cached).
+
+    Immutable by convention; planners share one instance.
+    """
+
+    def __init__(self, config: ProblemConfig) -> None:
+        self.config = config
+        self.grid = config.grid
+        self.camera = config.camera
+        self.flight = config.flight
+        self.lattice = Lattice(config.grid, config.altitudes_m)
+        self._models: list[MeasurementModel | None] = [None] * self.lattice.size
+
+    @classmethod
+    def from_preset(cls, name: str) -> PlanningProblem:
+        return cls(preset(name))
+
+    # --- states ---------------------------------------------------------------------------------------------
+    def prior_belief(self) -> Belief:
+        return Belief.prior(self.grid, self.config.gp)
+
+    def initial_state(self, belief: Belief | None = None) -> PlanningState:
+        """The state at the start of a mission: prior (or the given) belief, start position, full budget."""
+        x, y, z = self.config.start_m
+        return PlanningState(belief if belief is not None else self.prior_belief(), (x, y, z),
+                             self.config.budget_s)
+
+    # --- bounds and validity --------------------------------------------------------------------------------
+    @property
+    def bounds_m(self) -> tuple[FloatArray, FloatArray]:
+        """``(lower [3], upper [3])`` box of continuous measurement positions: the map and the altitude range."""
+        lo = np.array([0.0, 0.0, min(self.config.altitudes_m)])
+        hi = np.array([self.grid.width_m, self.grid.height_m, max(self.config.altitudes_m)])
+        return lo, hi
+
+    def in_bounds(self, position_m: Position | NDArray[np.floating], tolerance_m: float = 1e-9) -> bool:
+        lo, hi = self.bounds_m
+        p = np.asarray(position_m, dtype=np.float64)
+        return bool(np.all(p >= lo - tolerance_m) and np.all(p <= hi + tolerance_m))
+
+    def cost_s(self, origin_m: Position | NDArray[np.floating], points_m: NDArray[np.floating]) -> FloatArray:
+        """Budget charged for measuring at each of ``points_m [..., 3]`` next, from ``origin_m``."""
+        return self.flight.cost_s(distances_m(origin_m, points_m))
+
+    def path_cost_s(self, origin_m: Position | NDArray[np.floating], path_m: NDArray[np.floating]) -> float:
+        """Total cost of measuring at each point of ``path_m [n, 3]`` in turn (eq. 2 plus measurement times)."""
+        pts = np.vstack([np.asarray(origin_m, dtype=np.float64)[None, :], np.asarray(path_m).reshape(-1, 3)])
+        steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        return float(self.flight.cost_s(steps).sum())
+
+    def valid_mask(self, position_m: Position | NDArray[np.floating], budget_s: float,
+                   radius_m: float | None = None) -> BoolArray:
+        """``[A]``: lattice actions with ``0 < d ≤ radius`` and cost ``≤ budget_s`` from ``position_m``."""
+        r = self.config.radius_m if radius_m is None else radius_m
+        d = distances_m(position_m, self.lattice.positions)
+        return (d > _ZERO_MOVE_M) & (d <= r + 1e-9) & (self.flight.cost_s(d) <= budget_s)
+
+    def valid_actions(self, state: PlanningState, radius_m: float | None = None) -> IntArray:
+        """Indices of the valid next actions from ``state`` (ascending)."""
+        return np.flatnonzero(self.valid_mask(state.position_m, state.budget_s, radius_m))
+
+    # --- sensing and reward ---------------------------------------------------------------------------------
+    def action_model(self, index: int) -> MeasurementModel:
+        """``H``, ``R`` of an image at lattice action ``index`` (computed once)."""
+        model = self._models[index]
+        if model is None:
+            x, y, z = self.lattice.position(index)
+            model = self.camera.measurement_model(self.grid, x, y, z)
+            self._models[index] = model
+        return model
+
+    def measurement_model(self, position_m: Position | NDArray[np.floating]) -> MeasurementModel:
+        """``H``, ``R`` of an image at any position (the cached one when it is a lattice point)."""
+        a = self.lattice.index_of(position_m)
+        if a is not None:
+            return self.action_model(a)
+        x, y, z = (float(v) for v in position_m)
+        return self.camera.measurement_model(self.grid, x, y, z)
+
+    def roi(self, belief: Belief) -> BoolArray:
+        """``[N]`` planning ROI ``μ_i + β P_ii ≥ μ_th`` of a belief (eq. 4)."""
+        return roi_mask(belief.mean, belief.variance, self.config.roi_threshold, self.config.roi_beta)
+
+    def reward(self, gain: float | FloatArray, cost_s: float | FloatArray) -> FloatArray:
+        """``gain / (cost_s + c₀)``; see the module docstring for why ``c₀``."""
+        denominator = np.asarray(cost_s, dtype=np.float64) + self.config.reward_cost_offset_s
+        return np.asarray(gain, dtype=np.float64) / np.maximum(denominator, 1e-9)
+
+    def gain(self, cov: FloatArray, model: MeasurementModel, roi: BoolArray) -> float:
+        """``Tr_ROI(P⁻) − Tr_ROI(P⁺)`` of one image, without forming ``P⁺``."""
+        return trace_reduction(cov, model, roi)
+
+    def action_rewards(self, state: PlanningState, actions: IntArray, roi: BoolArray | None = None) -> FloatArray:
+        """``[len(actions)]`` one-step rewards of lattice actions from ``state``."""
+        roi = self.roi(state.belief) if roi is None else roi
+        gains = np.array([self.gain(state.belief.cov, self.action_model(int(a)), roi) for a in actions])
+        return self.reward(gains, self.cost_s(state.position_m, self.lattice.positions[actions]))
