@@ -185,6 +185,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, path: str = "") -
                 accepted = ", ".join(sorted(fields)) or "none"
                 raise ConfigError(str(key), f"is not a known key; accepted: {accepted}")
             kwargs[key] = _convert(key, value, hints[key], _default(fields[key]))
+            _check_bounds(key, kwargs[key], fields[key].metadata)
         missing = [n for n, f in fields.items() if n not in kwargs and f.default is dataclasses.MISSING
                    and f.default_factory is dataclasses.MISSING]
         if missing:
