@@ -4,7 +4,8 @@ For each grid size and altitude, with one BLAS thread, the median over repeats o
 - ``predict``: :func:`mapping.predict_covariance` (P⁺ as a new array, no measurement),
 - ``update``: :func:`mapping.update` (mean and covariance),
 - ``reward``: :func:`mapping.trace_reduction` (ROI trace reduction, P⁺ never formed),
-- ``floor``: a single dense rank-m update ``P − Wᵀ W`` (new array) of the same N and m, timed in the same run,
+- ``floor``: a single dense rank-m update ``P − Wᵀ W`` of the same N and m into a new array, timed in the same run
+  (``syrk`` for ``Wᵀ W``, then one in-place subtraction: the cheapest dense form we know),
 and the ratio predict / floor. Run: ``python benchmarks/mapping.py [--json FILE]``.
 """
 
@@ -22,6 +23,13 @@ from mapping import Belief, CameraModel, GPParams, Grid, predict_covariance, tra
 
 SIZES = [(10, 4.0), (15, 2.5), (30, 2.5), (50, 2.5)]
 ALTITUDES = [8.0, 14.0]
+
+
+def dense_rank_m_update(cov: np.ndarray, wt: np.ndarray) -> np.ndarray:
+    """The floor: ``P − W Wᵀ`` for ``wt = W [N, m]`` into one new array."""
+    out = wt @ wt.T
+    np.subtract(cov, out, out=out)
+    return out
 
 
 def main() -> None:
@@ -51,7 +59,7 @@ def main() -> None:
                 "predict_ms": median_ms(lambda: predict_covariance(cov, model)),  # noqa: B023
                 "update_ms": median_ms(lambda: update(prior, model, z)),  # noqa: B023
                 "reward_ms": median_ms(lambda: trace_reduction(cov, model, mask)),  # noqa: B023
-                "floor_ms": median_ms(lambda: cov - wt @ wt.T),  # noqa: B023
+                "floor_ms": median_ms(lambda: dense_rank_m_update(cov, wt)),  # noqa: B023
             }
             row["predict_over_floor"] = row["predict_ms"] / row["floor_ms"]
             rows.append(row)

@@ -70,7 +70,7 @@ def _gain_factor(cov: FloatArray, model: MeasurementModel) -> tuple[FloatArray, 
     # LAPACK directly: at 15×15 the wrappers' argument checking costs more than the arithmetic.
     u = cov[:, model.cells] @ model.h.T
     s = model.h @ u[model.cells]
-    s[np.diag_indices_from(s)] += model.noise_variance
+    s.flat[:: s.shape[0] + 1] += model.noise_variance
     chol, info = _potrf(s, lower=1, clean=1, overwrite_a=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"kalman: innovation covariance is not positive definite (potrf info {info})")
@@ -80,13 +80,20 @@ def _gain_factor(cov: FloatArray, model: MeasurementModel) -> tuple[FloatArray, 
     return w, chol
 
 
+def _downdate(cov: FloatArray, w: FloatArray) -> FloatArray:
+    """``P − Wᵀ W`` as a new array: ``Wᵀ W`` by ``syrk`` (exactly symmetric), subtracted in place into it, so
+    only one N×N array is allocated."""
+    out = w.T @ w
+    np.subtract(cov, out, out=out)
+    return out
+
+
 def predict_covariance(cov: FloatArray, model: MeasurementModel) -> FloatArray:
     """``P⁺ = P − P Hᵀ (H P Hᵀ + R)⁻¹ H P`` as a new read-only array (``P`` untouched)."""
     if model.n_measurements == 0:
         return cov
     w, _ = _gain_factor(cov, model)
-    wt = w.T
-    return _frozen(cov - wt @ wt.T)
+    return _frozen(_downdate(cov, w))
 
 
 def trace_reduction(cov: FloatArray, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> float:
@@ -114,8 +121,7 @@ def update(belief: Belief, model: MeasurementModel, z: NDArray[np.floating]) -> 
     w, chol = _gain_factor(belief.cov, model)
     innovation = z - model.h @ belief.mean[model.cells]
     white, _ = _trtrs(chol, innovation, lower=1)
-    wt = w.T
-    return Belief(_frozen(belief.mean + wt @ white), _frozen(belief.cov - wt @ wt.T))
+    return Belief(_frozen(belief.mean + w.T @ white), _frozen(_downdate(belief.cov, w)))
 
 
 class KalmanMap:
