@@ -3,6 +3,8 @@
 Every planner (baselines, the learned planner, anything registered later) is a class with
 
 - ``Config``: a frozen dataclass of its settings (see :mod:`planning.config`), defaults = the paper's settings;
+- ``action_space``: ``"lattice"`` (first waypoint is a valid lattice action: within the radius and the budget)
+  or ``"continuous"`` (waypoints anywhere in :attr:`PlanningProblem.bounds_m`, first one within the budget);
 - ``__init__(problem, config)``;
 - ``plan(state, rng) -> Plan``: the next measurement position first, then the rest of its horizon. A pure
   function of ``(state, rng)`` and the planner's settings: same inputs, same plan. It never returns a first
@@ -32,6 +34,8 @@ class Planner(Protocol):
     """What every planner provides."""
 
     name: ClassVar[str]
+    action_space: ClassVar[str]
+    """``"lattice"``: every waypoint is a valid lattice action; ``"continuous"``: any point in the box bounds."""
 
     def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:
         """The next measurement position and the rest of the planned horizon, within ``state.budget_s``."""

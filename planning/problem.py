@@ -259,6 +259,7 @@ class PlanningProblem:
         self.flight = config.flight
         self.lattice = Lattice(config.grid, config.altitudes_m)
         self._models: list[MeasurementModel | None] = [None] * self.lattice.size
+        self._footprints: dict[tuple[int, int, int, int, int], MeasurementModel] = {}
 
     @classmethod
     def from_preset(cls, name: str) -> PlanningProblem:
@@ -319,16 +320,29 @@ class PlanningProblem:
         return model
 
     def measurement_model(self, position_m: Position | NDArray[np.floating]) -> MeasurementModel:
-        """``H``, ``R`` of an image at any position (the cached one when it is a lattice point)."""
-        a = self.lattice.index_of(position_m)
-        if a is not None:
-            return self.action_model(a)
+        """``H``, ``R`` of an image at any position, e.g. a continuous one of CMA-ES.
+
+        ``H`` depends on the position only through the covered cell ranges and the block factor, so it is
+        cached under that key; ``R`` is computed for the exact altitude.
+        """
         x, y, z = (float(v) for v in position_m)
-        return self.camera.measurement_model(self.grid, x, y, z)
+        rows, cols = self.camera.footprint_cells(self.grid, x, y, z)
+        if rows.size == 0 or cols.size == 0 or not (math.isfinite(z) and z > 0):
+            return self.camera.measurement_model(self.grid, x, y, z)
+        key = (int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1]), self.camera.block_factor(z))
+        template = self._footprints.get(key)
+        if template is None:
+            template = self.camera.measurement_model(self.grid, x, y, z)
+            self._footprints[key] = template
+        return MeasurementModel(template.cells, template.h, self.camera.noise_variance(z), z)
 
     def roi(self, belief: Belief) -> BoolArray:
         """``[N]`` planning ROI ``μ_i + β P_ii ≥ μ_th`` of a belief (eq. 4)."""
-        return roi_mask(belief.mean, belief.variance, self.config.roi_threshold, self.config.roi_beta)
+        return self.roi_of(belief.mean, belief.variance)
+
+    def roi_of(self, mean: FloatArray, variance: FloatArray) -> BoolArray:
+        """``[N]`` planning ROI from a mean ``[N]`` and a variance ``[N]`` (e.g. one predicted in a search)."""
+        return roi_mask(mean, variance, self.config.roi_threshold, self.config.roi_beta)
 
     def reward(self, gain: float | FloatArray, cost_s: float | FloatArray) -> FloatArray:
         """``gain / (cost_s + c₀)``; see the module docstring for why ``c₀``."""

@@ -1,0 +1,263 @@
+"""Simulated missions and paired planner comparisons (DESIGN §10, paper §V-A). No MAVLink, no I/O.
+
+A mission on a ground truth ``x`` (flat ``[N]``, values in [0, 1]):
+
+1. the belief starts at the GP prior and the vehicle at the problem's start with the full budget ``B``;
+   the metrics of the prior are recorded at effective time 0 (no image is taken at the start);
+2. repeat: plan (the planner's wall-clock ``t_plan``, read from the injected ``clock``, is charged to the
+   budget) → if the plan is empty, or its first waypoint costs more than what is left, the mission ends →
+   fly there and measure (``c`` = flight + measurement time charged) → simulate the image through the sensor
+   model ``z = H x + σ(h) ε`` → Kalman update → record the metrics of :func:`mapping.evaluate_map` over the
+   evaluation ROI (ground truth ≥ μ_th).
+
+So the effective mission time of measurement ``j`` is ``Σ_{i ≤ j} (t_plan,i + c_i) ≤ B``: planners never exceed
+the budget, runtime included. Planning that would run past the budget is charged only up to ``B``.
+
+Pairing: repetition ``r`` of a run with seed ``S`` draws its field, measurement noise and planner randomness
+from ``SeedSequence([S, r])``; every planner gets the same three streams, so all planners fly the same field from
+the same start with the same seeds, and a run is reproducible up to the wall-clock charged for planning
+(inject a constant clock for exact reproducibility).
+
+Curves are resampled on a common effective-time grid ``t_k = k B / (K − 1)`` as step functions (the map does
+not change between images); read-outs are taken at 33 %, 67 % and 100 % of ``B``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mapping import MapMetrics, evaluate_map, gaussian_random_field, update
+from mapping.grid import FloatArray
+from planning.config import check_fields, setting
+from planning.planner import Planner
+from planning.problem import PlanningProblem, Position
+
+Clock = Callable[[], float]
+"""Returns seconds; only differences are used (``time.perf_counter`` in the CLI)."""
+
+READOUTS: dict[str, float] = {"33": 1.0 / 3.0, "67": 2.0 / 3.0, "100": 1.0}
+"""Read-out keys and their fractions of the budget."""
+
+METRICS = ("roi_trace", "roi_rmse", "roi_wrmse", "roi_mll", "roi_wmll", "trace", "rmse")
+"""Metrics recorded after every measurement (see :mod:`mapping.metrics`)."""
+
+
+@dataclass(frozen=True)
+class EvaluationSettings:
+    """How missions are simulated and summarised (the ``evaluation:`` section of an evaluation config)."""
+
+    field_alpha: float = setting(2.5, ge=0.0)
+    """Spectral exponent of the random ground-truth fields."""
+    measurement_noise: bool = True
+    """Simulate sensor noise (``False``: noise-free images, the filter still assumes ``σ²(h)``)."""
+    charge_planning_time: bool = True
+    """Charge the planner's wall-clock to the budget (effective mission time)."""
+    time_points: int = setting(151, ge=2)
+    """Points of the common effective-time grid over ``[0, B]``."""
+    max_measurements: int = setting(1000, ge=1)
+    """Safety stop for a planner that never runs out of budget."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+@dataclass(frozen=True)
+class Step:
+    """The mission after one measurement (``index 0``: the prior at the start)."""
+
+    index: int
+    elapsed_s: float
+    """Effective mission time when this map was reached."""
+    planning_s: float
+    """Planning time charged for this step (0 for the prior)."""
+    cost_s: float
+    """Flight and measurement time charged for this step (0 for the prior)."""
+    position_m: Position
+    metrics: MapMetrics
+
+
+@dataclass(frozen=True)
+class Mission:
+    """One planner's mission on one field."""
+
+    planner: str
+    repetition: int
+    steps: tuple[Step, ...]
+    planning_s: tuple[float, ...]
+    """Wall-clock of every call to the planner, the final one (which ended the mission) included."""
+    end_reason: str
+    """``"plan empty"``, ``"budget"`` (first waypoint no longer affordable after planning) or ``"limit"``."""
+
+    @property
+    def waypoints(self) -> int:
+        """Measurements taken."""
+        return len(self.steps) - 1
+
+    def curve(self, metric: str, times_s: FloatArray) -> FloatArray:
+        """``metric`` as a step function of effective time sampled at ``times_s``."""
+        elapsed = np.array([s.elapsed_s for s in self.steps])
+        values = np.array([getattr(s.metrics, metric) for s in self.steps])
+        idx = np.searchsorted(elapsed, np.asarray(times_s) + 1e-9, side="right") - 1
+        return values[np.clip(idx, 0, None)]
+
+
+@dataclass(frozen=True)
+class Repetition:
+    """The shared inputs of one repetition: its ground truth and the seeds every planner gets."""
+
+    index: int
+    truth: FloatArray
+    """``(rows, cols)`` ground truth, read-only."""
+    noise_seed: np.random.SeedSequence
+    planner_seed: np.random.SeedSequence
+
+
+def repetitions(problem: PlanningProblem, seed: int, count: int, settings: EvaluationSettings,
+                field_values: FloatArray | None = None) -> Iterator[Repetition]:
+    """The paired inputs of repetitions ``0 … count − 1`` (a given field replaces the random ones)."""
+    for r in range(count):
+        field_seed, noise_seed, planner_seed = np.random.SeedSequence([seed, r]).spawn(3)
+        if field_values is None:
+            truth = gaussian_random_field(problem.grid, np.random.default_rng(field_seed), settings.field_alpha)
+        else:
+            truth = np.array(field_values, dtype=np.float64)
+        truth.setflags(write=False)
+        yield Repetition(r, truth, noise_seed, planner_seed)
+
+
+def run_mission(problem: PlanningProblem, planner: Planner, repetition: Repetition, settings: EvaluationSettings,
+                clock: Clock) -> Mission:
+    """Fly one mission (see the module docstring)."""
+    truth = repetition.truth.ravel()
+    plan_rng = np.random.default_rng(repetition.planner_seed)
+    noise_rng = np.random.default_rng(repetition.noise_seed) if settings.measurement_noise else None
+    state = problem.initial_state()
+    budget = problem.config.budget_s
+    steps = [Step(0, 0.0, 0.0, 0.0, state.position_m, evaluate_map(state.belief.mean, state.belief.cov, truth))]
+    planning: list[float] = []
+    end = "limit"
+    while len(steps) <= settings.max_measurements:
+        t0 = clock()
+        plan = planner.plan(state, plan_rng)
+        dt = max(0.0, clock() - t0)
+        planning.append(dt)
+        charged = min(dt, state.budget_s) if settings.charge_planning_time else 0.0
+        state = state.charged(charged)
+        if plan.done:
+            end = "plan empty"
+            break
+        target = plan.waypoints_m[0]
+        _check_target(problem, planner, target)
+        cost = float(problem.cost_s(state.position_m, np.asarray(target)))
+        if cost > state.budget_s + 1e-9:
+            end = "budget"
+            break
+        model = problem.measurement_model(target)
+        belief = update(state.belief, model, model.simulate(truth, noise_rng))
+        state = state.advanced(belief, target, cost)
+        steps.append(Step(len(steps), min(state.elapsed_s, budget), charged, cost, target,
+                          evaluate_map(belief.mean, belief.cov, truth)))
+    return Mission(planner.name, repetition.index, tuple(steps), tuple(planning), end)
+
+
+def _check_target(problem: PlanningProblem, planner: Planner, target: Position) -> None:
+    """A planner that breaks the contract stops the evaluation: its numbers would mean nothing."""
+    if not problem.in_bounds(target):
+        raise RuntimeError(f"planner {planner.name}: waypoint {target} is outside the map or altitude range")
+    if getattr(planner, "action_space", "continuous") == "lattice" and problem.lattice.index_of(target) is None:
+        raise RuntimeError(f"planner {planner.name}: waypoint {target} is not a lattice point")
+
+
+@dataclass
+class Comparison:
+    """All missions of a paired comparison, in the order they were flown."""
+
+    problem: PlanningProblem
+    settings: EvaluationSettings
+    planners: tuple[str, ...]
+    missions: list[Mission] = field(default_factory=list)
+    fields: list[FloatArray] = field(default_factory=list)
+    """Ground truth of each repetition."""
+
+    def of(self, planner: str) -> list[Mission]:
+        return [m for m in self.missions if m.planner == planner]
+
+    @property
+    def times_s(self) -> FloatArray:
+        """``[K]`` the common effective-time grid over ``[0, B]``."""
+        return np.linspace(0.0, self.problem.config.budget_s, self.settings.time_points)
+
+    def curves(self, planner: str, metric: str) -> FloatArray:
+        """``[repetitions, K]`` of ``metric`` on the common grid."""
+        return np.array([m.curve(metric, self.times_s) for m in self.of(planner)])
+
+    def summary(self) -> dict[str, Any]:
+        """Per planner: read-outs (mean, std over repetitions), initial values, runtime percentiles, waypoints."""
+        budget = self.problem.config.budget_s
+        out: dict[str, Any] = {}
+        for name in self.planners:
+            missions = self.of(name)
+            entry: dict[str, Any] = {"repetitions": len(missions)}
+            for metric in METRICS:
+                at = {key: np.array([m.curve(metric, np.array([frac * budget]))[0] for m in missions])
+                      for key, frac in READOUTS.items()}
+                entry[metric] = {key: _mean_std(v) for key, v in at.items()}
+            entry["initial"] = {metric: _mean_std(np.array([getattr(m.steps[0].metrics, metric)
+                                                            for m in missions])) for metric in METRICS}
+            runtimes_ms = np.array([t for m in missions for t in m.planning_s]) * 1000.0
+            entry["replan_ms_p50"] = _finite(np.percentile(runtimes_ms, 50)) if runtimes_ms.size else None
+            entry["replan_ms_p95"] = _finite(np.percentile(runtimes_ms, 95)) if runtimes_ms.size else None
+            entry["replan_calls"] = int(runtimes_ms.size)
+            waypoints = np.array([m.waypoints for m in missions], dtype=np.float64)
+            entry["waypoints"] = _finite(waypoints.mean()) if waypoints.size else None
+            entry["waypoints_std"] = _finite(waypoints.std()) if waypoints.size else None
+            entry["planning_share"] = _finite(np.mean([sum(s.planning_s for s in m.steps) / budget
+                                                       for m in missions])) if missions else None
+            entry["end_reasons"] = {r: sum(m.end_reason == r for m in missions)
+                                    for r in sorted({m.end_reason for m in missions})}
+            out[name] = entry
+        return out
+
+
+def _finite(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _mean_std(values: FloatArray) -> dict[str, float | None]:
+    if values.size == 0:
+        return {"mean": None, "std": None}
+    return {"mean": _finite(np.mean(values)), "std": _finite(np.std(values))}
+
+
+def compare(problem: PlanningProblem, planners: Sequence[Planner], seed: int, count: int,
+            settings: EvaluationSettings, clock: Clock, field_values: FloatArray | None = None,
+            progress: Callable[[Mission], None] | None = None) -> Comparison:
+    """Fly every planner on every repetition (interleaved, so load changes hit all planners alike)."""
+    result = Comparison(problem, settings, tuple(p.name for p in planners))
+    for rep in repetitions(problem, seed, count, settings, field_values):
+        result.fields.append(rep.truth)
+        for planner in planners:
+            mission = run_mission(problem, planner, rep, settings, clock)
+            result.missions.append(mission)
+            if progress is not None:
+                progress(mission)
+    return result
+
+
+def runs_table(comparison: Comparison) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows of ``runs.csv``: one row per (planner, repetition, measurement)."""
+    header = ["planner", "repetition", "measurement", "elapsed_s", "planning_s", "cost_s", "x_m", "y_m", "z_m",
+              *METRICS, "roi_cells"]
+    rows = []
+    for m in comparison.missions:
+        for s in m.steps:
+            rows.append([m.planner, m.repetition, s.index, round(s.elapsed_s, 6), round(s.planning_s, 6),
+                         round(s.cost_s, 6), *(round(v, 4) for v in s.position_m),
+                         *(float(getattr(s.metrics, k)) for k in METRICS), s.metrics.roi_cells])
+    return header, rows

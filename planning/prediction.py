@@ -1,0 +1,94 @@
+"""Covariances predicted along a planned path, kept in low-rank form.
+
+Planners look ahead a few measurements from the current covariance ``P₀`` without fusing data (the
+covariance does not depend on the measured values). After measurements through models ``1 … j`` the
+predicted covariance is
+
+    P_j = P₀ − Σ_{i ≤ j} W_iᵀ W_i = P₀ − Fᵀ F,      F = [W_1; …; W_j]   [M, N],  M = Σ m_i
+
+with ``W_i = L_i⁻¹ U_iᵀ`` the whitened gain of step ``i`` (:mod:`mapping.kalman`): ``U_i = P_{i−1}[:, c] hᵀ``,
+``L_i L_iᵀ = h U_i[c] + σ² I``. Only the touched columns of ``P_{i−1}`` are ever needed,
+
+    P_{i−1}[:, c] hᵀ = P₀[:, c] hᵀ − Fᵀ (F[:, c] hᵀ)         O(N k m + N M m)
+
+so a step costs O(N m (k + M)) instead of the O(N² m) of forming ``P_i``, and nothing of size ``N × N`` is
+allocated. The ROI trace reduction of a step is ``Σ_{i ∈ ROI} Σ_r W_ri²`` as in
+:func:`mapping.trace_reduction`. At 15 × 15 cells this is several times faster than chaining
+:func:`mapping.predict_covariance`; :meth:`PredictedCovariance.dense` gives the full matrix when one is needed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg.lapack
+from numpy.typing import NDArray
+
+from mapping import MeasurementModel
+from mapping.grid import FloatArray
+
+_potrf = scipy.linalg.lapack.dpotrf
+_trtrs = scipy.linalg.lapack.dtrtrs
+
+
+class PredictedCovariance:
+    """``P = P₀ − Fᵀ F``: a read-only base covariance and the stacked gains of the predicted measurements."""
+
+    __slots__ = ("base", "factor", "_variance")
+
+    def __init__(self, base: FloatArray, factor: FloatArray | None = None) -> None:
+        self.base = base
+        """``[N, N]`` covariance the prediction starts from (never written)."""
+        self.factor = np.empty((0, base.shape[0])) if factor is None else factor
+        """``[M, N]`` stacked whitened gains ``F``."""
+        self._variance: FloatArray | None = None
+
+    @property
+    def n_predicted(self) -> int:
+        """Rows of ``F`` (predicted scalar measurements so far)."""
+        return int(self.factor.shape[0])
+
+    @property
+    def variance(self) -> FloatArray:
+        """``[N]`` ``diag(P) = diag(P₀) − Σ_r F_r²``."""
+        if self._variance is None:
+            self._variance = np.diagonal(self.base) - np.einsum("ij,ij->j", self.factor, self.factor)
+        return self._variance
+
+    def dense(self) -> FloatArray:
+        """``[N, N]`` ``P₀ − Fᵀ F`` as a new array."""
+        return self.base - self.factor.T @ self.factor
+
+    def gain_factor(self, model: MeasurementModel) -> FloatArray:
+        """``W [m, N]`` of one more measurement through ``model``."""
+        c, h = model.cells, model.h
+        u = self.base[:, c] @ h.T
+        if self.factor.shape[0]:
+            u -= self.factor.T @ (self.factor[:, c] @ h.T)
+        s = h @ u[c]
+        s.flat[:: s.shape[0] + 1] += model.noise_variance
+        chol, info = _potrf(s, lower=1, clean=1, overwrite_a=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"prediction: innovation covariance not positive definite (info {info})")
+        w, info = _trtrs(chol, u.T, lower=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"prediction: triangular solve failed (info {info})")
+        return w  # type: ignore[no-any-return]
+
+    def gain(self, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> float:
+        """``Tr_mask(P) − Tr_mask(P⁺)`` of one more measurement (whole map when ``mask`` is ``None``)."""
+        if model.n_measurements == 0:
+            return 0.0
+        w = self.gain_factor(model)
+        if mask is not None:
+            w = w[:, mask]
+        return float(np.einsum("ij,ij->", w, w))
+
+    def after(self, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> tuple[
+        PredictedCovariance, float
+    ]:
+        """The prediction after one more measurement, and that measurement's trace reduction over ``mask``."""
+        if model.n_measurements == 0:
+            return self, 0.0
+        w = self.gain_factor(model)
+        wm = w if mask is None else w[:, mask]
+        return PredictedCovariance(self.base, np.vstack([self.factor, w])), float(np.einsum("ij,ij->", wm, wm))
