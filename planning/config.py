@@ -134,8 +134,8 @@ def _convert(key: str, value: Any, tp: Any, default: Any = None) -> Any:
         if len(value) != len(args):
             raise ConfigError(key, f"must be a list of {len(args)} values, got {len(value)}")
         return tuple(_convert(f"{key}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args, strict=True)))
-    if dataclasses.is_dataclass(tp):
-        if dataclasses.is_dataclass(value) and isinstance(value, tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
             return value
         if not isinstance(value, Mapping):
             raise ConfigError(key, f"must be a mapping, got {_fmt(value)}")

@@ -224,7 +224,7 @@ class Comparison:
         return out
 
 
-def _finite(x: float) -> float | None:
+def _finite(x: float | np.floating) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None
 

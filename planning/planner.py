@@ -76,7 +76,7 @@ def planner_class(name: str) -> type[Any]:
     if name not in _REGISTRY or not _module_exists(_REGISTRY[name].split(":")[0]):
         raise ConfigError("planner", f"must be one of {', '.join(available_planners())}, got {name!r}")
     module, attr = _REGISTRY[name].split(":")
-    return getattr(importlib.import_module(module), attr)  # type: ignore[no-any-return]
+    return getattr(importlib.import_module(module), attr)
 
 
 def planner_config(name: str, settings: Mapping[str, Any] | None = None) -> Any:

@@ -72,7 +72,7 @@ class PredictedCovariance:
         w, info = _trtrs(chol, u.T, lower=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"prediction: triangular solve failed (info {info})")
-        return w  # type: ignore[no-any-return]
+        return w
 
     def gain(self, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> float:
         """``Tr_mask(P) − Tr_mask(P⁺)`` of one more measurement (whole map when ``mask`` is ``None``)."""
