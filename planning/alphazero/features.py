@@ -1,0 +1,177 @@
+"""Network inputs: a search node (or a planning state) as image planes (paper §IV-E, DESIGN §5).
+
+A :class:`Snapshot` is what one step contributes: covariance ``P [N, N]``, position ``[3]`` m, remaining budget
+``b`` s. The encoder sees the current snapshot and the :data:`~planning.problem.HISTORY_DEPTH` previous ones
+(newest first; a missing one repeats the oldest present, so a mission's first step shows "no change"), the
+belief mean ``μ`` and the planning ROI (fixed from the root's belief for a whole search: only the covariance
+evolves inside the tree), and the valid-action mask ``[A]``. ``L`` altitude levels, ``N = rows · cols`` cells,
+``B`` the mission budget, ``σ²`` the configured prior variance, ``c(p, a)`` the cost of measuring at ``a`` next.
+
+``spatial`` — ``[6 + 2L + 4·2, rows, cols]`` (18 planes for two levels); any map size:
+
+====================  ==============================================================================
+planes                content
+====================  ==============================================================================
+1                     ROI-masked variance ``P_ii / σ²`` (0 outside the ROI)
+1                     mean ``μ_i``
+1                     ROI mask
+L                     cost to reach each cell at each level, ``c(p, a) / c(radius)``, clipped to ``[0, 4]``
+L                     valid-action mask at each level
+1                     position: ``exp(−d² / 2r²)`` of the horizontal distance to each cell centre (``r`` = cell)
+1                     altitude normalised to the lattice's altitude range (constant plane)
+1                     budget ``b / B`` (constant plane)
+4 per history step    ROI-masked variance (current ROI), position, altitude, budget of that step
+====================  ==============================================================================
+
+``covariance`` — the paper's planes, ``[5 + L + 5·2, N, N]`` (17 planes for two levels); one map size only:
+
+====================  ==============================================================================
+planes                content
+====================  ==============================================================================
+1                     ROI-restricted covariance (rows and columns outside the ROI zeroed), min-max
+1                     budget ``b / B``
+3                     position ``(x, y, z)`` normalised to the action-space bounds (constant planes)
+L                     costs ``C_l[i, :] = c(p, a_{l·N+i})``, min-max normalised
+5 per history step    ROI-restricted covariance (current ROI), budget, position of that step
+====================  ==============================================================================
+
+The history's ROI is the current one, so the difference between current and past variance planes is the
+information gained *where it matters now*. Encoders never write into the arrays they are given.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mapping.grid import FloatArray
+from planning.alphazero.network import Encoding
+from planning.problem import HISTORY_DEPTH, BoolArray, PlanningProblem, PlanningState
+
+_COST_CLIP = 4.0
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """One step as the encoder sees it."""
+
+    cov: FloatArray
+    """``[N, N]`` covariance (read-only)."""
+    position_m: FloatArray
+    """``[3]`` vehicle position, m."""
+    budget_s: float
+    """Remaining budget, s."""
+
+
+def in_channels(encoding: Encoding, levels: int) -> int:
+    """Number of input planes of an encoding for ``levels`` altitude levels."""
+    if encoding == "spatial":
+        return 6 + 2 * levels + 4 * HISTORY_DEPTH
+    return 5 + levels + 5 * HISTORY_DEPTH
+
+
+def state_snapshots(problem: PlanningProblem, state: PlanningState) -> list[Snapshot]:
+    """``[current, previous, ...]`` of a planning state.
+
+    A state keeps past beliefs and positions but not past budgets; each is reconstructed as the later budget
+    plus the flight cost of the move in between (the planning time spent then is not known here).
+    """
+    out = [Snapshot(state.belief.cov, np.asarray(state.position_m, dtype=np.float64), state.budget_s)]
+    for belief, position in state.history:
+        later = out[-1]
+        p = np.asarray(position, dtype=np.float64)
+        budget = later.budget_s + float(problem.cost_s(p, later.position_m[None, :])[0])
+        out.append(Snapshot(belief.cov, p, budget))
+    return out
+
+
+def _min_max(a: NDArray[np.floating]) -> NDArray[np.floating]:
+    lo, hi = float(a.min()), float(a.max())
+    return (a - lo) / (hi - lo) if hi > lo else np.zeros_like(a)
+
+
+class FeatureEncoder:
+    """Turns snapshots into ``float32 [channels, H, W]`` planes for one problem and encoding."""
+
+    def __init__(self, problem: PlanningProblem, encoding: Encoding) -> None:
+        self.problem = problem
+        self.encoding: Encoding = encoding
+        self.levels = len(problem.config.altitudes_m)
+        self.channels = in_channels(encoding, self.levels)
+        grid = problem.grid
+        n = grid.n_cells
+        self.shape: tuple[int, int, int] = (
+            (self.channels, grid.rows, grid.cols) if encoding == "spatial" else (self.channels, n, n))
+        self._variance_scale = problem.config.gp.variance
+        self._cost_scale = float(problem.flight.cost_s(problem.config.radius_m)) + 1e-9
+        lo, hi = problem.bounds_m
+        self._lo, self._span = lo, np.where(hi > lo, hi - lo, 1.0)
+        self._budget = problem.config.budget_s
+        self._centres = grid.centres_m
+        self._splat_scale = 1.0 / (2.0 * grid.resolution_m ** 2)
+
+    def encode_state(self, state: PlanningState, out: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
+        """The planes of a planning state (its own ROI and valid actions)."""
+        p = self.problem
+        return self.encode(state.belief.mean, p.roi(state.belief), state_snapshots(p, state),
+                           p.valid_mask(state.position_m, state.budget_s), out)
+
+    def encode(self, mean: FloatArray, roi: BoolArray, snapshots: Sequence[Snapshot], valid: BoolArray,
+               out: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
+        """Planes ``[channels, H, W]`` from ``[current, previous, ...]`` snapshots (see the module docstring)."""
+        if out is None:
+            out = np.empty(self.shape, dtype=np.float32)
+        history = [snapshots[min(k, len(snapshots) - 1)] for k in range(1, HISTORY_DEPTH + 1)]
+        if self.encoding == "spatial":
+            self._spatial(mean, roi, snapshots[0], history, valid, out)
+        else:
+            self._covariance(roi, snapshots[0], history, out)
+        return out
+
+    def _altitude(self, s: Snapshot) -> float:
+        return float((s.position_m[2] - self._lo[2]) / self._span[2])
+
+    def _splat(self, s: Snapshot) -> FloatArray:
+        d2 = ((self._centres - s.position_m[:2]) ** 2).sum(axis=1)
+        return np.exp(-d2 * self._splat_scale)
+
+    def _spatial(self, mean: FloatArray, roi: BoolArray, now: Snapshot, history: list[Snapshot],
+                 valid: BoolArray, out: NDArray[np.float32]) -> None:
+        L = self.levels
+        flat = out.reshape(self.channels, -1)
+        flat[0] = np.where(roi, np.diagonal(now.cov), 0.0) / self._variance_scale
+        flat[1] = mean
+        flat[2] = roi
+        cost = self.problem.cost_s(now.position_m, self.problem.lattice.positions) / self._cost_scale
+        flat[3:3 + L] = np.minimum(cost, _COST_CLIP).reshape(L, -1)
+        flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)
+        c = 3 + 2 * L
+        for step, s in enumerate((now, *history)):
+            if step > 0:
+                flat[c] = np.where(roi, np.diagonal(s.cov), 0.0) / self._variance_scale
+                c += 1
+            flat[c] = self._splat(s)
+            flat[c + 1] = self._altitude(s)
+            flat[c + 2] = s.budget_s / self._budget
+            c += 3
+
+    def _covariance(self, roi: BoolArray, now: Snapshot, history: list[Snapshot],
+                    out: NDArray[np.float32]) -> None:
+        L, n = self.levels, self.problem.grid.n_cells
+        outside = ~roi
+        c = 0
+        for step, s in enumerate((now, *history)):
+            restricted = np.array(s.cov)
+            restricted[outside, :] = 0.0
+            restricted[:, outside] = 0.0
+            out[c] = _min_max(restricted)
+            out[c + 1] = s.budget_s / self._budget
+            out[c + 2:c + 5] = ((s.position_m - self._lo) / self._span)[:, None, None]
+            c += 5
+            if step == 0:
+                cost = self.problem.cost_s(now.position_m, self.problem.lattice.positions).reshape(L, n)
+                out[c:c + L] = _min_max(cost)[:, :, None]
+                c += L

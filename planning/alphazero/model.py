@@ -1,0 +1,139 @@
+"""Model files: a trained network with what it was trained for, and the check that it fits a problem.
+
+A model file is a ``torch.save`` of plain data (loaded with ``weights_only=True``, so a file cannot run code)::
+
+    {"format": "ipp-alphazero-model/1", "network": {...NetworkConfig...}, "geometry": {...ModelGeometry...},
+     "state_dict": {...}, "provenance": {...free-form: command, seed, iterations, wall time...}}
+
+This module and :func:`mapping.fields.load_raster` are the pure core's only file access: the planner has to
+find its shipped default model (``models/default.pt`` next to this file) by itself.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from planning.alphazero.features import in_channels
+from planning.alphazero.network import Architecture, NetworkConfig, PolicyValueNet
+from planning.config import from_mapping, to_mapping
+from planning.problem import PlanningProblem
+
+FORMAT = "ipp-alphazero-model/1"
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.pt"
+
+
+class ModelMismatch(ValueError):
+    """A model file that cannot serve this problem (or is not a model file); ``str()`` is one line."""
+
+
+@dataclass(frozen=True)
+class ModelGeometry:
+    """The problem a model was trained on."""
+
+    rows: int
+    cols: int
+    resolution_m: float
+    altitudes_m: tuple[float, ...]
+    radius_m: float
+    budget_s: float
+
+    @classmethod
+    def of(cls, problem: PlanningProblem) -> ModelGeometry:
+        c = problem.config
+        return cls(c.grid.rows, c.grid.cols, c.grid.resolution_m, tuple(c.altitudes_m), c.radius_m, c.budget_s)
+
+
+@dataclass(frozen=True)
+class Model:
+    """A network with its configuration, geometry and provenance."""
+
+    net: PolicyValueNet
+    geometry: ModelGeometry
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def config(self) -> NetworkConfig:
+        return self.net.config
+
+    def check_fits(self, problem: PlanningProblem, source: str = "model") -> None:
+        """Raise :class:`ModelMismatch` unless this network can plan on ``problem``.
+
+        ``spatial`` models run on any grid with the same number of altitude levels; ``covariance`` models only
+        on the grid size (and so the action count) they were trained on.
+        """
+        cfg, g = self.config, self.geometry
+        levels = len(problem.config.altitudes_m)
+        if cfg.levels != levels:
+            raise ModelMismatch(f"alphazero: {source} was trained for {cfg.levels} altitude level(s) "
+                                f"{list(g.altitudes_m)} m; this problem has {levels}: "
+                                f"{list(problem.config.altitudes_m)} m")
+        encoding = cfg.architecture.encoding
+        if cfg.in_channels != in_channels(encoding, levels):
+            raise ModelMismatch(f"alphazero: {source} expects {cfg.in_channels} input planes, but the "
+                                f"'{encoding}' encoding gives {in_channels(encoding, levels)}")
+        if encoding == "covariance" and cfg.n_actions != problem.lattice.size:
+            grid = problem.grid
+            raise ModelMismatch(f"alphazero: {source} uses the 'covariance' encoding for a {g.rows}×{g.cols} grid "
+                                f"({cfg.n_actions} actions); this map is {grid.rows}×{grid.cols} "
+                                f"({problem.lattice.size} actions): train one for it or use a 'spatial' model")
+
+
+def network_config(problem: PlanningProblem, architecture: Architecture) -> NetworkConfig:
+    """``architecture`` bound to ``problem``'s input planes and actions."""
+    levels = len(problem.config.altitudes_m)
+    return NetworkConfig(architecture, in_channels(architecture.encoding, levels), levels, problem.lattice.size)
+
+
+def new_model(problem: PlanningProblem, architecture: Architecture, seed: int) -> Model:
+    """A freshly initialised network for ``problem`` (initialisation seeded by ``seed``)."""
+    torch.manual_seed(seed)
+    return Model(PolicyValueNet(network_config(problem, architecture)), ModelGeometry.of(problem))
+
+
+def model_payload(model: Model) -> dict[str, Any]:
+    """The plain-data form of a model file."""
+    return {"format": FORMAT, "network": to_mapping(model.config), "geometry": to_mapping(model.geometry),
+            "state_dict": model.net.state_dict(), "provenance": dict(model.provenance)}
+
+
+def model_from_payload(payload: Any, source: str = "model") -> Model:
+    """The inverse of :func:`model_payload`."""
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ModelMismatch(f"alphazero: {source} is not a model file of format {FORMAT} (found {found!r})")
+    config = from_mapping(NetworkConfig, payload["network"], path="network")
+    net = PolicyValueNet(config)
+    try:
+        net.load_state_dict(payload["state_dict"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ModelMismatch(f"alphazero: {source} has weights that do not match its network ({first})") from None
+    net.eval()
+    return Model(net, from_mapping(ModelGeometry, payload["geometry"], path="geometry"),
+                 dict(payload.get("provenance", {})))
+
+
+def save_model(model: Model, path: str | os.PathLike[str]) -> None:
+    """Write a model file atomically (a temporary file in the same folder, then a rename)."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
+    torch.save(model_payload(model), tmp)
+    os.replace(tmp, target)
+
+
+def load_model(path: str | os.PathLike[str] | None = None) -> Model:
+    """Read a model file (the shipped default when ``path`` is ``None`` or empty)."""
+    target = Path(path) if path else DEFAULT_MODEL
+    if not target.is_file():
+        raise ModelMismatch(f"alphazero: model file {target} does not exist")
+    try:
+        payload = torch.load(target, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 — any unreadable file is the same user error
+        raise ModelMismatch(f"alphazero: cannot read model file {target} ({type(exc).__name__})") from None
+    return model_from_payload(payload, source=f"model file {target}")

@@ -1,0 +1,86 @@
+"""The learned planner at mission time: PUCT search with the trained network (paper §IV-G).
+
+No root noise, no forced playouts, a small number of simulations, the most visited action. The plan is the
+most-visited chain below the root (at most ``horizon`` waypoints, each within the budget left after the ones
+before it). The search is deterministic: ``rng`` is not used.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from planning.alphazero.features import FeatureEncoder
+from planning.alphazero.inference import Engine, Evaluator, make_evaluator, resolve_engine
+from planning.alphazero.model import DEFAULT_MODEL, Model, load_model
+from planning.alphazero.search import SearchConfig, TreeSearch, best_slot, principal_variation
+from planning.config import check_fields, setting
+from planning.problem import Plan, PlanningProblem, PlanningState
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_model(path: str, mtime_ns: int) -> Model:
+    del mtime_ns  # part of the cache key only: a rewritten file is read again
+    return load_model(path)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_evaluator(path: str, mtime_ns: int, shape: tuple[int, int, int], engine: str) -> Evaluator:
+    return make_evaluator(_cached_model(path, mtime_ns).net, shape, engine)  # type: ignore[arg-type]
+
+
+class AlphaZeroPlanner:
+    """``alphazero``: see the module docstring."""
+
+    name = "alphazero"
+    action_space = "lattice"
+
+    @dataclass(frozen=True)
+    class Config:
+        """Mission-time settings of the learned planner."""
+
+        model: str = ""
+        """Model file; empty = the shipped default (``planning/alphazero/models/default.pt``)."""
+        simulations: int = setting(16, ge=1)
+        """Tree-search simulations per replanning step."""
+        batch_size: int = setting(4, ge=1)
+        """Leaves per network call (virtual loss); 1 = sequential search."""
+        c1: float = setting(4.0, gt=0.0)
+        """Exploration constant ``c1`` of eq. 7 (the end of the training schedule)."""
+        c2: float = setting(10000.0, gt=0.0)
+        """Exploration constant ``c2`` of eq. 7."""
+        max_depth: int = setting(8, ge=1)
+        """Deepest node the search expands."""
+        horizon: int = setting(5, ge=1)
+        """Waypoints returned (the first is flown; the rest is the search's best guess of what follows)."""
+        engine: Engine = "auto"
+        """Network runtime: ``auto`` (ONNX Runtime when installed, else torch), ``torch``, ``torchscript``,
+        ``onnx``."""
+
+        def __post_init__(self) -> None:
+            check_fields(self)
+
+    def __init__(self, problem: PlanningProblem, config: Config | None = None) -> None:
+        self.problem = problem
+        self.config = config = config or self.Config()
+        path = Path(config.model) if config.model else DEFAULT_MODEL
+        mtime = path.stat().st_mtime_ns if path.is_file() else 0
+        model = _cached_model(str(path), mtime)
+        model.check_fits(problem, source=f"model file {path}")
+        encoder = FeatureEncoder(problem, model.config.architecture.encoding)
+        evaluator = _cached_evaluator(str(path), mtime, encoder.shape, resolve_engine(config.engine))
+        self.model = model
+        self.search = TreeSearch(problem, encoder, evaluator, SearchConfig(
+            simulations=config.simulations, batch_size=config.batch_size, c1=config.c1, c2=config.c2,
+            max_depth=config.max_depth, training=False))
+
+    def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:
+        root = self.search.root(state)
+        if root.terminal:
+            return Plan(())
+        self.search.run(root, rng)
+        actions = principal_variation(root, best_slot(root), self.config.horizon)
+        return Plan.of(self.problem.lattice.positions[actions])

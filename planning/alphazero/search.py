@@ -1,0 +1,347 @@
+"""PUCT tree search guided by the policy-value network (paper §IV-D, eq. 7; DESIGN §5).
+
+A node is a state reached inside the tree: its covariance ``P`` (the only part of the belief that evolves:
+a predicted measurement changes ``P`` but not the mean), position, remaining budget and parent pointer. Its
+children are explicit :class:`Node` objects, one slot per valid action; per-action statistics live in small
+arrays on the parent (``child_n``, ``child_w``, ``child_r``). The planning ROI is fixed from the root's belief.
+
+Selection at a node with visits ``N(s) = Σ_a N(s, a)``::
+
+    PUCT(s, a) = Q̃(s, a) + P_a(s) · √N(s) / (1 + N(s, a)) · (c1 + log((N(s) + c2 + 1) / c2))
+
+``Q(s, a) = r(s, a) + γ V(s')`` averaged over the simulations through ``a`` (γ = 1, paper §IV-A), min-max
+normalised to ``Q̃ ∈ [0, 1]`` over the node's visited actions and the node's own value estimate; an unvisited
+action takes the node's value estimate as its ``Q`` (first-play value). At ``N(s) = 0`` every ``U`` is 0 and
+eq. 7 ties; the tie goes to the highest prior.
+
+An edge is valid when the move is at most ``radius`` long and its flight cost (s) fits in the node's
+remaining budget (s): :meth:`PlanningProblem.valid_mask`. A node with no valid action is terminal (value 0).
+A node at ``max_depth`` is evaluated but never expanded, so later simulations end there too.
+
+Training only (``SearchConfig.training``): Dirichlet noise on the root prior, ``P ← (1 − ε) p + ε η``,
+``η ~ Dir(δ)`` (eq. 9); forced playouts at the root, ``n_forced(a) = √(k P_a N(s))`` for actions that already
+have a visit (Wu 2019); and the pruned policy target (:func:`pruned_visits`). At mission time none of them
+run, whatever the other settings say.
+
+Batched leaf evaluation: up to ``batch_size`` leaves are selected one after another with a *virtual loss* (each
+edge on a pending path counts one extra visit that returned 0, so the next selection prefers other paths), then
+evaluated by one network call, then backed up. ``batch_size = 1`` is the plain sequential search.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mapping import predict_covariance
+from mapping.grid import FloatArray
+from planning.alphazero.features import FeatureEncoder, Snapshot, state_snapshots
+from planning.alphazero.inference import Evaluator
+from planning.config import check_fields, setting
+from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Settings of one tree search. Defaults are the mission-time settings."""
+
+    simulations: int = setting(16, ge=1)
+    """Simulations per search (each adds one leaf or re-reaches a terminal one)."""
+    batch_size: int = setting(4, ge=1)
+    """Leaves evaluated per network call (virtual loss); 1 = sequential search."""
+    c1: float = setting(4.0, gt=0.0)
+    """Exploration constant ``c1`` of eq. 7 (training schedules it from 15 down to 4)."""
+    c2: float = setting(10000.0, gt=0.0)
+    """Exploration constant ``c2`` of eq. 7 (paper: 10000)."""
+    max_depth: int = setting(8, ge=1)
+    """Nodes this deep below the root are never expanded."""
+    training: bool = False
+    """Self-play: root noise, forced playouts and pruned targets on. Never at mission time."""
+    dirichlet_epsilon: float = setting(0.25, ge=0.0, le=1.0)
+    """``ε`` of eq. 9 (training only)."""
+    dirichlet_alpha: float = setting(1.0, gt=0.0)
+    """Concentration ``δ`` of the root noise (training only; scheduled 1.0 → 0.3)."""
+    forced_playouts: bool = True
+    """Forced playouts and target pruning at the root (training only)."""
+    forced_k: float = setting(2.0, gt=0.0)
+    """``k`` in ``n_forced = √(k P N)`` (KataGo: 2)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+class Node:
+    """A state inside the tree; see the module docstring."""
+
+    __slots__ = ("cov", "position_m", "budget_s", "depth", "parent", "actions", "costs_s", "prior", "value",
+                 "child_n", "child_w", "child_r", "children", "features", "history")
+
+    def __init__(self, cov: FloatArray, position_m: FloatArray, budget_s: float, depth: int,
+                 parent: Node | None, actions: IntArray, costs_s: FloatArray) -> None:
+        self.cov = cov                      # [N, N] read-only
+        self.position_m = position_m        # [3]
+        self.budget_s = budget_s
+        self.depth = depth
+        self.parent = parent
+        self.actions = actions              # [K] valid lattice actions, ascending
+        self.costs_s = costs_s              # [K] cost of each from here, s
+        k = len(actions)
+        self.prior: FloatArray = np.full(k, 1.0 / max(k, 1))  # [K], set by the network
+        self.value: float | None = 0.0 if k == 0 else None     # network value; None until evaluated
+        self.child_n = np.zeros(k)          # [K] visits (virtual ones included while pending)
+        self.child_w = np.zeros(k)          # [K] summed returns r + γ G through each action
+        self.child_r = np.full(k, np.nan)   # [K] reward of each action, known once the child exists
+        self.children: list[Node | None] = [None] * k
+        self.features: NDArray[np.float32] | None = None
+        self.history: list[Snapshot] = []   # snapshots before this node's parent chain, root only
+
+    @property
+    def terminal(self) -> bool:
+        return len(self.actions) == 0
+
+    @property
+    def visits(self) -> float:
+        return float(self.child_n.sum())
+
+    def snapshot(self) -> Snapshot:
+        return Snapshot(self.cov, self.position_m, self.budget_s)
+
+    def snapshots(self) -> list[Snapshot]:
+        """``[this, parent, ...]`` up to the history depth, continuing into the root's own history."""
+        out: list[Snapshot] = []
+        node: Node | None = self
+        root = self
+        while node is not None and len(out) <= HISTORY_DEPTH:
+            out.append(node.snapshot())
+            root = node
+            node = node.parent
+        return (out + root.history)[:HISTORY_DEPTH + 1]
+
+    def q_values(self) -> FloatArray:
+        """``[K]`` mean ``Q(s, a)``; unvisited actions take this node's value estimate."""
+        q = np.full(len(self.actions), self.value if self.value is not None else 0.0)
+        seen = self.child_n > 0
+        q[seen] = self.child_w[seen] / self.child_n[seen]
+        return q
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """What a search found at its root."""
+
+    actions: IntArray
+    """``[K]`` the root's valid lattice actions."""
+    visits: FloatArray
+    """``[K]`` root visit counts ``N(s, a)``."""
+    target: FloatArray
+    """``[K]`` policy target: visits with forced playouts pruned (training), else the visits; sums to 1."""
+    q: FloatArray
+    """``[K]`` mean action values at the root."""
+    prior: FloatArray
+    """``[K]`` the root prior the search used (noise included in training)."""
+    value: float
+    """Network value of the root."""
+
+
+def normalised_q(node: Node) -> FloatArray:
+    """``Q̃ [K]``: min-max over the visited actions' ``Q`` and the node's value; 0.5 everywhere when flat."""
+    q = node.q_values()
+    seen = q[node.child_n > 0]
+    ref = node.value if node.value is not None else 0.0
+    lo, hi = min(float(seen.min()) if seen.size else ref, ref), max(float(seen.max()) if seen.size else ref, ref)
+    if hi - lo <= 1e-12:
+        return np.full_like(q, 0.5)
+    return (q - lo) / (hi - lo)
+
+
+def exploration_factor(total_visits: float, c1: float, c2: float) -> float:
+    """``√N(s) · (c1 + log((N(s) + c2 + 1) / c2))``."""
+    return math.sqrt(total_visits) * (c1 + math.log((total_visits + c2 + 1.0) / c2))
+
+
+def puct_scores(node: Node, c1: float, c2: float) -> FloatArray:
+    """``PUCT(s, a) [K]`` of eq. 7."""
+    factor = exploration_factor(node.visits, c1, c2)
+    return normalised_q(node) + node.prior * factor / (1.0 + node.child_n)
+
+
+def pruned_visits(node: Node, c1: float, c2: float, k: float) -> FloatArray:
+    """Root visits with forced playouts taken out of the policy target (Wu 2019, §3.1).
+
+    For every action ``a`` other than the most visited ``a*``, subtract up to ``n_forced(a) = √(k P_a N)``
+    visits, but only as many as keep ``PUCT(a) ≤ PUCT(a*)`` (``Q̃`` held fixed); an action left with at most one
+    visit is pruned to 0. ``a*`` keeps its visits.
+    """
+    n = node.child_n.copy()
+    if n.sum() <= 0:
+        return n
+    total = float(n.sum())
+    factor = exploration_factor(total, c1, c2)
+    q = normalised_q(node)
+    best = int(np.argmax(n))
+    best_puct = q[best] + node.prior[best] * factor / (1.0 + n[best])
+    for a in np.flatnonzero(n > 0):
+        if a == best:
+            continue
+        forced = math.sqrt(k * node.prior[a] * total)
+        room = best_puct - q[a]
+        # PUCT(a) with n' visits is q + P·factor/(1 + n'); it stays ≤ best_puct while n' ≥ P·factor/room − 1.
+        floor = node.prior[a] * factor / room - 1.0 if room > 0 else n[a]
+        reduced = min(n[a], max(n[a] - forced, floor, 0.0))
+        n[a] = 0.0 if reduced <= 1.0 else reduced
+    return n
+
+
+class TreeSearch:
+    """PUCT search over one problem with one network evaluator (pure: randomness comes in as ``rng``)."""
+
+    def __init__(self, problem: PlanningProblem, encoder: FeatureEncoder, evaluator: Evaluator,
+                 config: SearchConfig) -> None:
+        self.problem = problem
+        self.encoder = encoder
+        self.evaluator = evaluator
+        self.config = config
+        self._positions = problem.lattice.positions
+        self._mean: FloatArray = np.zeros(0)
+        self._roi: BoolArray = np.zeros(0, dtype=bool)
+
+    # --- nodes ----------------------------------------------------------------------------------------------
+    def _node(self, cov: FloatArray, position_m: FloatArray, budget_s: float, depth: int,
+              parent: Node | None) -> Node:
+        valid = self.problem.valid_mask(position_m, budget_s)
+        actions = np.flatnonzero(valid)
+        costs = self.problem.cost_s(position_m, self._positions[actions])
+        node = Node(cov, position_m, budget_s, depth, parent, actions, costs)
+        if not node.terminal:
+            node.features = self.encoder.encode(self._mean, self._roi, node.snapshots(), valid)
+        return node
+
+    def root(self, state: PlanningState) -> Node:
+        """A fresh root for ``state``; fixes the planning ROI from its belief for this search."""
+        self._mean = state.belief.mean
+        self._roi = self.problem.roi(state.belief)
+        snapshots = state_snapshots(self.problem, state)
+        valid = self.problem.valid_mask(state.position_m, state.budget_s)
+        actions = np.flatnonzero(valid)
+        position = snapshots[0].position_m
+        node = Node(state.belief.cov, position, state.budget_s, 0, None, actions,
+                    self.problem.cost_s(position, self._positions[actions]))
+        node.history = snapshots[1:]
+        if not node.terminal:
+            node.features = self.encoder.encode(self._mean, self._roi, snapshots, valid)
+        return node
+
+    def _expand(self, node: Node, k: int) -> Node:
+        """Create the child of action slot ``k``: predicted covariance, reward, valid actions."""
+        a = int(node.actions[k])
+        model = self.problem.action_model(a)
+        cov = predict_covariance(node.cov, model)
+        gain = float(np.diagonal(node.cov)[self._roi].sum() - np.diagonal(cov)[self._roi].sum())
+        node.child_r[k] = float(self.problem.reward(gain, node.costs_s[k]))
+        child = self._node(cov, self._positions[a], node.budget_s - float(node.costs_s[k]), node.depth + 1, node)
+        node.children[k] = child
+        return child
+
+    def _evaluate(self, nodes: list[Node]) -> None:
+        batch = np.stack([n.features for n in nodes])  # type: ignore[misc]
+        logits, values = self.evaluator(batch)
+        for node, row, v in zip(nodes, logits, values, strict=True):
+            z = row[node.actions].astype(np.float64)
+            z = np.exp(z - z.max())
+            node.prior = z / z.sum()
+            node.value = float(v)
+
+    # --- one search -----------------------------------------------------------------------------------------
+    def _select(self, node: Node, is_root: bool) -> int:
+        cfg = self.config
+        if node.visits == 0:
+            return int(np.argmax(node.prior))
+        scores = puct_scores(node, cfg.c1, cfg.c2)
+        if is_root and cfg.training and cfg.forced_playouts:
+            forced = np.sqrt(cfg.forced_k * node.prior * node.visits)
+            under = (node.child_n > 0) & (node.child_n < forced)
+            if under.any():
+                scores = np.where(under, scores + 1e9, scores)
+        return int(np.argmax(scores))
+
+    def _descend(self, root: Node) -> tuple[list[tuple[Node, int]], Node]:
+        """Path of ``(node, slot)`` edges from the root down to a new, terminal, unevaluated or deepest node."""
+        path: list[tuple[Node, int]] = []
+        node = root
+        while not node.terminal and node.value is not None and node.depth < self.config.max_depth:
+            k = self._select(node, node is root)
+            path.append((node, k))
+            child = node.children[k]
+            if child is None:
+                return path, self._expand(node, k)
+            node = child
+        return path, node
+
+    @staticmethod
+    def _backup(path: list[tuple[Node, int]], value: float) -> None:
+        g = value
+        for node, k in reversed(path):
+            g = node.child_r[k] + g
+            node.child_n[k] += 1.0
+            node.child_w[k] += g
+
+    def run(self, root: Node, rng: np.random.Generator) -> SearchResult:
+        """``simulations`` simulations from ``root``; ``rng`` draws the root noise (training only)."""
+        cfg = self.config
+        if root.terminal:
+            raise ValueError("alphazero: the root has no valid action to search")
+        if root.value is None:
+            self._evaluate([root])
+        if cfg.training and cfg.dirichlet_epsilon > 0:
+            eta = rng.dirichlet(np.full(len(root.actions), cfg.dirichlet_alpha))
+            root.prior = (1.0 - cfg.dirichlet_epsilon) * root.prior + cfg.dirichlet_epsilon * eta
+        done = 0
+        while done < cfg.simulations:
+            pending: list[tuple[list[tuple[Node, int]], Node]] = []
+            while done < cfg.simulations and len(pending) < cfg.batch_size:
+                path, leaf = self._descend(root)
+                if leaf.value is not None:
+                    self._backup(path, leaf.value)
+                    done += 1
+                    continue
+                if any(leaf is other for _, other in pending):
+                    break  # two paths to one pending leaf: evaluate what we have first
+                for node, k in path:
+                    node.child_n[k] += 1.0  # virtual loss: one more visit that returned 0
+                pending.append((path, leaf))
+                done += 1
+            if pending:
+                self._evaluate([leaf for _, leaf in pending])
+                for path, leaf in pending:
+                    for node, k in path:
+                        node.child_n[k] -= 1.0
+                    self._backup(path, leaf.value)  # type: ignore[arg-type]
+        visits = root.child_n.copy()
+        if cfg.training and cfg.forced_playouts:
+            target = pruned_visits(root, cfg.c1, cfg.c2, cfg.forced_k)
+            if target.sum() <= 0:
+                target = visits
+        else:
+            target = visits
+        return SearchResult(root.actions, visits, target / target.sum(), root.q_values(), root.prior.copy(),
+                            float(root.value))  # type: ignore[arg-type]
+
+
+def best_slot(root: Node) -> int:
+    """The most visited root action; ties go to the higher mean ``Q``, then the higher prior."""
+    order = np.lexsort((root.prior, root.q_values(), root.child_n))
+    return int(order[-1])
+
+
+def principal_variation(root: Node, slot: int, max_length: int) -> list[int]:
+    """Lattice actions along the most-visited chain starting with ``slot`` (at most ``max_length``)."""
+    out = [int(root.actions[slot])]
+    node = root.children[slot]
+    while node is not None and len(out) < max_length and not node.terminal and node.visits > 0:
+        k = best_slot(node)
+        out.append(int(node.actions[k]))
+        node = node.children[k]
+    return out

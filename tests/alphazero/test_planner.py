@@ -1,0 +1,67 @@
+"""The ``alphazero`` planner: the planner contract, determinism, model-file checks, plans from the tree."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planning.alphazero.model import ModelMismatch, new_model, save_model
+from planning.alphazero.network import Architecture
+from planning.config import ConfigError
+from planning.planner import make_planner
+from planning.problem import PlanningProblem
+from tests.planning.contract import check_mission_within_budget, check_planner_contract
+
+
+def test_alphazero_passes_the_planner_contract(tiny_model_file: Path) -> None:
+    check_planner_contract("alphazero", {"model": str(tiny_model_file), "simulations": 6})
+
+
+def test_alphazero_mission_never_exceeds_the_budget(tiny_model_file: Path) -> None:
+    check_mission_within_budget("alphazero", {"model": str(tiny_model_file), "simulations": 6})
+
+
+def test_same_seed_same_first_actions(ablation: PlanningProblem, tiny_model_file: Path) -> None:
+    settings = {"model": str(tiny_model_file), "simulations": 12, "batch_size": 4}
+    state = ablation.initial_state()
+    plans = [make_planner("alphazero", ablation, settings).plan(state, np.random.default_rng(s)) for s in (0, 0, 7)]
+    assert plans[0] == plans[1] == plans[2]  # mission time: no noise, so not even the seed matters
+    assert len(plans[0].waypoints_m) >= 2
+    torch_plan = make_planner("alphazero", ablation, {**settings, "engine": "torch"}).plan(
+        state, np.random.default_rng(0))
+    assert torch_plan.next_m == plans[0].next_m
+
+
+def test_plan_follows_the_most_visited_chain(ablation: PlanningProblem, tiny_model_file: Path) -> None:
+    planner = make_planner("alphazero", ablation, {"model": str(tiny_model_file), "simulations": 30,
+                                                   "horizon": 3})
+    state = ablation.initial_state()
+    plan = planner.plan(state, np.random.default_rng(0))
+    root = planner.search.root(state)  # type: ignore[attr-defined]
+    planner.search.run(root, np.random.default_rng(0))  # type: ignore[attr-defined]
+    first = ablation.lattice.index_of(plan.next_m)
+    assert root.child_n[int(np.flatnonzero(root.actions == first)[0])] == root.child_n.max()
+    assert 1 <= len(plan.waypoints_m) <= 3
+
+
+def test_a_model_that_does_not_fit_the_map_is_a_clear_error(ablation: PlanningProblem, benchmark: PlanningProblem,
+                                                            tmp_path: Path) -> None:
+    path = tmp_path / "cov15.pt"
+    save_model(new_model(benchmark, Architecture(encoding="covariance", channels=8, blocks=1, pooled_channels=4,
+                                                 head_channels=4, downsample=1), seed=0), path)
+    with pytest.raises(ModelMismatch) as info:
+        make_planner("alphazero", ablation, {"model": str(path)})
+    message = str(info.value)
+    assert "\n" not in message and str(path) in message and "10×10" in message
+    make_planner("alphazero", benchmark, {"model": str(path), "simulations": 2})  # fits its own grid
+    with pytest.raises(ModelMismatch, match="does not exist"):
+        make_planner("alphazero", ablation, {"model": str(tmp_path / "nope.pt")})
+
+
+def test_bad_settings_are_config_errors(tiny_model_file: Path, ablation: PlanningProblem) -> None:
+    with pytest.raises(ConfigError, match=r"planner\.alphazero\.simulations must be ≥ 1, got 0"):
+        make_planner("alphazero", ablation, {"model": str(tiny_model_file), "simulations": 0})
+    with pytest.raises(ConfigError, match=r"planner\.alphazero\.engine must be one of"):
+        make_planner("alphazero", ablation, {"model": str(tiny_model_file), "engine": "tensorrt"})

@@ -1,0 +1,185 @@
+"""PUCT on a hand-built tree, pruned targets, no noise at mission time, valid-action masking, virtual loss."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planning.alphazero.features import FeatureEncoder
+from planning.alphazero.inference import make_evaluator
+from planning.alphazero.model import Model
+from planning.alphazero.search import (
+    Node,
+    SearchConfig,
+    TreeSearch,
+    best_slot,
+    normalised_q,
+    pruned_visits,
+    puct_scores,
+)
+from planning.problem import PlanningProblem, PlanningState
+
+
+def _hand_node(prior: list[float], visits: list[float], q: list[float], value: float) -> Node:
+    k = len(prior)
+    node = Node(np.eye(2), np.zeros(3), 100.0, 0, None, np.arange(k), np.ones(k))
+    node.prior = np.array(prior)
+    node.child_n = np.array(visits, dtype=float)
+    node.child_w = np.array(q) * node.child_n
+    node.value = value
+    return node
+
+
+def test_puct_values_on_a_hand_built_tree() -> None:
+    node = _hand_node([0.5, 0.3, 0.2], [2, 1, 0], [3.0, 5.0, 0.0], value=4.0)
+    # Q̃: min-max over the visited Q (3, 5) and the node's value 4; the unvisited action takes the value.
+    np.testing.assert_allclose(normalised_q(node), [0.0, 1.0, 0.5])
+    c1, c2 = 4.0, 10000.0
+    factor = math.sqrt(3) * (c1 + math.log((3 + c2 + 1) / c2))
+    expected = [0.0 + 0.5 * factor / 3, 1.0 + 0.3 * factor / 2, 0.5 + 0.2 * factor / 1]
+    np.testing.assert_allclose(puct_scores(node, c1, c2), expected, rtol=1e-12)
+    np.testing.assert_allclose(expected, [1.154816, 2.039334, 1.885779], rtol=1e-6)
+    # c2 matters when N is comparable to it.
+    small_c2 = puct_scores(node, c1, 1.0)
+    assert small_c2[0] == pytest.approx(0.5 * math.sqrt(3) * (c1 + math.log(5.0)) / 3)
+
+
+def test_flat_q_normalises_to_one_half() -> None:
+    node = _hand_node([0.6, 0.4], [1, 1], [2.0, 2.0], value=2.0)
+    np.testing.assert_allclose(normalised_q(node), [0.5, 0.5])
+
+
+def test_pruned_policy_target_on_a_hand_built_root() -> None:
+    node = _hand_node([0.4, 0.3, 0.2, 0.1], [10, 3, 1, 0], [1.0, 0.0, 0.0, 0.0], value=0.0)
+    c1, c2, k = 4.0, 10000.0, 2.0
+    pruned = pruned_visits(node, c1, c2, k)
+    f = math.sqrt(14) * (c1 + math.log((14 + c2 + 1) / c2))
+    best_puct = 1.0 + 0.4 * f / 11
+    # Action 1: at most √(k P N) = 2.90 forced visits come off, but only down to where PUCT(1) = PUCT(best).
+    floor_1 = 0.3 * f / best_puct - 1.0
+    assert 3 - math.sqrt(k * 0.3 * 14) < floor_1 < 3
+    np.testing.assert_allclose(pruned, [10.0, floor_1, 0.0, 0.0], rtol=1e-12)
+    assert pruned[1] == pytest.approx(1.908277, rel=1e-5)
+    # Action 2 would keep < 1 visit: pruned outright. The most visited action keeps everything.
+    assert pruned[0] == 10 and pruned[2] == 0
+
+
+def test_first_visit_goes_to_the_highest_prior(ablation: PlanningProblem, tiny_model: Model) -> None:
+    search = _search(ablation, tiny_model, SearchConfig(simulations=1, batch_size=1))
+    root = search.root(ablation.initial_state())
+    search.run(root, np.random.default_rng(0))
+    assert int(np.argmax(root.child_n)) == int(np.argmax(root.prior))
+
+
+def _search(problem: PlanningProblem, model: Model, config: SearchConfig) -> TreeSearch:
+    encoder = FeatureEncoder(problem, "spatial")
+    return TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"), config)
+
+
+def _network_prior(search: TreeSearch, state: PlanningState) -> np.ndarray:
+    root = search.root(state)
+    logits, _ = search.evaluator(root.features[None])  # type: ignore[index]
+    z = logits[0, root.actions].astype(np.float64)
+    return np.exp(z - z.max()) / np.exp(z - z.max()).sum()
+
+
+def test_no_noise_and_no_forced_playouts_at_mission_time(ablation: PlanningProblem, tiny_model: Model) -> None:
+    state = ablation.initial_state()
+    mission = SearchConfig(simulations=24, batch_size=1, training=False, dirichlet_epsilon=0.25,
+                           forced_playouts=True)
+    search = _search(ablation, tiny_model, mission)
+    results = [search.run(search.root(state), np.random.default_rng(seed)) for seed in (0, 1)]
+    np.testing.assert_allclose(results[0].prior, _network_prior(search, state), rtol=1e-6)
+    np.testing.assert_array_equal(results[0].visits, results[1].visits)  # the rng is not used
+    np.testing.assert_allclose(results[0].target, results[0].visits / results[0].visits.sum())
+    plain = _search(ablation, tiny_model, SearchConfig(simulations=24, batch_size=1, forced_playouts=False))
+    np.testing.assert_array_equal(plain.run(plain.root(state), np.random.default_rng(0)).visits,
+                                  results[0].visits)
+    training = _search(ablation, tiny_model, SearchConfig(simulations=24, batch_size=1, training=True,
+                                                          dirichlet_alpha=0.3))
+    noisy = training.run(training.root(state), np.random.default_rng(0))
+    assert np.abs(noisy.prior - results[0].prior).max() > 1e-3
+    np.testing.assert_allclose(noisy.prior.sum(), 1.0)
+
+
+def test_forced_playouts_only_in_training(ablation: PlanningProblem, tiny_model: Model) -> None:
+    # PUCT prefers action 0 (1 + 1.09 against 0 + 0.66), but action 1 has 1 visit < √(2 · 0.1 · 11) = 1.48.
+    root = _hand_node([0.9, 0.1], [10, 1], [1.0, 0.0], value=0.0)
+    scores = puct_scores(root, 4.0, 10000.0)
+    assert scores[0] > scores[1]
+    mission = _search(ablation, tiny_model, SearchConfig(c1=4.0, training=False, forced_playouts=True))
+    training = _search(ablation, tiny_model, SearchConfig(c1=4.0, training=True, forced_playouts=True))
+    assert mission._select(root, is_root=True) == 0
+    assert training._select(root, is_root=True) == 1
+    assert training._select(root, is_root=False) == 0  # forced playouts are a root-only rule
+    unvisited = _hand_node([0.9, 0.1], [10, 0], [1.0, 0.0], value=0.0)
+    assert training._select(unvisited, is_root=True) == 0  # only actions that already have a visit
+
+
+def _walk(node: Node) -> list[Node]:
+    out = [node]
+    for child in node.children:
+        if child is not None:
+            out.extend(_walk(child))
+    return out
+
+
+@pytest.mark.parametrize("budget_s", [150.0, 9.0])
+def test_every_edge_in_the_tree_is_a_valid_action(ablation: PlanningProblem, tiny_model: Model,
+                                                 budget_s: float) -> None:
+    state = PlanningState(ablation.prior_belief(), (20.0, 20.0, 8.0), budget_s)
+    search = _search(ablation, tiny_model, SearchConfig(simulations=60, batch_size=4, c1=1.0))
+    root = search.root(state)
+    search.run(root, np.random.default_rng(0))
+    nodes = _walk(root)
+    assert len(nodes) > 10
+    positions = ablation.lattice.positions
+    for node in nodes:
+        np.testing.assert_array_equal(node.actions, np.flatnonzero(ablation.valid_mask(node.position_m,
+                                                                                       node.budget_s)))
+        assert node.budget_s >= 0.0
+        for k, child in enumerate(node.children):
+            if child is None:
+                continue
+            move_m = float(np.linalg.norm(positions[node.actions[k]] - node.position_m))
+            assert 0.0 < move_m <= ablation.config.radius_m + 1e-9
+            cost_s = float(ablation.cost_s(node.position_m, positions[node.actions[k]]))
+            assert cost_s <= node.budget_s + 1e-9  # seconds compared with seconds
+            assert child.budget_s == pytest.approx(node.budget_s - cost_s)
+            assert child.depth == node.depth + 1 and child.parent is node
+    if budget_s < 10:
+        assert any(n.terminal for n in nodes), "a 9 s budget must run out inside the tree"
+
+
+def test_only_the_covariance_evolves_and_rewards_are_roi_trace_reductions(ablation: PlanningProblem,
+                                                                          tiny_model: Model) -> None:
+    state = ablation.initial_state()
+    search = _search(ablation, tiny_model, SearchConfig(simulations=8, batch_size=1))
+    root = search.root(state)
+    search.run(root, np.random.default_rng(0))
+    roi = ablation.roi(state.belief)
+    for k, child in enumerate(root.children):
+        if child is None:
+            continue
+        a = int(root.actions[k])
+        gain = ablation.gain(state.belief.cov, ablation.action_model(a), roi)
+        assert root.child_r[k] == pytest.approx(float(ablation.reward(gain, root.costs_s[k])), rel=1e-9)
+        assert not child.cov.flags.writeable
+    assert not state.belief.cov.flags.writeable
+
+
+@pytest.mark.parametrize("batch_size", [1, 4, 16])
+def test_every_simulation_adds_one_root_visit(ablation: PlanningProblem, tiny_model: Model,
+                                             batch_size: int) -> None:
+    search = _search(ablation, tiny_model, SearchConfig(simulations=30, batch_size=batch_size))
+    root = search.root(ablation.initial_state())
+    search.run(root, np.random.default_rng(0))
+    assert root.child_n.sum() == 30
+    nodes = _walk(root)
+    for node in nodes:  # virtual losses are all undone: visits equal the children's visits plus one
+        for k, child in enumerate(node.children):
+            if child is not None and not child.terminal and child.depth < search.config.max_depth:
+                assert node.child_n[k] == child.child_n.sum() + 1
+    assert 0 <= best_slot(root) < len(root.actions)
