@@ -4,11 +4,11 @@ A mission on a ground truth ``x`` (flat ``[N]``, values in [0, 1]):
 
 1. the belief starts at the GP prior and the vehicle at the problem's start with the full budget ``B``;
    the metrics of the prior are recorded at effective time 0 (no image is taken at the start);
-2. repeat: plan (the planner's wall-clock ``t_plan``, read from the injected ``clock``, is charged to the
-   budget) → if the plan is empty, or its first waypoint costs more than what is left, the mission ends →
-   fly there and measure (``c`` = flight + measurement time charged) → simulate the image through the sensor
-   model ``z = H x + σ(h) ε`` → Kalman update → record the metrics of :func:`mapping.evaluate_map` over the
-   evaluation ROI (ground truth ≥ μ_th).
+2. repeat: plan (the planner's wall-clock ``t_plan``, read from the injected ``clock``, times
+   ``planning_time_scale``, is charged to the budget) → if the plan is empty, or its first waypoint costs more
+   than what is left, the mission ends → fly there and measure (``c`` = flight + measurement time charged) →
+   simulate the image through the sensor model ``z = H x + σ(h) ε`` → Kalman update → record the metrics of
+   :func:`mapping.evaluate_map` over the evaluation ROI (ground truth ≥ μ_th).
 
 So the effective mission time of measurement ``j`` is ``Σ_{i ≤ j} (t_plan,i + c_i) ≤ B``: planners never exceed
 the budget, runtime included. Planning that would run past the budget is charged only up to ``B``.
@@ -57,6 +57,9 @@ class EvaluationSettings:
     """Simulate sensor noise (``False``: noise-free images, the filter still assumes ``σ²(h)``)."""
     charge_planning_time: bool = True
     """Charge the planner's wall-clock to the budget (effective mission time)."""
+    planning_time_scale: float = setting(1.0, ge=0.0)
+    """Multiply the measured planning time by this before charging it: emulates a slower (> 1) onboard
+    computer than the one running the evaluation. Reported runtimes stay the measured ones."""
     time_points: int = setting(151, ge=2)
     """Points of the common effective-time grid over ``[0, B]``."""
     max_measurements: int = setting(1000, ge=1)
@@ -146,7 +149,7 @@ def run_mission(problem: PlanningProblem, planner: Planner, repetition: Repetiti
         plan = planner.plan(state, plan_rng)
         dt = max(0.0, clock() - t0)
         planning.append(dt)
-        charged = min(dt, state.budget_s) if settings.charge_planning_time else 0.0
+        charged = min(dt * settings.planning_time_scale, state.budget_s) if settings.charge_planning_time else 0.0
         state = state.charged(charged)
         if plan.done:
             end = "plan empty"

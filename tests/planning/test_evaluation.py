@@ -55,6 +55,10 @@ def test_planning_time_is_charged_to_the_budget(problem: PlanningProblem) -> Non
     last = m_slow.steps[-1]
     assert last.elapsed_s == pytest.approx(sum(s.planning_s + s.cost_s for s in m_slow.steps))
     assert last.elapsed_s <= problem.config.budget_s
+    scaled = compare(problem, [make_planner("lawnmower", problem)], 1, 1,
+                     EvaluationSettings(planning_time_scale=2.0), _fake_clock(0.75))
+    assert [s.planning_s for s in scaled.missions[0].steps] == [s.planning_s for s in m_slow.steps]
+    assert scaled.missions[0].planning_s[0] == pytest.approx(0.75)
     uncharged = compare(problem, [make_planner("lawnmower", problem)], 1, 1,
                         EvaluationSettings(charge_planning_time=False), _fake_clock(1.5))
     assert uncharged.missions[0].waypoints == m_free.waypoints
