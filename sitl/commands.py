@@ -41,6 +41,11 @@ class Command:
     is_int: bool
 
 
+def _int(value: float, default: int = 0) -> int:
+    """A command parameter as an integer; NaN (an unused parameter, as MAVSDK sends them) → ``default``."""
+    return round(value) if math.isfinite(value) else default
+
+
 def _addressed_to_us(msg: mavlink.MAVLink_message) -> bool:
     system = getattr(msg, "target_system", 0)
     component = getattr(msg, "target_component", 0)
@@ -56,6 +61,13 @@ class Dispatcher:
         self.mav = autopilot.mav
 
     def handle(self, msg: mavlink.MAVLink_message, t_s: float) -> None:
+        """Act on one message; a message the handlers choke on is logged and dropped, never fatal."""
+        try:
+            self._handle(msg, t_s)
+        except Exception:  # noqa: BLE001 - a malformed message must not stop the vehicle
+            log.exception("sitl: could not handle %s", msg)
+
+    def _handle(self, msg: mavlink.MAVLink_message, t_s: float) -> None:
         kind = msg.get_type()
         if kind == "HEARTBEAT" or not _addressed_to_us(msg):
             return
@@ -101,10 +113,10 @@ class Dispatcher:
         ap, p = self.ap, cmd.params
         c = cmd.command
         if c == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = round(p[1]) == _FORCE_MAGIC
-            return ap.arm(t_s, force) if p[0] > 0.5 else ap.disarm(t_s, force)
+            force = _int(p[1]) == _FORCE_MAGIC
+            return ap.arm(t_s, force) if _int(p[0]) == 1 else ap.disarm(t_s, force)
         if c == M.MAV_CMD_DO_SET_MODE:
-            mode = ap.flavour.mode_from_command(p[1], p[2])
+            mode = ap.flavour.mode_from_command(_int(p[1], -1), _int(p[2]))
             return M.MAV_RESULT_DENIED if mode is None else ap.set_mode(mode, t_s)
         if c == M.MAV_CMD_NAV_TAKEOFF:
             if ap.flavour.name == "px4":
@@ -114,7 +126,7 @@ class Dispatcher:
             return ap.takeoff(altitude, t_s)
         if c == M.MAV_CMD_MISSION_START:
             result = ap.set_mode(ap.flavour.mode(ap.flavour.mission_mode), t_s)
-            first = round(p[0])
+            first = _int(p[0])
             if result != OK:
                 return result
             if ap.store.first_index < first < len(ap.store):
@@ -123,24 +135,25 @@ class Dispatcher:
                 ap.enter_mission(t_s)
             return OK
         if c == M.MAV_CMD_DO_SET_MISSION_CURRENT:
-            return ap.set_mission_current(round(p[0]), t_s)
+            return ap.set_mission_current(_int(p[0], -1), t_s)
         if c == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return ap.set_mode(ap.flavour.mode(ap.flavour.rtl_mode), t_s)
         if c == M.MAV_CMD_NAV_LAND:
             return ap.set_mode(ap.flavour.mode(ap.flavour.land_mode), t_s)
         if c == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return OK if self.streams.set_interval(round(p[0]), p[1], t_s) else FAILED
+            interval_us = p[1] if math.isfinite(p[1]) else 0.0
+            return OK if self.streams.set_interval(_int(p[0], -1), interval_us, t_s) else FAILED
         if c == M.MAV_CMD_GET_MESSAGE_INTERVAL:
-            follow_up.append(self.mav.message_interval_encode(round(p[0]), self.streams.interval_us(round(p[0]))))
+            follow_up.append(self.mav.message_interval_encode(_int(p[0]), self.streams.interval_us(_int(p[0]))))
             return OK
         if c == M.MAV_CMD_REQUEST_MESSAGE:
-            return self._request_message(round(p[0]), follow_up)
+            return self._request_message(_int(p[0], -1), follow_up)
         if c == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._request_message(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, follow_up)
         if c == M.MAV_CMD_GET_HOME_POSITION:
             return self._request_message(M.MAVLINK_MSG_ID_HOME_POSITION, follow_up)
         if c == M.MAV_CMD_DO_DIGICAM_CONTROL:
-            if round(cmd.x) == 1:
+            if _int(cmd.x) == 1:
                 ap.capture(t_s)
             return OK
         if c == M.MAV_CMD_IMAGE_START_CAPTURE:

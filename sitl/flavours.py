@@ -111,11 +111,13 @@ class Flavour:
                 return m
         return None
 
-    def mode_from_command(self, param2: float, param3: float) -> Mode | None:
+    def mode_from_command(self, param2: int, param3: int) -> Mode | None:
         """The mode asked for by MAV_CMD_DO_SET_MODE (param2 = custom mode, or PX4 main mode + param3 sub mode)."""
         if self.name == "px4":
-            return self.mode_from_custom(px4_custom_mode(int(param2), int(param3)))
-        return self.mode_from_custom(int(param2))
+            if not (0 <= param2 < 256 and 0 <= param3 < 256):
+                return None
+            return self.mode_from_custom(px4_custom_mode(param2, param3))
+        return self.mode_from_custom(param2)
 
 
 _CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT

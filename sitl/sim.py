@@ -226,6 +226,22 @@ class Sitl:
                 with self._lock:
                     self._receive(messages)
 
+    def advance(self, duration_s: float) -> None:
+        """Run the simulation for ``duration_s`` simulation seconds at once, unpaced (not while started)."""
+        if self._thread is not None:
+            raise RuntimeError("sitl: advance() drives a stopped simulation; this one runs in its thread")
+        self.open()
+        with self._lock:
+            end_s = self.autopilot.t_s + duration_s
+            while self.autopilot.t_s + self.config.step_s <= end_s + 1e-9:
+                self._step(self.autopilot.t_s + self.config.step_s)
+
+    def receive(self, msg: mavlink.MAVLink_message) -> None:
+        """Deliver ``msg`` as if it had just arrived on the link (for scripted, repeatable runs)."""
+        self.open()
+        with self._lock:
+            self._receive([msg])
+
     # -- the pump --------------------------------------------------------------------------------------------
     def _receive(self, messages: list[mavlink.MAVLink_message]) -> None:
         t_s = self.autopilot.t_s
