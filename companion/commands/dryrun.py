@@ -1,0 +1,180 @@
+"""``companion --sitl``: a whole mission against the built-in SITL stand-in, over real MAVLink on loopback.
+
+The SITL runs in-process on a free loopback UDP port; the companion service connects to it exactly as it would
+to a vehicle; a scripted operator (:mod:`companion.operator`, a GCS on a second connection) arms and starts the
+mission once the companion has uploaded it, as a person with QGroundControl would. The map is the preset's grid
+anchored at the SITL's default location, with home at the preset's start position; the camera model and the
+flight profile are the planning problem's. Measurements come from the SITL camera's frames (``--sensing
+frames``, default) or from the ground truth through the sensor model (``--sensing simulated``); the summary's
+errors are against the SITL's ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+_MAP_ORIGIN = (47.397742, 8.545594)
+_HOME_ALT_M = 488.0
+SUMMARY_KEYS = ("planner", "flavour", "waypoints", "measurements", "budget_s", "mission_time_s", "hover_wait_s",
+                "initial_roi_trace", "final_roi_trace", "final_roi_rmse", "replan_ms_p50", "replan_ms_p95",
+                "uploads", "upload_retries", "upload_failures", "log_dir")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot")
+    parser.add_argument("--planner", default="auto",
+                        help="planner name (default auto: alphazero when installed, else greedy)")
+    parser.add_argument("--preset", default="benchmark", help="planning problem preset (benchmark, ablation)")
+    parser.add_argument("--speedup", type=float, default=10.0, help="simulation speed-up (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the ground truth, noise and planner")
+    parser.add_argument("--field", help="ground-truth raster (.npy, .png, .tif) instead of a random field")
+    parser.add_argument("--sensing", choices=("frames", "simulated"), default="frames",
+                        help="measurements from the SITL camera's frames (default) or the sensor model")
+    parser.add_argument("--summary-json", help="also write the summary to this JSON file")
+    parser.add_argument("--log-dir", help="state directory for the mission log (default: a new temp dir)")
+    parser.add_argument("--fault", action="append", default=[],
+                        help="a SITL fault spec (see docs/sitl.md), repeatable")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="give up after this many wall seconds (default: 3 × budget / speedup + 60)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: int, field: str | None,
+          sensing: str, log_dir: Path, faults: list[str] | None = None,
+          overrides: dict[str, Any] | None = None) -> tuple[Any, Any]:
+    """The SITL's config and the companion's config (as a mapping, before validation) for one dry run."""
+    from mapping import GeoFrame
+    from planning.config import to_mapping
+    from planning.problem import preset
+    from sitl import FaultConfig, SitlConfig
+
+    problem = preset(preset_name)
+    frame = GeoFrame(*_MAP_ORIGIN)
+    home_lat, home_lon = frame.to_geodetic(problem.start_m[0], problem.start_m[1])
+    frames_dir = log_dir / "frames"
+    sitl_config = SitlConfig(
+        flavour=flavour, speedup=speedup, seed=seed, home=(home_lat, home_lon, _HOME_ALT_M),
+        map_origin=_MAP_ORIGIN, grid_rows=problem.grid.rows, grid_cols=problem.grid.cols,
+        resolution_m=problem.grid.resolution_m, field_path=field,
+        frames_dir=str(frames_dir) if sensing == "frames" else None, camera=problem.camera,
+        speed_m_s=problem.flight.max_speed_m_s, acceleration_m_s2=problem.flight.acceleration_m_s2,
+        faults=FaultConfig.parse(faults or []))
+    problem_map = {k: v for k, v in to_mapping(problem).items() if k not in ("grid", "start_m")}
+    config: dict[str, Any] = {
+        "area": {"origin_lat_deg": _MAP_ORIGIN[0], "origin_lon_deg": _MAP_ORIGIN[1], "rows": problem.grid.rows,
+                 "cols": problem.grid.cols, "resolution_m": problem.grid.resolution_m,
+                 "min_altitude_m": min(problem.altitudes_m), "max_altitude_m": max(problem.altitudes_m)},
+        "problem": problem_map,
+        "planner": {"name": planner, "seed": seed},
+        "link": {"connection": "udpout:127.0.0.1:1"},
+        "sensing": {"source": sensing, "frames_dir": str(frames_dir) if sensing == "frames" else None,
+                    "field": field, "noise_seed": seed + 1},
+        "log": {"state_dir": str(log_dir), "resume": False},
+    }
+    for section, values in (overrides or {}).items():
+        config[section] = {**config.get(section, {}), **values}
+    return sitl_config, config
+
+
+def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
+        timeout_s: float | None = None, during: Any = None) -> tuple[dict[str, Any], Any]:
+    """Run the SITL, the companion and the operator until the mission is done; ``(summary, service)``.
+
+    ``during(service, sim, operator)`` is called every loop pass (tests inject faults there).
+    """
+    import numpy as np
+
+    from companion.config import config_from_mapping
+    from companion.operator import Operator
+    from companion.sensing import FramesSource, SimulatedSource
+    from companion.service import Service
+    from sitl import Sitl
+
+    sim = Sitl(sitl_config)
+    endpoint = sim.start()
+    operator = None
+    bar = None
+    try:
+        config_map = {**config_map, "link": {**config_map.get("link", {}), "connection": endpoint}}
+        config = config_from_mapping(config_map)
+        grid, camera = config.area.grid, config.problem.camera
+        truth = np.asarray(sim.truth, dtype=np.float64)
+        if config.sensing.source == "frames":
+            assert config.sensing.frames_dir is not None
+            source: Any = FramesSource(config.sensing.frames_dir, grid, config.area.frame, camera)
+            source.truth = truth.ravel()
+        else:
+            source = SimulatedSource(grid, camera, truth, config.sensing.noise_seed)
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=round(config.problem.budget_s), unit="s", desc=f"{sitl_config.flavour} mission",
+                       file=sys.stderr, leave=True)
+
+        def show(p: dict[str, Any]) -> None:
+            if bar is not None:
+                bar.n = min(bar.total, round(p["elapsed_s"]))
+                bar.set_postfix(images=p["measurements"], roi=f"{p['roi_trace']:.1f}")
+                bar.refresh()
+
+        service = Service(config, source, on_progress=show,
+                          header_extra={"sitl": {"flavour": sitl_config.flavour, "seed": sitl_config.seed,
+                                                 "speedup": sitl_config.speedup}})
+        operator = Operator(endpoint)
+        started = False
+        limit = timeout_s if timeout_s is not None else 3 * config.problem.budget_s / sitl_config.speedup + 60
+
+        def step() -> None:
+            nonlocal started
+            operator.step()
+            if not started and service.state == "passive" and service.record.uploaded_waypoints > 0 \
+                    and operator.profile is not None:
+                operator.start_mission()
+                started = True
+            if during is not None:
+                during(service, sim, operator)
+
+        summary = service.run(until_done=True, max_wall_s=limit, on_step=step)
+        if service.stop_reason is not None:
+            summary["error"] = service.stop_reason
+        return summary, service
+    finally:
+        if bar is not None:
+            bar.close()
+        if operator is not None:
+            operator.close()
+        sim.stop()
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}" if math.isfinite(v) else str(v)
+    return str(v)
+
+
+def run(args: argparse.Namespace) -> int:
+    from planning.config import ConfigError
+
+    log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="companion-sitl-"))
+    try:
+        sitl_config, config_map = build(args.flavour, args.preset, args.planner, args.speedup, args.seed,
+                                        args.field, args.sensing, log_dir, args.fault)
+        t0 = time.monotonic()
+        summary, _ = fly(sitl_config, config_map, progress=not args.quiet, timeout_s=args.timeout)
+    except (ConfigError, ValueError) as exc:
+        print(f"companion --sitl: {exc}", file=sys.stderr)
+        return 2
+    summary["wall_s"] = round(time.monotonic() - t0, 2)
+    width = max(len(k) for k in summary)
+    for key in (*SUMMARY_KEYS, *(k for k in summary if k not in SUMMARY_KEYS)):
+        print(f"{key:<{width}}  {_fmt(summary.get(key))}")
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
+    return 0 if summary.get("state") == "done" and "error" not in summary else 1

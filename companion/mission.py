@@ -1,0 +1,327 @@
+"""The mission protocol, client side: upload and download state machines, and COMMAND_LONG with its ACK.
+
+Each transfer is a small state machine driven by the service's loop: :meth:`start` sends the opening message,
+:meth:`handle` takes every message from the vehicle, :meth:`poll` resends after ``timeout_s`` of silence; after
+``retries`` resends (or whole-transfer restarts) it fails. The service never runs two transfers at once (the
+vehicle's mission protocol has one state per link). All items go as ``MISSION_ITEM_INT``, mission type 0.
+
+Upload (``MISSION_COUNT`` or ``MISSION_WRITE_PARTIAL_LIST`` first): the vehicle asks for items with
+``MISSION_REQUEST_INT`` or the legacy ``MISSION_REQUEST`` (ArduPilot); either is answered, re-requests too.
+``MISSION_ACK``:
+
+- ``ACCEPTED`` after the last item → done;
+- ``INVALID_SEQUENCE`` → recoverable (ArduPilot sends it for an item out of order): keep answering requests;
+- any other error → the vehicle rejected the transfer: start it again (counts as a retry).
+
+When the final ACK does not come, the upload may still have worked (the ACK was lost): the machine downloads
+the mission and compares; equal means done (``verified_by_download``), different means upload again.
+
+Download: ``MISSION_REQUEST_LIST`` → ``MISSION_COUNT`` → ``MISSION_REQUEST_INT`` for each item in turn →
+``MISSION_ITEM_INT`` → ``MISSION_ACK(ACCEPTED)``.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from companion.geo import MissionItem
+
+MAV_MISSION_ACCEPTED = 0
+MAV_MISSION_INVALID_SEQUENCE = 13
+MAV_MISSION_TYPE_MISSION = 0
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_IN_PROGRESS = 5
+
+Send = Callable[[Any], bool]
+
+
+class Outcome(enum.Enum):
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+
+
+@dataclass
+class TransferStats:
+    resends: int = 0
+    """Messages sent again after a timeout."""
+    restarts: int = 0
+    """Whole transfers started again (rejected upload, failed verification)."""
+    items_sent: int = 0
+    verified_by_download: bool = False
+    started_s: float = 0.0
+    finished_s: float = 0.0
+    error: str | None = None
+
+    @property
+    def retries(self) -> int:
+        return self.resends + self.restarts
+
+
+def _item_from_msg(msg: Any) -> MissionItem:
+    if msg.get_type() == "MISSION_ITEM":  # legacy float form
+        return MissionItem(int(msg.command), int(msg.frame), float(msg.param1), float(msg.param2),
+                           float(msg.param3), float(msg.param4), round(msg.x * 1e7), round(msg.y * 1e7),
+                           float(msg.z), int(msg.autocontinue))
+    return MissionItem(int(msg.command), int(msg.frame), float(msg.param1), float(msg.param2), float(msg.param3),
+                       float(msg.param4), int(msg.x), int(msg.y), float(msg.z), int(msg.autocontinue))
+
+
+class _Transfer:
+    def __init__(self, mav: Any, send: Send, target: tuple[int, int], timeout_s: float, retries: int) -> None:
+        self.mav = mav
+        self.send = send
+        self.target = target
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.outcome = Outcome.RUNNING
+        self.stats = TransferStats()
+        self._deadline_s = 0.0
+        self._tries_left = retries
+
+    def _from_target(self, msg: Any) -> bool:
+        return bool(msg.get_srcSystem() == self.target[0] and msg.get_srcComponent() == self.target[1]
+                    and getattr(msg, "mission_type", 0) == MAV_MISSION_TYPE_MISSION)
+
+    def _arm_timer(self, now_s: float) -> None:
+        self._deadline_s = now_s + self.timeout_s
+
+    def _finish(self, outcome: Outcome, now_s: float, error: str | None = None) -> None:
+        self.outcome = outcome
+        self.stats.finished_s = now_s
+        self.stats.error = error
+
+    def _use_retry(self, now_s: float, what: str) -> bool:
+        if self._tries_left <= 0:
+            self._finish(Outcome.FAILED, now_s, f"{what}: no answer after {self.retries} retries")
+            return False
+        self._tries_left -= 1
+        return True
+
+
+class MissionDownload(_Transfer):
+    """Read the vehicle's mission."""
+
+    def __init__(self, mav: Any, send: Send, target: tuple[int, int], timeout_s: float = 1.5,
+                 retries: int = 5) -> None:
+        super().__init__(mav, send, target, timeout_s, retries)
+        self.count: int | None = None
+        self.items: list[MissionItem] = []
+
+    def start(self, now_s: float) -> None:
+        self.stats.started_s = now_s
+        self._request_list(now_s)
+
+    def _request_list(self, now_s: float) -> None:
+        self.send(self.mav.mission_request_list_encode(*self.target, MAV_MISSION_TYPE_MISSION))
+        self._arm_timer(now_s)
+
+    def _request_item(self, now_s: float) -> None:
+        self.send(self.mav.mission_request_int_encode(*self.target, len(self.items), MAV_MISSION_TYPE_MISSION))
+        self._arm_timer(now_s)
+
+    def handle(self, msg: Any, now_s: float) -> None:
+        if self.outcome is not Outcome.RUNNING or not self._from_target(msg):
+            return
+        kind = msg.get_type()
+        if kind == "MISSION_COUNT" and self.count is None:
+            self.count = int(msg.count)
+            self._tries_left = self.retries
+            self._next(now_s)
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM") and self.count is not None:
+            if int(msg.seq) != len(self.items):
+                return  # a duplicate or an answer to an old request
+            self.items.append(_item_from_msg(msg))
+            self._tries_left = self.retries
+            self._next(now_s)
+        elif kind == "MISSION_ACK" and int(msg.type) != MAV_MISSION_ACCEPTED:
+            self._finish(Outcome.FAILED, now_s, f"download refused (MISSION_ACK type {int(msg.type)})")
+
+    def _next(self, now_s: float) -> None:
+        assert self.count is not None
+        if len(self.items) < self.count:
+            self._request_item(now_s)
+            return
+        self.send(self.mav.mission_ack_encode(*self.target, MAV_MISSION_ACCEPTED, MAV_MISSION_TYPE_MISSION))
+        self._finish(Outcome.DONE, now_s)
+
+    def poll(self, now_s: float) -> None:
+        if self.outcome is not Outcome.RUNNING or now_s < self._deadline_s:
+            return
+        if not self._use_retry(now_s, "download"):
+            return
+        self.stats.resends += 1
+        if self.count is None:
+            self._request_list(now_s)
+        else:
+            self._request_item(now_s)
+
+
+@dataclass
+class _UploadPhase:
+    requested: set[int] = field(default_factory=set)
+    last_sent: int | None = None
+    all_sent: bool = False
+
+
+class MissionUpload(_Transfer):
+    """Write ``items`` (the whole mission, or the range ``partial``) and make sure the vehicle has them.
+
+    ``current``: PX4 atomic retarget, the item sent with ``current = 1`` (``None``: no item flagged).
+    """
+
+    def __init__(self, mav: Any, send: Send, target: tuple[int, int], items: list[MissionItem],
+                 partial: tuple[int, int] | None = None, current: int | None = None, timeout_s: float = 1.5,
+                 retries: int = 5, compare: Callable[[list[MissionItem]], bool] | None = None) -> None:
+        super().__init__(mav, send, target, timeout_s, retries)
+        self.items = items
+        self.partial = partial
+        self.current = current
+        self._compare = compare if compare is not None else (
+            lambda got: len(got) == len(items) and all(a.same_as(b) for a, b in zip(got, items, strict=True)))
+        self._phase = _UploadPhase()
+        self._verify: MissionDownload | None = None
+
+    @property
+    def _range(self) -> tuple[int, int]:
+        return self.partial if self.partial is not None else (0, len(self.items) - 1)
+
+    def start(self, now_s: float) -> None:
+        self.stats.started_s = now_s
+        self._open(now_s)
+
+    def _open(self, now_s: float) -> None:
+        self._phase = _UploadPhase()
+        if self.partial is None:
+            self.send(self.mav.mission_count_encode(*self.target, len(self.items), MAV_MISSION_TYPE_MISSION))
+        else:
+            self.send(self.mav.mission_write_partial_list_encode(*self.target, self.partial[0], self.partial[1],
+                                                                 MAV_MISSION_TYPE_MISSION))
+        self._arm_timer(now_s)
+
+    def _send_item(self, seq: int, now_s: float) -> None:
+        it = self.items[seq]
+        self.send(self.mav.mission_item_int_encode(
+            *self.target, seq, it.frame, it.command, 1 if seq == self.current else 0, it.autocontinue,
+            it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, MAV_MISSION_TYPE_MISSION))
+        self.stats.items_sent += 1
+        self._phase.last_sent = seq
+        self._phase.requested.add(seq)
+        self._phase.all_sent = self._phase.requested >= set(range(self._range[0], self._range[1] + 1))
+        self._arm_timer(now_s)
+
+    def handle(self, msg: Any, now_s: float) -> None:
+        if self.outcome is not Outcome.RUNNING:
+            return
+        if self._verify is not None:
+            self._verify.handle(msg, now_s)
+            self._check_verify(now_s)
+            return
+        if not self._from_target(msg):
+            return
+        kind = msg.get_type()
+        if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            seq = int(msg.seq)
+            lo, hi = self._range
+            if lo <= seq <= hi:
+                self._tries_left = self.retries
+                self._send_item(seq, now_s)
+        elif kind == "MISSION_ACK":
+            result = int(msg.type)
+            if result == MAV_MISSION_ACCEPTED:
+                if self._phase.all_sent:
+                    self._finish(Outcome.DONE, now_s)
+            elif result == MAV_MISSION_INVALID_SEQUENCE:
+                self._arm_timer(now_s)  # recoverable: the vehicle asks again for what it needs
+            else:
+                self._restart(now_s, f"upload rejected (MISSION_ACK type {result})")
+
+    def _restart(self, now_s: float, why: str) -> None:
+        if not self._use_retry(now_s, why):
+            self.stats.error = why
+            return
+        self.stats.restarts += 1
+        self._verify = None
+        self._open(now_s)
+
+    def _check_verify(self, now_s: float) -> None:
+        assert self._verify is not None
+        if self._verify.outcome is Outcome.RUNNING:
+            return
+        got = self._verify.items if self._verify.outcome is Outcome.DONE else None
+        self._verify = None
+        if got is not None and self._compare(got):
+            self.stats.verified_by_download = True
+            self._finish(Outcome.DONE, now_s)
+        else:
+            self._restart(now_s, "upload not confirmed and the downloaded mission differs")
+
+    def poll(self, now_s: float) -> None:
+        if self.outcome is not Outcome.RUNNING:
+            return
+        if self._verify is not None:
+            self._verify.poll(now_s)
+            self._check_verify(now_s)
+            return
+        if now_s < self._deadline_s:
+            return
+        if self._phase.all_sent:
+            # Every item went out but no ACK came: it may have been lost. Ask the vehicle what it has.
+            self._verify = MissionDownload(self.mav, self.send, self.target, self.timeout_s, self.retries)
+            self._verify.start(now_s)
+            return
+        if not self._use_retry(now_s, "upload"):
+            return
+        self.stats.resends += 1
+        if self._phase.last_sent is None:
+            self._open(now_s)
+        else:
+            self._send_item(self._phase.last_sent, now_s)
+
+
+class CommandLong:
+    """One ``COMMAND_LONG``, resent until its ``COMMAND_ACK`` (IN_PROGRESS waits for the final result)."""
+
+    def __init__(self, mav: Any, send: Send, target: tuple[int, int], command: int,
+                 params: tuple[float, ...] = (), timeout_s: float = 1.5, retries: int = 3) -> None:
+        self.mav = mav
+        self.send = send
+        self.target = target
+        self.command = command
+        self.params = tuple(params) + (0.0,) * (7 - len(params))
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.outcome = Outcome.RUNNING
+        self.result: int | None = None
+        self.sends = 0
+        self._deadline_s = 0.0
+
+    def start(self, now_s: float) -> None:
+        self._send(now_s)
+
+    def _send(self, now_s: float) -> None:
+        self.send(self.mav.command_long_encode(*self.target, self.command, min(self.sends, 255), *self.params))
+        self.sends += 1
+        self._deadline_s = now_s + self.timeout_s
+
+    def handle(self, msg: Any, now_s: float) -> None:
+        if self.outcome is not Outcome.RUNNING or msg.get_type() != "COMMAND_ACK" or msg.command != self.command:
+            return
+        if msg.get_srcSystem() != self.target[0]:
+            return
+        self.result = int(msg.result)
+        if self.result == MAV_RESULT_IN_PROGRESS:
+            self._deadline_s = now_s + self.timeout_s
+            return
+        self.outcome = Outcome.DONE if self.result == MAV_RESULT_ACCEPTED else Outcome.FAILED
+
+    def poll(self, now_s: float) -> None:
+        if self.outcome is not Outcome.RUNNING or now_s < self._deadline_s:
+            return
+        if self.sends > self.retries:
+            self.outcome = Outcome.FAILED
+            return
+        self._send(now_s)

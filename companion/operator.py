@@ -1,0 +1,114 @@
+"""A scripted operator for dry runs and tests: a ground station that arms the vehicle and starts the mission.
+
+The service itself never arms or takes off. In ``companion --sitl`` (and in the tests) this operator does what a
+person with QGroundControl would do once the companion has uploaded its first mission: over its own MAVLink
+connection, as a GCS (system 255, component 190), it arms and switches to AUTO —
+
+- ArduPilot: GUIDED, arm (retried while the autopilot says "Need Position Estimate"), AUTO (the mission's
+  NAV_TAKEOFF climbs);
+- PX4: AUTO.MISSION, arm (arming in AUTO.MISSION starts the mission).
+
+It can also take control back (``take_over``: LOITER / POSCTL, the pilot's switch) or hand over by
+``MAV_CMD_USER_1``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from companion.link import Link
+from companion.mission import CommandLong, Outcome
+from companion.profiles import AutopilotProfile, profile_for
+
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_USER_1 = 31010
+
+
+class Operator:
+    """A GCS on its own link to the vehicle, driven step by step from the caller's loop."""
+
+    def __init__(self, connection: str) -> None:
+        self.link = Link(connection, component_id=190, system_id=255)
+        self.profile: AutopilotProfile | None = None
+        self.target: tuple[int, int] | None = None
+        self._plan: list[tuple[int, tuple[float, ...]]] = []
+        self._command: CommandLong | None = None
+        self._next_heartbeat_s = 0.0
+        self._next_try_s = 0.0
+        self.log: list[str] = []
+
+    def step(self, timeout_s: float = 0.0) -> None:
+        now = time.monotonic()
+        for msg in self.link.poll(timeout_s):
+            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1 and self.profile is None:
+                self.profile = profile_for(int(msg.autopilot))
+                if self.profile is not None:
+                    self.target = (msg.get_srcSystem(), 1)
+            if self._command is not None:
+                self._command.handle(msg, now)
+        if now >= self._next_heartbeat_s:
+            self._next_heartbeat_s = now + 1.0
+            self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 4))
+        if self._command is not None:
+            self._command.poll(now)
+            if self._command.outcome is Outcome.RUNNING:
+                return
+            command, ok = self._command.command, self._command.outcome is Outcome.DONE
+            self._command = None
+            self.log.append(f"command {command}: {'ok' if ok else 'refused'}")
+            if not ok and command == MAV_CMD_COMPONENT_ARM_DISARM:
+                self._plan.insert(0, (command, (1.0,)))  # not ready to arm yet: try again
+                self._next_try_s = now + 0.2
+                return
+        if self._plan and self.target is not None and now >= self._next_try_s:
+            command, params = self._plan.pop(0)
+            self._command = CommandLong(self.link.mav, self.link.send, self.target, command, params, 0.5, 5)
+            self._command.start(now)
+
+    @property
+    def busy(self) -> bool:
+        return bool(self._plan) or self._command is not None
+
+    def _mode(self, mode: str) -> tuple[int, tuple[float, ...]]:
+        assert self.profile is not None
+        return (MAV_CMD_DO_SET_MODE, self.profile.mode_params(mode))
+
+    def start_mission(self) -> None:
+        """Arm and switch to AUTO, the flavour's way."""
+        if self.profile is None:
+            raise RuntimeError("operator: no autopilot heard yet")
+        arm = (MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
+        if self.profile.name == "ardupilot":
+            self._plan += [self._mode("GUIDED"), arm, self._mode("AUTO")]
+        else:
+            self._plan += [self._mode("AUTO"), arm]
+
+    def take_over(self) -> None:
+        """The pilot's mode switch: LOITER (ArduPilot) / POSCTL (PX4)."""
+        if self.profile is None:
+            raise RuntimeError("operator: no autopilot heard yet")
+        self._plan.append(self._mode("LOITER" if self.profile.name == "ardupilot" else "POSCTL"))
+
+    def resume_auto(self) -> None:
+        self._plan.append(self._mode("AUTO"))
+
+    def hand_over_by_command(self, companion: tuple[int, int]) -> None:
+        """``MAV_CMD_USER_1`` (param1 = 1) to the companion."""
+        self.link.send(self.link.mav.command_long_encode(*companion, MAV_CMD_USER_1, 0, 1, 0, 0, 0, 0, 0, 0))
+
+    def close(self) -> None:
+        self.link.close()
+
+
+def wait_for(condition: Any, step: Any, timeout_s: float) -> bool:
+    """Call ``step()`` until ``condition()`` holds or ``timeout_s`` (wall) passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        step()
+    return bool(condition())

@@ -1,0 +1,100 @@
+"""Clock map, systemd notifications over a real unix socket, the safety gate, and signing keys."""
+
+import socket
+
+import pytest
+
+from companion.geo import MissionArea
+from companion.link import _device_and_baud, load_signing_key
+from companion.safety import flight_gate, preflight_gate
+from companion.sdnotify import Notifier
+from companion.timesync import ClockMap
+from companion.vehicle import VehicleState
+from mapping import GeoFrame, Grid
+
+
+def test_clock_map_learns_offset_and_rate_of_a_sped_up_autopilot() -> None:
+    clock = ClockMap()
+    assert clock.remote_s(1.0) is None
+    for k in range(6):
+        sent = 100.0 + k
+        clock.add_round_trip(sent, sent + 0.002, 5.0 + 10.0 * (sent + 0.001 - 100.0))
+    assert clock.rate == pytest.approx(10.0, rel=1e-6)
+    assert clock.remote_s(110.0) == pytest.approx(105.0, abs=1e-6)
+    assert clock.local_s(105.0) == pytest.approx(110.0, abs=1e-6)
+    clock.add_round_trip(200.0, 200.001, 0.5)  # rebooted autopilot: clock went backwards
+    assert clock.rate == 1.0 and clock.remote_s(200.0005) == pytest.approx(0.5)
+
+
+def test_notifier_sends_datagrams_to_notify_socket(tmp_path) -> None:
+    path = str(tmp_path / "notify")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(path)
+    server.settimeout(2)
+    n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "4000000"})
+    assert n.enabled and n.watchdog_interval_s() == 2.0
+    assert n.ready("flying")
+    assert server.recv(256) == b"READY=1\nSTATUS=flying"
+    assert n.watchdog()
+    assert server.recv(256) == b"WATCHDOG=1"
+    server.close()
+    silent = Notifier({})
+    assert not silent.enabled and not silent.ready("x") and silent.watchdog_interval_s() is None
+
+
+class _Hb:
+    """A HEARTBEAT-like message from the autopilot (sysid 1, comp 1)."""
+
+    def __init__(self, custom_mode: int, armed: bool, autopilot: int = 3, status: int = 4) -> None:
+        self.type, self.autopilot, self.custom_mode = 2, autopilot, custom_mode
+        self.base_mode = 1 | (128 if armed else 0)
+        self.system_status = status
+
+    def get_type(self) -> str:
+        return "HEARTBEAT"
+
+    def get_srcSystem(self) -> int:
+        return 1
+
+    def get_srcComponent(self) -> int:
+        return 1
+
+
+def test_flight_gate_refuses_stale_heartbeat_other_mode_disarm_failsafe_and_bad_waypoints() -> None:
+    area = MissionArea(Grid(10, 10, 4.0), GeoFrame(47.0, 8.0), 5.0, 30.0)
+    v = VehicleState()
+    v.handle(_Hb(3, True), 10.0)
+    ok = dict(handed_mode="AUTO", requested_modes=(), heartbeat_timeout_s=3.0, link_open=True, area=area)
+    assert flight_gate(v, 11.0, positions_m=[(5.0, 5.0, 8.0)], **ok) is None
+    assert "heartbeat" in flight_gate(v, 13.5, **ok)
+    assert "outside" in flight_gate(v, 11.0, positions_m=[(5.0, 5.0, 40.0)], **ok)
+    assert "link" in flight_gate(v, 11.0, **{**ok, "link_open": False})
+    v.handle(_Hb(5, True), 12.0)
+    assert "LOITER" in flight_gate(v, 12.0, **ok)
+    assert flight_gate(v, 12.0, **{**ok, "requested_modes": ("LOITER",)}) is None
+    v.handle(_Hb(3, False), 13.0)
+    assert "disarmed" in flight_gate(v, 13.0, **ok)
+    v.handle(_Hb(3, True, status=6), 14.0)
+    assert "failsafe" in flight_gate(v, 14.0, **ok)
+    assert "armed" in preflight_gate(v, 14.0, heartbeat_timeout_s=3, link_open=True, positions_m=[], area=area,
+                                     airborne_altitude_m=1.0)
+    v.handle(_Hb(0, False), 15.0)
+    assert preflight_gate(v, 15.0, heartbeat_timeout_s=3, link_open=True, positions_m=[], area=area,
+                          airborne_altitude_m=1.0) is None
+
+
+def test_signing_key_file_hex_or_passphrase(tmp_path) -> None:
+    hexkey = tmp_path / "hex.key"
+    hexkey.write_text("ab" * 32 + "\n")
+    assert load_signing_key(hexkey) == bytes([0xAB] * 32)
+    phrase = tmp_path / "phrase.key"
+    phrase.write_text("correct horse battery staple")
+    key = load_signing_key(phrase)
+    assert len(key) == 32 and key != load_signing_key(hexkey)
+
+
+def test_serial_connection_strings_are_split_for_pymavlink() -> None:
+    assert _device_and_baud("/dev/ttyAMA0:921600") == ("/dev/ttyAMA0", 921600)
+    assert _device_and_baud("/dev/ttyUSB0,57600") == ("/dev/ttyUSB0", 57600)
+    assert _device_and_baud("udpin:0.0.0.0:14550") == ("udpin:0.0.0.0:14550", 115200)
+    assert _device_and_baud("tcp:127.0.0.1:5760")[0] == "tcp:127.0.0.1:5760"
