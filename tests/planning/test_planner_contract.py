@@ -27,3 +27,14 @@ def test_mission_never_exceeds_the_budget_including_planning_time(name: str) -> 
 
 def test_every_baseline_is_registered_and_found() -> None:
     assert set(CONTRACT_PLANNERS) <= set(available_planners())
+
+
+def test_baselines_load_without_torch() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom planning.planner import make_planner\nfrom planning.problem import PlanningProblem\n"
+            f"p = PlanningProblem.from_preset('ablation')\nfor n in {sorted(CONTRACT_PLANNERS)!r}: make_planner(n, p)\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "False"
