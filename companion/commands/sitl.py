@@ -16,6 +16,7 @@ import logging
 import signal
 import sys
 import threading
+from dataclasses import replace
 from types import FrameType
 from typing import TYPE_CHECKING
 
@@ -80,17 +81,19 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
     from sitl import FaultConfig, SitlConfig
 
     rows, cols = _grid(args.grid)
-    extra = {}
+    config = SitlConfig(flavour=args.flavour, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
+                        map_rotation_deg=args.rotation, grid_rows=rows, grid_cols=cols,
+                        resolution_m=args.resolution, field_path=args.field, frames_dir=args.frames_dir,
+                        image_px=args.image_px, speed_m_s=args.speed, acceleration_m_s2=args.accel,
+                        gps_fix_delay_s=args.gps_delay, epoch_unix_s=args.epoch_unix,
+                        faults=FaultConfig.parse(args.fault))
     if args.home is not None:
-        extra["home"] = _floats(args.home, 3, "--home")
+        lat, lon, alt = _floats(args.home, 3, "--home")
+        config = replace(config, home=(lat, lon, alt))
     if args.origin is not None:
-        extra["map_origin"] = _floats(args.origin, 2, "--origin")
-    return SitlConfig(flavour=args.flavour, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
-                      map_rotation_deg=args.rotation, grid_rows=rows, grid_cols=cols,
-                      resolution_m=args.resolution, field_path=args.field, frames_dir=args.frames_dir,
-                      image_px=args.image_px, speed_m_s=args.speed, acceleration_m_s2=args.accel,
-                      gps_fix_delay_s=args.gps_delay, epoch_unix_s=args.epoch_unix,
-                      faults=FaultConfig.parse(args.fault), **extra)
+        lat, lon = _floats(args.origin, 2, "--origin")
+        config = replace(config, map_origin=(lat, lon))
+    return config
 
 
 def run(args: argparse.Namespace) -> int:

@@ -89,8 +89,14 @@ class Client:
         return None
 
     def wait(self, types: str | Sequence[str], timeout_s: float,
-             cond: Callable[[mavlink.MAVLink_message], bool] | None = None) -> mavlink.MAVLink_message | None:
+             cond: Callable[[mavlink.MAVLink_message], bool] | None = None,
+             since: int | None = None) -> mavlink.MAVLink_message | None:
+        """The next matching message; with ``since``, also those already logged from that index on."""
         wanted = {types} if isinstance(types, str) else set(types)
+        if since is not None:
+            for msg in self.log[since:]:
+                if msg.get_type() in wanted and (cond is None or cond(msg)):
+                    return msg
         deadline = time.monotonic() + timeout_s
         while (remaining := deadline - time.monotonic()) > 0:
             msg = self.next(min(remaining, 0.2))

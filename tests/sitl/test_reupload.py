@@ -1,0 +1,97 @@
+"""Replacing the mission in flight, per flavour (DESIGN §7): ArduPilot restarts the command at the current index,
+PX4 swaps atomically and retargets to the item marked current."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.sitl.client import Client, M, survey, waypoint
+
+A, B, C = (20.0, 0.0, 8.0), (20.0, 20.0, 8.0), (0.0, 20.0, 8.0)
+
+
+def _start(make_sitl, flavour: str, points):  # type: ignore[no-untyped-def]
+    sim, client = make_sitl(flavour=flavour, speedup=20.0)
+    items = survey(flavour, sim.config.home, points)
+    assert client.upload(items) == M.MAV_MISSION_ACCEPTED
+    assert client.arm() == M.MAV_RESULT_ACCEPTED
+    assert client.set_mode(flavour, sim.flavour.mission_mode) == M.MAV_RESULT_ACCEPTED
+    return sim, client, items
+
+
+def _wait_current(client: Client, seq: int, timeout_s: float = 10.0) -> None:
+    assert client.wait("MISSION_CURRENT", timeout_s, lambda m: m.seq == seq) is not None
+
+
+def _capture_lats(sim) -> list[int]:  # type: ignore[no-untyped-def]
+    return [round(c.lat_deg * 1e7) for c in sim.captures]
+
+
+def test_ardupilot_restarts_the_command_at_the_current_index(make_sitl) -> None:
+    sim, client, items = _start(make_sitl, "ardupilot", [A, B])
+    _wait_current(client, 2)  # flying to A
+    new = survey("ardupilot", sim.config.home, [C, B])
+    mark = len(client.log)
+    assert client.upload(new) == M.MAV_MISSION_ACCEPTED
+    assert client.wait("STATUSTEXT", 2.0, lambda m: m.text == "Auto mission changed, restarted command", mark)
+    assert client.wait("CAMERA_FEEDBACK", 20.0) is not None
+    assert _capture_lats(sim)[0] == new[2].x  # the first image is taken at C, not at A
+    assert sim.state().mode == "AUTO"
+
+
+def test_ardupilot_shorter_mission_completes_and_hovers_until_set_current(make_sitl) -> None:
+    sim, client, items = _start(make_sitl, "ardupilot", [A, B])
+    _wait_current(client, 4)  # flying to B
+    short = survey("ardupilot", sim.config.home, [C], capture=False, end_rtl=False)  # 3 items
+    mark = len(client.log)
+    assert client.upload(short) == M.MAV_MISSION_ACCEPTED
+    assert client.wait("STATUSTEXT", 2.0, lambda m: m.text == "Auto mission changed but failed to restart command",
+                       mark) is not None
+    # The old target is still flown to; then the mission is complete and the vehicle hovers in AUTO.
+    assert client.wait("MISSION_CURRENT", 20.0, lambda m: m.mission_state == M.MISSION_STATE_COMPLETE)
+    state = sim.state()
+    assert (state.mode, state.armed, state.rel_alt_m) == ("AUTO", True, pytest.approx(8.0))
+    assert sim.true_position_m()[:2] == pytest.approx(B[:2], abs=0.02)  # degE7 rounding
+    # The companion's way out: append a new tail (partial write) and DO_SET_MISSION_CURRENT to it.
+    tail = waypoint(sim.config.home, *C)
+    client.mav.mission_write_partial_list_send(1, 1, 3, 3, 0)
+    assert client.wait("MISSION_REQUEST", 2.0, lambda m: m.seq == 3) is not None
+    client.send_item(3, tail)
+    assert client.wait("MISSION_ACK", 2.0).type == M.MAV_MISSION_ACCEPTED
+    assert client.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, 3) == M.MAV_RESULT_ACCEPTED
+    assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == 3) is not None
+    assert sim.true_position_m()[:2] == pytest.approx(C[:2], abs=0.02)  # and hovers there: mission complete
+
+
+def test_px4_retargets_at_once_to_the_item_marked_current(make_sitl) -> None:
+    sim, client, items = _start(make_sitl, "px4", [A, B])
+    _wait_current(client, 1)  # flying to A
+    new = list(survey("px4", sim.config.home, [A, C]))
+    new[3] = type(new[3])(**{**new[3].__dict__, "current": 1})  # the waypoint at C
+    assert client.upload(new) == M.MAV_MISSION_ACCEPTED
+    _wait_current(client, 3, timeout_s=1.0)
+    assert client.wait("CAMERA_TRIGGER", 20.0) is not None
+    assert _capture_lats(sim)[0] == new[3].x  # A was skipped
+    assert 1 not in sim.reached
+
+
+def test_px4_keeps_its_index_when_nothing_is_marked(make_sitl) -> None:
+    sim, client, items = _start(make_sitl, "px4", [A, B])
+    _wait_current(client, 1)
+    new = survey("px4", sim.config.home, [A, C])  # same item at index 1, new tail
+    assert client.upload(new) == M.MAV_MISSION_ACCEPTED
+    assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == 3) is not None
+    assert _capture_lats(sim)[:2] == [new[1].x, new[3].x]
+    assert sim.reached[:4] == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_do_set_mission_current_jumps(make_sitl, flavour: str) -> None:
+    sim, client, items = _start(make_sitl, flavour, [A, B, C])
+    first_wp = 2 if flavour == "ardupilot" else 1
+    _wait_current(client, first_wp)
+    target = first_wp + 4  # the waypoint at C
+    assert client.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, target) == M.MAV_RESULT_ACCEPTED
+    assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == target) is not None
+    assert _capture_lats(sim)[0] == items[target].x  # the first image is taken at C
+    assert client.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, len(items) + 3) == M.MAV_RESULT_FAILED
