@@ -3,8 +3,8 @@
 One episode: a new ground-truth field (spectral Gaussian random field), a GP prior whose variance and length
 scale are each scaled by a factor drawn uniformly from ``[1 − q, 1 + q]`` (q = ``prior_perturbation``), a start
 at a uniformly random lattice point with the full budget. Each step runs the training search (root noise,
-forced playouts), records ``(planes, valid mask, policy target π)``, samples the action from the root visits
-``N(s, a)^{1/τ}``, simulates the image through the sensor model, fuses it with the Kalman filter and charges
+forced playouts), records ``(planes, valid mask, policy target π)`` (π: the pruned visits, eq. 6 with τ = 1),
+samples the action from the root visits ``N(s, a)^{1/τ}``, simulates the image through the sensor model, fuses it with the Kalman filter and charges
 the flight cost. The episode ends when nothing valid is left or after ``max_steps``. Value targets are the
 simulated returns ``V(s_t) = Σ_{k ≥ t} r_k`` (γ = 1).
 
@@ -47,8 +47,9 @@ class EpisodeConfig:
     """Start at a random lattice point (else at the problem's start position)."""
     max_steps: int = setting(200, ge=1)
     """Steps after which an episode ends even with budget left."""
-    temperature: float = setting(1.0, gt=0.0)
-    """``τ``: actions are sampled from ``N(s, a)^{1/τ}``."""
+    temperature: float = setting(0.5, gt=0.0)
+    """``τ``: actions are sampled from ``N(s, a)^{1/τ}`` (the policy target keeps τ = 1). Below 1 the played
+    episodes, and so the value targets, stay closer to the mission-time argmax."""
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -50,7 +50,7 @@ class TrainConfig:
     """Processes playing episodes in parallel (results do not depend on it)."""
     engine: Literal["auto", "torch", "torchscript", "onnx"] = "auto"
     """Network runtime inside the workers."""
-    simulations: int = setting(24, ge=1)
+    simulations: int = setting(16, ge=1)
     """Tree-search simulations per self-play step."""
     leaf_batch: int = setting(1, ge=1)
     """Leaves per network call in self-play (virtual loss)."""
@@ -76,8 +76,9 @@ class TrainConfig:
     momentum: float = setting(0.9, ge=0.0, lt=1.0)
     weight_decay: float = setting(1e-4, ge=0.0)
     """``λ`` of the loss (applied as SGD weight decay ``2λθ``)."""
-    value_weight: float = setting(1.0, ge=0.0)
-    """``α`` of the loss."""
+    value_weight: float = setting(2.0, ge=0.0)
+    """``α`` of the loss (the value error in units of ``value_scale`` is ~0.1, the learnable part of the
+    policy loss of the same order; the search leans on the value, so it weighs double)."""
     policy_weight: float = setting(1.0, ge=0.0)
     """``β`` of the loss."""
     augment: bool = True
