@@ -6,10 +6,10 @@ An evaluator maps a batch of input planes ``float32 [B, C, H, W]`` to ``(logits 
 - ``torch``: eager PyTorch under ``inference_mode``;
 - ``torchscript``: the same module traced to TorchScript (fewer Python calls per forward);
 - ``onnx``: the module exported to ONNX in memory and run by ONNX Runtime (its own kernels; measured fastest on
-  this project's small inputs, see ``benchmarks/alphazero.py``). ONNX Runtime is optional: asking for it
-  without the package installed is a one-line error.
+  this project's small inputs, see ``benchmarks/alphazero.py``). Both packages are dependencies of the
+  project; asking for ``onnx`` where they are missing is a one-line error.
 
-``auto`` picks ``onnx`` when ONNX Runtime is importable, else ``torch``.
+``auto`` picks ``onnx`` when ONNX Runtime and ``onnx`` are importable, else ``torch``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ class Evaluator(Protocol):
 
 
 def onnx_available() -> bool:
-    return importlib.util.find_spec("onnxruntime") is not None
+    """ONNX Runtime to run the graph and the ``onnx`` package that torch's exporter writes it with."""
+    return all(importlib.util.find_spec(m) is not None for m in ("onnxruntime", "onnx"))
 
 
 def resolve_engine(engine: Engine) -> Literal["torch", "torchscript", "onnx"]:
@@ -44,8 +45,8 @@ def resolve_engine(engine: Engine) -> Literal["torch", "torchscript", "onnx"]:
     if engine == "auto":
         return "onnx" if onnx_available() else "torch"
     if engine == "onnx" and not onnx_available():
-        raise RuntimeError("alphazero: engine 'onnx' needs the onnxruntime package (pip install onnxruntime); "
-                           "use engine 'torch' instead")
+        raise RuntimeError("alphazero: engine 'onnx' needs the onnxruntime and onnx packages "
+                           "(pip install onnxruntime onnx); use engine 'torch' instead")
     return engine
 
 

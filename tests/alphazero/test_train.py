@@ -170,3 +170,20 @@ def test_bad_training_config_is_a_one_line_error(tmp_path: Path) -> None:
     result = _companion("train", "--iterations", "1", "--out", str(tmp_path / "r"), "--config", str(config))
     assert result.returncode == 2
     assert result.stderr.strip() == "companion train: config: train.simulations must be ≥ 1, got 0"
+
+
+def test_same_seed_same_trained_weights(tmp_path: Path) -> None:
+    import argparse
+
+    from companion.commands.train import run as train_run
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(TINY_YAML.replace("episodes: 3", "episodes: 2"))
+    weights = []
+    for name in ("a", "b"):
+        args = argparse.Namespace(preset="ablation", iterations=1, out=tmp_path / name, resume=False,
+                                  config=config, workers=None, seed=None, no_progress=True)
+        assert train_run(args) == 0
+        weights.append(load_model(tmp_path / name / "model.pt").net.state_dict())
+    for key, value in weights[0].items():
+        torch.testing.assert_close(value, weights[1][key], rtol=0, atol=0)
