@@ -1,5 +1,7 @@
 """Figures of a planner comparison (matplotlib ``Figure`` objects; the caller saves them).
 
+Built on ``matplotlib.figure.Figure`` directly, without pyplot: no global backend or figure state is touched.
+
 - :func:`metric_curves`: ROI uncertainty and ROI RMSE over effective mission time, mean ± std per planner
   (the paper's Fig. 3), with the 33 / 67 % read-outs marked;
 - :func:`runtime_figure`: replanning wall-clock per planner on a log axis (every call, with its median);
@@ -9,16 +11,12 @@
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.lines import Line2D  # noqa: E402
-
-from planning.evaluation import READOUTS, Comparison  # noqa: E402
+from planning.evaluation import READOUTS, Comparison
 
 _COLOURS = {"random": "#7f7f7f", "lawnmower": "#ff7f0e", "greedy": "#1f77b4", "cmaes": "#2ca02c",
             "mcts": "#9467bd", "alphazero": "#d62728"}
@@ -37,7 +35,8 @@ def label(name: str) -> str:
 
 def metric_curves(comparison: Comparison, title: str = "") -> Figure:
     """Two panels: ``roi_trace`` and ``roi_rmse`` against effective mission time."""
-    fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.2), constrained_layout=True)
+    fig = Figure(figsize=(11.5, 4.2), layout="constrained")
+    axes = fig.subplots(1, 2)
     t = comparison.times_s
     budget = comparison.problem.config.budget_s
     n_rep = len(comparison.fields)
@@ -68,7 +67,8 @@ def metric_curves(comparison: Comparison, title: str = "") -> Figure:
 
 def runtime_figure(comparison: Comparison) -> Figure:
     """Every replanning wall-clock per planner (jittered points), with a box of the quartiles; log axis."""
-    fig, ax = plt.subplots(figsize=(1.4 * len(comparison.planners) + 2.5, 4.0), constrained_layout=True)
+    fig = Figure(figsize=(1.4 * len(comparison.planners) + 2.5, 4.0), layout="constrained")
+    ax = fig.subplots()
     rng = np.random.default_rng(0)
     for k, name in enumerate(comparison.planners):
         ms = np.array([t for m in comparison.of(name) for t in m.planning_s]) * 1000.0
@@ -94,13 +94,14 @@ def path_figure(comparison: Comparison, repetition: int = 0) -> Figure:
     names = comparison.planners
     cols = min(len(names), 3)
     rows = int(np.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols, 4.1 * rows), squeeze=False, constrained_layout=True)
+    fig = Figure(figsize=(4.3 * cols, 4.1 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False)
     grid = comparison.problem.grid
     truth = comparison.fields[repetition]
     extent = (0.0, grid.width_m, 0.0, grid.height_m)
     altitudes = sorted(comparison.problem.config.altitudes_m)
     markers = ["o", "^", "s", "D"]
-    alt_colours = plt.get_cmap("cool")(np.linspace(0.0, 1.0, max(len(altitudes), 2)))
+    alt_colours = colormaps["cool"](np.linspace(0.0, 1.0, max(len(altitudes), 2)))
     image = None
     for ax, name in zip(axes.ravel(), names, strict=False):
         image = ax.imshow(truth, origin="lower", extent=extent, cmap="YlGn", vmin=0.0, vmax=1.0)
@@ -111,7 +112,7 @@ def path_figure(comparison: Comparison, repetition: int = 0) -> Figure:
         mission = next(m for m in comparison.of(name) if m.repetition == repetition)
         pts = np.array([s.position_m for s in mission.steps])
         n = len(pts)
-        shade = plt.get_cmap("Greys")(np.linspace(0.35, 0.95, max(n - 1, 1)))
+        shade = colormaps["Greys"](np.linspace(0.35, 0.95, max(n - 1, 1)))
         for i in range(n - 1):
             ax.plot(pts[i:i + 2, 0], pts[i:i + 2, 1], color=shade[i], lw=1.3)
         for j, h in enumerate(altitudes):
@@ -136,8 +137,7 @@ def path_figure(comparison: Comparison, repetition: int = 0) -> Figure:
     handles += [Line2D([], [], marker=markers[j % 4], ls="", color=alt_colours[j], markeredgecolor="k",
                        label=f"image at ≈{h:g} m") for j, h in enumerate(altitudes)]
     handles += [Line2D([], [], color="0.45", ls="--", label="ROI boundary (truth ≥ 0.4, white)")]
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False,
-               bbox_to_anchor=(0.5, -0.06 / rows))
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), frameon=False)
     if image is not None:
         fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.7, label="ground truth")
     fig.suptitle(f"Paths of repetition {repetition} (line darkens along the path)", fontsize=11)

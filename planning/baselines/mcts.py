@@ -105,7 +105,7 @@ class MctsPlanner:
     def _valid(self, position: Position, budget_s: float) -> IntArray:
         return np.flatnonzero(self.problem.valid_mask(position, budget_s, self.radius_m))
 
-    def _step(self, node: _Node, mean: np.ndarray, action: int, roi: np.ndarray) -> _Node:
+    def _step(self, node: _Node, action: int, roi: np.ndarray) -> _Node:
         problem = self.problem
         target = problem.lattice.position(action)
         cost = float(problem.cost_s(node.position, problem.lattice.positions[action]))
@@ -129,7 +129,7 @@ class MctsPlanner:
         assert node.untried is not None
         limit = math.ceil(cfg.widening_k * max(node.visits, 1) ** cfg.widening_alpha)
         if len(node.children) < limit and node.untried.size:
-            child = self._widen(node, mean, roi, rng)
+            child = self._widen(node, roi, rng)
         elif node.children:
             child = self._select(node)
         else:
@@ -148,13 +148,13 @@ class MctsPlanner:
         order = np.argsort(-rewards, kind="stable")
         node.untried, node.untried_rewards = actions[order], rewards[order]
 
-    def _widen(self, node: _Node, mean: np.ndarray, roi: np.ndarray, rng: np.random.Generator) -> _Node:
+    def _widen(self, node: _Node, roi: np.ndarray, rng: np.random.Generator) -> _Node:
         assert node.untried is not None and node.untried_rewards is not None
         i = int(rng.integers(node.untried.size)) if rng.random() < self.config.expand_epsilon else 0
         action = int(node.untried[i])
         node.untried = np.delete(node.untried, i)
         node.untried_rewards = np.delete(node.untried_rewards, i)
-        child = self._step(node, mean, action, roi)
+        child = self._step(node, action, roi)
         node.children.append((action, child))
         return child
 
