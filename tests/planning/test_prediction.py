@@ -1,0 +1,41 @@
+"""Low-rank covariance prediction equals chaining the dense Kalman prediction."""
+
+import numpy as np
+import pytest
+
+from mapping import Belief, predict_covariance, trace_reduction, update
+from planning.prediction import PredictedCovariance
+from planning.problem import PlanningProblem
+
+
+def test_low_rank_chain_matches_dense_predictions_and_trace_reductions() -> None:
+    problem = PlanningProblem.from_preset("benchmark")
+    rng = np.random.default_rng(2)
+    belief = problem.prior_belief()
+    truth = rng.uniform(0, 1, 225)
+    for a in (3, 250, 400):  # a belief that is not the prior
+        m = problem.action_model(a)
+        belief = update(belief, m, m.simulate(truth, rng))
+    roi = rng.random(225) > 0.4
+    predicted, dense = PredictedCovariance(belief.cov), belief.cov
+    for a in (17, 17, 240, 449, 100, 0, 224):  # repeats, both altitudes, corners
+        model = problem.action_model(a)
+        assert predicted.gain(model, roi) == pytest.approx(trace_reduction(dense, model, roi), rel=1e-10)
+        predicted, gain = predicted.after(model, roi)
+        new_dense = predict_covariance(dense, model)
+        assert gain == pytest.approx(np.diag(dense)[roi].sum() - np.diag(new_dense)[roi].sum(), rel=1e-9)
+        dense = new_dense
+        np.testing.assert_allclose(predicted.dense(), dense, atol=1e-12)
+        np.testing.assert_allclose(predicted.variance, np.diag(dense), atol=1e-12)
+    assert predicted.n_predicted == sum(problem.action_model(a).n_measurements for a in (17, 17, 240, 449, 100, 0, 224))
+    assert isinstance(Belief.of(belief.mean, predicted.dense()), Belief)
+
+
+def test_base_covariance_is_never_written() -> None:
+    problem = PlanningProblem.from_preset("ablation")
+    cov = problem.prior_belief().cov
+    before = cov.copy()
+    p = PredictedCovariance(cov)
+    for a in range(0, 200, 37):
+        p, _ = p.after(problem.action_model(a))
+    np.testing.assert_array_equal(cov, before)
