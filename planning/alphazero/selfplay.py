@@ -82,10 +82,14 @@ def perturbed_prior(params: GPParams, q: float, rng: np.random.Generator) -> GPP
 
 
 def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeConfig,
-                 rng: np.random.Generator) -> Episode:
-    """One self-play episode (see the module docstring); ``search`` must be a training search."""
+                 rng: np.random.Generator, truth: NDArray[np.float64] | None = None) -> Episode:
+    """One self-play episode (see the module docstring); ``search`` must be a training search.
+
+    ``truth``: the ground truth ``[N]`` to fly over (e.g. a world made from a mission log) instead of a new
+    random field."""
     grid = problem.grid
-    truth = gaussian_random_field(grid, rng, config.field_alpha).ravel()
+    if truth is None:
+        truth = gaussian_random_field(grid, rng, config.field_alpha).ravel()
     belief = Belief.prior(grid, perturbed_prior(problem.config.gp, config.prior_perturbation, rng))
     if config.random_start:
         start = problem.lattice.position(int(rng.integers(problem.lattice.size)))
@@ -140,6 +144,8 @@ class EpisodeTask:
     seed: int
     iteration: int
     indices: tuple[int, ...]
+    truths: tuple[NDArray[np.float64] | None, ...] = ()
+    """Ground truth ``[N]`` of each index (``None``: a random field); empty: all random."""
 
 
 def task_payload(task: EpisodeTask, state_dict: dict[str, torch.Tensor]) -> dict[str, Any]:
@@ -147,6 +153,7 @@ def task_payload(task: EpisodeTask, state_dict: dict[str, torch.Tensor]) -> dict
     return {"problem": to_mapping(task.problem), "architecture": to_mapping(task.architecture),
             "search": to_mapping(task.search), "episode": to_mapping(task.episode), "engine": task.engine,
             "seed": task.seed, "iteration": task.iteration, "indices": list(task.indices),
+            "truths": list(task.truths) or [None] * len(task.indices),
             "weights": {k: v.detach().cpu().numpy() for k, v in state_dict.items()}}
 
 
@@ -179,7 +186,9 @@ def generate_episodes(payload: dict[str, Any]) -> list[dict[str, Any]]:
     encoder = FeatureEncoder(problem, architecture.encoding)
     search = TreeSearch(problem, encoder, make_evaluator(net, encoder.shape, payload["engine"]), search_config)
     out = []
-    for index in payload["indices"]:
+    truths = payload.get("truths") or [None] * len(payload["indices"])
+    for index, truth in zip(payload["indices"], truths, strict=True):
         rng = np.random.default_rng([payload["seed"], payload["iteration"], index])
-        out.append(episode_dict(play_episode(problem, search, episode_config, rng)))
+        world = None if truth is None else np.asarray(truth, dtype=np.float64)
+        out.append(episode_dict(play_episode(problem, search, episode_config, rng, world)))
     return out
