@@ -105,7 +105,6 @@ class Autopilot:
         self.silenced: set[int] = set()
         self.server = MissionServer(flavour, self.store, mav, self.send, faults, self.home_item, self.statustext,
                                     self._on_replaced, self._may_clear, self._on_cleared)
-        self._state_cache: VehicleState | None = None
 
     # -- output ----------------------------------------------------------------------------------------------
     def send(self, msg: mavlink.MAVLink_message) -> None:
@@ -130,7 +129,6 @@ class Autopilot:
         """Advance to ``t_s``: faults due, motion and its events, mission changes, battery, protocol timers."""
         dt = t_s - self.t_s
         self.t_s = t_s
-        self._state_cache = None
         self.faults.advance(t_s)
         for _ in range(self.faults.due_mode_changes(t_s)):
             log.info("sitl: fault: pilot takes over, mode %s", self.flavour.pilot_mode)
@@ -498,9 +496,8 @@ class Autopilot:
 
     # -- reported state --------------------------------------------------------------------------------------
     def state(self) -> VehicleState:
-        if self._state_cache is None or self._state_cache.t_s != self.t_s:
-            self._state_cache = self._state_at(self.t_s)
-        return self._state_cache
+        """The reported state now."""
+        return self._state_at(self.t_s)
 
     def _state_at(self, t_s: float) -> VehicleState:
         p = self.segment.position_m(t_s)

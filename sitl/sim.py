@@ -272,14 +272,18 @@ class Sitl:
         ap = self.autopilot
         ap.step(t_s)
         self._deliver(t_s)
-        self.streams.due(t_s, self._emit)
+        state: list[VehicleState] = []
+
+        def emit(msg_id: int) -> None:
+            if not state:
+                state.append(ap.state())  # once per step, only when a stream is due
+            msg = telemetry.build(msg_id, state[0], self.mav, self.flavour)
+            if msg is not None:
+                ap.send(msg)
+
+        self.streams.due(t_s, emit)
         self._flush(t_s)
         self.steps += 1
-
-    def _emit(self, msg_id: int) -> None:
-        msg = telemetry.build(msg_id, self.autopilot.state(), self.mav, self.flavour)
-        if msg is not None:
-            self.autopilot.send(msg)
 
     # -- inspection (any thread) -----------------------------------------------------------------------------
     def state(self) -> VehicleState:

@@ -47,8 +47,9 @@ def test_duplication_delivers_messages_twice(make_sitl) -> None:
     sim, client = make_sitl(speedup=10.0, faults=FaultConfig(duplicate_pct=100.0))
     heartbeats = [m for m in client.collect(0.6) if m.get_type() == "HEARTBEAT"]
     counts = Counter(m.get_seq() for m in heartbeats)
-    # Every heartbeat twice (the first copy of the oldest may have been read before the window opened).
-    assert len(counts) >= 3 and sorted(counts.values())[1:] == [2] * (len(counts) - 1)
+    # Every heartbeat twice (a pair may be cut by either end of the window).
+    inner = [n for seq, n in counts.items() if seq not in (min(counts), max(counts))]
+    assert len(inner) >= 2 and inner == [2] * len(inner)
     client.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
                                  0, 0, 0, 0, 0, 0)
     acks = [m for m in client.collect(0.3) if m.get_type() == "COMMAND_ACK"]

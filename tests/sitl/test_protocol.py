@@ -70,7 +70,7 @@ def test_autopilot_version_timesync_and_unsupported_commands(make_sitl, flavour:
     reply = client.wait("TIMESYNC", 2.0, lambda m: m.ts1 == 123456789)
     assert reply is not None and 0 < reply.tc1 <= sim.time_s * 1e9 + 1
     assert client.command(M.MAV_CMD_DO_FENCE_ENABLE, 1) == M.MAV_RESULT_UNSUPPORTED
-    assert client.wait("STATUSTEXT", 2.0, lambda m: "GPS" in m.text) is not None  # position estimate ready
+    assert client.wait("STATUSTEXT", 2.0, lambda m: "GPS" in m.text, since=0) is not None  # position ready
     assert client.command(M.MAV_CMD_GET_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
     home = client.wait("HOME_POSITION", 2.0)
     assert home.latitude == round(sim.config.home[0] * 1e7)
