@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 
+from mapping import CameraModel, GeoFrame, Grid
 from tests.sitl.client import M, survey
 
 POINTS = [(5.0, 5.0, 8.0), (10.0, 5.0, 8.0), (10.0, 12.0, 14.0)]
@@ -59,3 +61,40 @@ def test_camera_messages_and_frames_at_waypoints(make_sitl, flavour: str, tmp_pa
     assert image.shape == (meta["height_px"], meta["width_px"]) and image.dtype == np.float32
     assert meta["alt_rel_m"] == pytest.approx(14.0)
     assert meta["noise"]["variance"] == pytest.approx(0.05 * (1 - np.exp(-0.2 * 14.0)))
+
+
+def test_frames_can_be_projected_from_their_metadata_alone(make_sitl, tmp_path) -> None:
+    """The frames contract: with lat/lon/alt, yaw and FoV from the JSON, every pixel lands on its truth cell."""
+    sim, client, _ = _fly(make_sitl, "px4", tmp_path, camera=CameraModel(noise_a=1e-300), map_rotation_deg=20.0,
+                          map_origin=(47.39770, 8.54550))
+    metas = [json.loads(p.read_text()) for p in sorted((tmp_path / "frames").glob("IMG_*.json"))]
+    assert len(metas) == 3
+    for meta in metas:
+        g = meta["grid"]
+        grid = Grid(g["rows"], g["cols"], g["resolution_m"])
+        frame = GeoFrame(g["origin_lat_deg"], g["origin_lon_deg"], g["rotation_deg"])
+        image = np.load(tmp_path / "frames" / meta["image"])
+        h, w = image.shape
+        side = 2 * meta["alt_rel_m"] * math.tan(math.radians(meta["fov_deg"]) / 2)
+        assert side == pytest.approx(meta["footprint_side_m"])
+        centre_e, centre_n = GeoFrame(sim.config.home[0], sim.config.home[1]).to_local(meta["lat_deg"],
+                                                                                        meta["lon_deg"])
+        yaw = math.radians(meta["yaw_deg"])
+        up, right = np.array([math.sin(yaw), math.cos(yaw)]), np.array([math.cos(yaw), -math.sin(yaw)])
+        checked = 0
+        for i in range(0, h, 7):
+            for j in range(0, w, 7):
+                u, v = ((j + 0.5) / w - 0.5) * side, (0.5 - (i + 0.5) / h) * side
+                e, n = np.array([centre_e, centre_n]) + u * right + v * up
+                x, y = frame.to_local(*GeoFrame(sim.config.home[0], sim.config.home[1]).to_geodetic(e, n))
+                cell = grid.cell_of(x, y)
+                if cell is None:
+                    assert np.isnan(image[i, j])
+                    continue
+                # Pixels within 1 mm of a cell edge may fall either way after the geodetic round trips.
+                if min(x % grid.resolution_m, y % grid.resolution_m, -x % grid.resolution_m,
+                       -y % grid.resolution_m) < 1e-3:
+                    continue
+                assert image[i, j] == pytest.approx(sim.truth[cell], abs=1e-6)
+                checked += 1
+        assert checked > 20
