@@ -114,8 +114,8 @@ def run_once(speedup: float, window_s: float) -> dict[str, float]:
             ready = proc.stdout.readline().split()
             client = _Client(ready[2])
             client.wait("HEARTBEAT", 5.0)
-            for msg_id, hz in RATES_HZ.items():
-                client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            # Upload first: at 100× the vehicle's 8 s (simulated) upload timeout is 80 ms of wall time, too
+            # short for a Python client that also parses thousands of telemetry messages a second.
             items = _survey_items()
             client.conn.mav.mission_count_send(1, 1, len(items), 0)
             while True:
@@ -125,6 +125,8 @@ def run_once(speedup: float, window_s: float) -> dict[str, float]:
                 if req.seq == len(items) - 1:
                     break
             client.wait("MISSION_ACK", 5.0)
+            for msg_id, hz in RATES_HZ.items():
+                client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
             while client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != 0:
                 time.sleep(0.05)
             assert client.command(M.MAV_CMD_DO_SET_MODE, 1, 3) == 0
