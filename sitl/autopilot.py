@@ -1,17 +1,8 @@
-"""The simulated autopilot: arming, modes, takeoff/RTL/land, mission execution and the reported state.
+"""The simulated autopilot: arming, modes, takeoff / RTL / land, motion, the camera trigger, the reported state.
 
 Motion is a queue of stop-and-go legs (:mod:`sitl.vehicle`): a *route* of targets flown one after the other,
 then an optional callback at the exact arrival time of the last leg. Changing plans mid-leg brakes to rest
-first. Mission execution in AUTO:
-
-- the current item ``k`` is a NAV command (waypoint, takeoff, land, RTL, loiter); DO commands that follow a
-  waypoint run at the instant the waypoint is reached (a DO_DIGICAM_CONTROL with param5 = 1, or an
-  IMAGE_START_CAPTURE, fires the camera), and every item gets a MISSION_ITEM_REACHED;
-- ArduPilot: item 0 is home; the mission is written live, and when the items at and just after the current
-  index change while flying, the current command restarts ("Auto mission changed, restarted command"), or cannot
-  if the new mission is shorter, then completes and hovers in AUTO;
-- PX4: a new mission arrives whole; the vehicle retargets at once to the item marked ``current`` (else keeps its
-  index, and re-flies the item there if it changed).
+first. Mission execution in AUTO is :mod:`sitl.runner`.
 
 Frames: vehicle positions are local east-north-up metres from home (``z`` = height above home).
 """
@@ -32,6 +23,7 @@ from sitl.camera import Camera, Capture
 from sitl.faults import Faults
 from sitl.flavours import Behaviour, Flavour, Mode
 from sitl.mission import MissionItem, MissionServer, MissionStore
+from sitl.runner import MissionRunner
 from sitl.telemetry import VehicleState
 from sitl.vehicle import Segment, brake, hover, leg
 
@@ -42,7 +34,6 @@ _GROUND_M = 0.01
 _LAND_SLOW_M = 10.0
 """Landing descends at cruise speed down to this height, then at the landing speed (ArduPilot LAND_ALT_LOW)."""
 _GRAVITY_M_S2 = 9.80665
-_ABSOLUTE_FRAMES = frozenset({M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT})
 _BATTERY_MAH = 5000.0
 
 OK, DENIED, FAILED = M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED, M.MAV_RESULT_FAILED
@@ -95,16 +86,11 @@ class Autopilot:
         self._consumed_mah = 0.0
         self._gps_announced = False
         self.store = MissionStore(flavour.home_item)
-        self.current = self.store.first_index
-        self.mission_state = M.MISSION_STATE_NO_MISSION
-        self.mission_active = False
-        self._active_item: MissionItem | None = None
-        self._watch: tuple[int, tuple[MissionItem, ...]] = (0, ())
-        self.reached: list[int] = []
+        self.mission = MissionRunner(self, self.store)
         self.captures: list[Capture] = []
         self.silenced: set[int] = set()
         self.server = MissionServer(flavour, self.store, mav, self.send, faults, self.home_item, self.statustext,
-                                    self._on_replaced, self._may_clear, self._on_cleared)
+                                    self.mission.on_replaced, self.mission.may_clear, self.mission.on_cleared)
 
     # -- output ----------------------------------------------------------------------------------------------
     def send(self, msg: mavlink.MAVLink_message) -> None:
@@ -134,7 +120,7 @@ class Autopilot:
             log.info("sitl: fault: pilot takes over, mode %s", self.flavour.pilot_mode)
             self.set_mode(self.flavour.mode(self.flavour.pilot_mode), t_s)
         self._advance_motion(t_s)
-        self._watch_mission(t_s)
+        self.mission.watch(t_s)
         if self.gps_fix and not self._gps_announced:
             self._gps_announced = True
             self.statustext(M.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS" if self.flavour.name == "ardupilot"
@@ -184,7 +170,7 @@ class Autopilot:
                             else "Landing detected")
             self.armed = False
 
-    def _fly(self, route: Route, on_done: Callable[[float], None] | None, t_s: float, wait_s: float = 0.0) -> None:
+    def fly(self, route: Route, on_done: Callable[[float], None] | None, t_s: float, wait_s: float = 0.0) -> None:
         """Replace the plan at ``t_s``: brake if moving, optionally wait, then fly ``route``, then ``on_done``."""
         if self.segment.t_end_s > t_s and self.segment.length_m > 0:
             self.segment = brake(self.segment, t_s, self.settings.acceleration_m_s2)
@@ -192,6 +178,14 @@ class Autopilot:
             self.segment = hover(self.segment.position_m(t_s), t_s, wait_s)
         self._route = list(route)
         self._on_done = on_done
+
+    def hold(self, t_s: float) -> None:
+        """Stop (braking if moving) and hover, or stay on the ground."""
+        self.fly([], None, t_s)
+
+    @property
+    def in_mission_mode(self) -> bool:
+        return self.mode.behaviour is Behaviour.MISSION
 
     def position_m(self, t_s: float | None = None) -> FloatArray:
         """True position (local ENU metres from home) at ``t_s`` (default: now)."""
@@ -216,7 +210,7 @@ class Autopilot:
         self._idle_since_s = t_s
         self.statustext(M.MAV_SEVERITY_INFO, "Arming motors" if self.flavour.name == "ardupilot" else "Armed")
         if self.mode.behaviour is Behaviour.MISSION:
-            self.enter_mission(t_s)
+            self.mission.enter(t_s)
         return OK
 
     def disarm(self, t_s: float, force: bool = False) -> int:
@@ -232,7 +226,7 @@ class Autopilot:
             self.segment = hover(np.array([p[0], p[1], 0.0]), t_s)
             self.landed = True
         self._route, self._on_done = [], None
-        self._pause_mission()
+        self.mission.pause()
         return OK
 
     def set_mode(self, mode: Mode, t_s: float) -> int:
@@ -243,22 +237,22 @@ class Autopilot:
                 self.statustext(M.MAV_SEVERITY_WARNING, "Mode change failed: no mission")
                 return self._refuse()
             if (self.flavour.name == "ardupilot" and self.armed and self.landed
-                    and self._first_nav_command() != M.MAV_CMD_NAV_TAKEOFF):
+                    and self.mission.first_nav_command() != M.MAV_CMD_NAV_TAKEOFF):
                 self.statustext(M.MAV_SEVERITY_CRITICAL, "Auto: Missing Takeoff Cmd")
                 return FAILED
         log.info("sitl: mode %s → %s", self.mode.name, mode.name)
-        self._pause_mission()
+        self.mission.pause()
         self.mode = mode
         behaviour = mode.behaviour
         if behaviour in (Behaviour.HOLD, Behaviour.GUIDED):
-            self._fly([], None, t_s)
+            self.fly([], None, t_s)
         elif behaviour is Behaviour.MISSION:
-            self._fly([], None, t_s)
-            self.enter_mission(t_s)
+            self.fly([], None, t_s)
+            self.mission.enter(t_s)
         elif behaviour is Behaviour.RTL:
-            self._fly([] if self.landed else self._rtl_route(t_s), None, t_s)
+            self.fly([] if self.landed else self.rtl_route(t_s), None, t_s)
         elif behaviour is Behaviour.LAND:
-            self._fly([] if self.landed else self._land_route(t_s), None, t_s)
+            self.fly([] if self.landed else self.land_route(t_s), None, t_s)
         elif behaviour is Behaviour.TAKEOFF:
             self._takeoff_to(self.settings.takeoff_altitude_m, t_s)
         return OK
@@ -270,7 +264,7 @@ class Autopilot:
             return self._refuse()
         if self.flavour.takeoff_mode is not None:
             self.mode = self.flavour.mode(self.flavour.takeoff_mode)
-            self._pause_mission()
+            self.mission.pause()
         elif self.mode.name not in ("GUIDED", "LOITER", "ALT_HOLD", "POSHOLD"):
             self.statustext(M.MAV_SEVERITY_WARNING, "Takeoff: mode has no user takeoff")
             return FAILED
@@ -279,7 +273,7 @@ class Autopilot:
 
     def _takeoff_to(self, altitude_m: float, t_s: float) -> None:
         if not self.armed:
-            self._fly([], None, t_s)
+            self.fly([], None, t_s)
             return
         p = self.position_m(t_s)
 
@@ -287,9 +281,9 @@ class Autopilot:
             if self.flavour.takeoff_mode is not None and self.mode.name == self.flavour.takeoff_mode:
                 self.mode = self.flavour.mode(self.flavour.guided_mode)
 
-        self._fly([(np.array([p[0], p[1], altitude_m]), self.settings.speed_m_s)], climbed, t_s)
+        self.fly([(np.array([p[0], p[1], altitude_m]), self.settings.speed_m_s)], climbed, t_s)
 
-    def _rtl_route(self, t_s: float) -> Route:
+    def rtl_route(self, t_s: float) -> Route:
         p = self.position_m(t_s)
         z = max(float(p[2]), self.settings.rtl_altitude_m)
         v = self.settings.speed_m_s
@@ -298,7 +292,7 @@ class Autopilot:
             route.append((np.array([0.0, 0.0, _LAND_SLOW_M]), v))
         return [*route, (np.zeros(3), min(v, self.settings.land_speed_m_s))]
 
-    def _land_route(self, t_s: float, xy: tuple[float, float] | None = None) -> Route:
+    def land_route(self, t_s: float, xy: tuple[float, float] | None = None) -> Route:
         """Fly to ``xy`` (default: stay), descend at cruise speed to ``_LAND_SLOW_M``, then at the landing speed."""
         p = self.position_m(t_s)
         x, y = (float(p[0]), float(p[1])) if xy is None else xy
@@ -308,176 +302,6 @@ class Autopilot:
             route.append((np.array([x, y, _LAND_SLOW_M]), v))
         route.append((np.array([x, y, 0.0]), min(v, self.settings.land_speed_m_s)))
         return route
-
-    # -- mission execution -----------------------------------------------------------------------------------
-    def _first_nav_command(self) -> int | None:
-        return next((it.command for it in self.store.items[self.store.first_index:] if it.is_nav), None)
-
-    def _pause_mission(self) -> None:
-        if self.mission_active:
-            self.mission_active = False
-            self.mission_state = M.MISSION_STATE_PAUSED
-
-    def enter_mission(self, t_s: float) -> None:
-        if not self.armed or not self.store.has_mission:
-            return
-        start = self.current if self.mission_state == M.MISSION_STATE_PAUSED else self.store.first_index
-        self.mission_active = True
-        self.mission_state = M.MISSION_STATE_ACTIVE
-        self._run_from(start, t_s)
-
-    def _set_current(self, seq: int) -> None:
-        if seq != self.current:
-            self.current = seq
-            self.send_mission_current()
-
-    def send_mission_current(self) -> None:
-        s = self.state()
-        self.send(self.mav.mission_current_encode(s.mission_seq, s.mission_total, s.mission_state, 0))
-
-    def _run_from(self, k: int, t_s: float) -> None:
-        items = self.store.items
-        k = max(k, self.store.first_index)
-        self._watch = (self.store.version, tuple(items[k:k + 4]))
-        while k < len(items):
-            item = items[k]
-            if item.is_nav:
-                if not self.armed:
-                    break
-                self._set_current(k)
-                self._active_item = item
-                self._begin_nav(k, item, t_s)
-                return
-            self._do_command(item, t_s)
-            self._mark_reached(k)
-            k += 1
-        self._mission_complete(t_s)
-
-    def _mission_complete(self, t_s: float) -> None:
-        self.mission_active = False
-        self.mission_state = M.MISSION_STATE_COMPLETE
-        self._active_item = None
-        if self.segment.t_end_s > t_s or self._route:
-            self._fly([], None, t_s)
-        self.send_mission_current()
-
-    def _mark_reached(self, k: int) -> None:
-        self.reached.append(k)
-        self.send(self.mav.mission_item_reached_encode(k))
-
-    def _nav_done(self, k: int) -> Callable[[float], None]:
-        def done(t_s: float) -> None:
-            self._mark_reached(k)
-            self._run_from(k + 1, t_s)
-        return done
-
-    def _item_target(self, item: MissionItem, t_s: float) -> FloatArray:
-        p = self.position_m(t_s)
-        if item.x == 0 and item.y == 0:
-            east, north = float(p[0]), float(p[1])
-        else:
-            east, north = self.nav_frame.to_local(item.x * 1e-7, item.y * 1e-7)
-        z = item.z - self.home[2] if item.frame in _ABSOLUTE_FRAMES else item.z
-        return np.array([east, north, float(p[2]) if item.z == 0 else z])
-
-    def _begin_nav(self, k: int, item: MissionItem, t_s: float) -> None:
-        cmd, v = item.command, self.settings.speed_m_s
-        done = self._nav_done(k)
-        if cmd == M.MAV_CMD_NAV_WAYPOINT:
-            target = self._item_target(item, t_s)
-            route: Route = [(target, v)]
-            if self.landed:
-                p = self.position_m(t_s)
-                route.insert(0, (np.array([p[0], p[1], target[2]]), v))
-            hold_s = max(float(item.param1), 0.0)
-            self._fly(route, (lambda t1: self._fly([], done, t1, wait_s=hold_s)) if hold_s > 0 else done, t_s)
-        elif cmd == M.MAV_CMD_NAV_TAKEOFF:
-            p = self.position_m(t_s)
-            altitude = item.z - self.home[2] if item.frame in _ABSOLUTE_FRAMES else item.z
-            route = [(np.array([p[0], p[1], altitude]), v)] if p[2] < altitude - 0.1 else []
-            self._fly(route, done, t_s)
-        elif cmd == M.MAV_CMD_NAV_LAND:
-            target = self._item_target(item, t_s)
-            xy = None if item.x == 0 and item.y == 0 else (float(target[0]), float(target[1]))
-            self._fly(self._land_route(t_s, xy), done, t_s)
-        elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            if self.flavour.name == "px4":
-                # PX4 hands the vehicle to its RTL mode: the mission is over.
-                self._mark_reached(k)
-                self._mission_complete(t_s)
-                self.set_mode(self.flavour.mode(self.flavour.rtl_mode), t_s)
-            else:
-                self._fly(self._rtl_route(t_s), done, t_s)
-        elif cmd == M.MAV_CMD_NAV_LOITER_UNLIM:
-            self._fly([], None, t_s)
-        elif cmd == M.MAV_CMD_NAV_LOITER_TIME:
-            self._fly([], lambda t1: self._fly([], done, t1, wait_s=max(float(item.param1), 0.0)), t_s)
-        else:
-            self.statustext(M.MAV_SEVERITY_WARNING, f"Skipping unsupported command {cmd}")
-            self._fly([], done, t_s)
-
-    def _do_command(self, item: MissionItem, t_s: float) -> None:
-        if item.command == M.MAV_CMD_DO_DIGICAM_CONTROL and item.x == 1:
-            self.capture(t_s)
-        elif item.command == M.MAV_CMD_IMAGE_START_CAPTURE:
-            self.capture(t_s)
-        elif item.command == M.MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0:
-            self.settings.speed_m_s = float(item.param2)
-
-    def set_mission_current(self, seq: int, t_s: float) -> int:
-        """DO_SET_MISSION_CURRENT / MISSION_SET_CURRENT: fly item ``seq`` now (in AUTO) or resume there later."""
-        if not self.store.first_index <= seq < len(self.store):
-            return FAILED
-        if self.mode.behaviour is Behaviour.MISSION and self.armed:
-            self.mission_active = True
-            self.mission_state = M.MISSION_STATE_ACTIVE
-            self.current = seq
-            self._run_from(seq, t_s)
-        else:
-            self.current = seq
-            self.mission_state = M.MISSION_STATE_PAUSED
-        self.send_mission_current()
-        return OK
-
-    def _watch_mission(self, t_s: float) -> None:
-        """ArduPilot's mission-change detector: restart the current command when the items around it change."""
-        if self.flavour.atomic_upload or not self.mission_active or self._watch[0] == self.store.version:
-            return
-        window = tuple(self.store.items[self.current:self.current + 4])
-        if window == self._watch[1]:
-            self._watch = (self.store.version, window)
-            return
-        if self.current < len(self.store):
-            self.statustext(M.MAV_SEVERITY_CRITICAL, "Auto mission changed, restarted command")
-            self._run_from(self.current, t_s)
-        else:
-            self.statustext(M.MAV_SEVERITY_CRITICAL, "Auto mission changed but failed to restart command")
-            self._watch = (self.store.version, window)
-
-    def _on_replaced(self, marked: int | None) -> None:
-        """PX4: a whole new mission has been switched in."""
-        t_s = self.t_s
-        if not self.mission_active:
-            self.current = marked if marked is not None else 0
-            self.mission_state = M.MISSION_STATE_PAUSED if marked is not None else M.MISSION_STATE_NOT_STARTED
-            self.send_mission_current()
-            return
-        if marked is not None:
-            self._run_from(marked, t_s)
-        elif self.current >= len(self.store):
-            self._mission_complete(t_s)
-        elif self.store.items[self.current] != self._active_item:
-            self._run_from(self.current, t_s)
-
-    def _may_clear(self) -> bool:
-        return self.flavour.atomic_upload or not self.mission_active
-
-    def _on_cleared(self) -> None:
-        if self.mission_active:
-            self._mission_complete(self.t_s)
-        self.current = self.store.first_index
-        self.mission_state = M.MISSION_STATE_NO_MISSION
-        self.send_mission_current()
 
     # -- camera ----------------------------------------------------------------------------------------------
     def capture(self, t_s: float) -> Capture:
@@ -521,9 +345,6 @@ class Autopilot:
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | self.mode.base_flags
         if self.armed:
             base |= M.MAV_MODE_FLAG_SAFETY_ARMED
-        # Without home on ArduPilot, so that the last item's seq equals total there.
-        total = len(self.store) - self.store.first_index
-        state = self.mission_state if self.store.has_mission else M.MISSION_STATE_NO_MISSION
         return VehicleState(
             t_s=t_s, time_unix_usec=round((self.epoch_unix_s + t_s) * 1e6), armed=self.armed, mode=self.mode.name,
             custom_mode=self.mode.custom_mode, base_mode=base,
@@ -534,5 +355,5 @@ class Autopilot:
             roll_rad=math.atan2(right, _GRAVITY_M_S2), pitch_rad=-math.atan2(forward, _GRAVITY_M_S2), yaw_rad=yaw,
             home=self.home, battery_remaining_pct=round(remaining * 100), battery_voltage_v=14.0 + 2.8 * remaining,
             battery_current_a=(18.0 if not self.landed else 2.0) if self.armed else 0.3,
-            battery_consumed_mah=self._consumed_mah, mission_seq=self.current, mission_total=total,
-            mission_state=state)
+            battery_consumed_mah=self._consumed_mah, mission_seq=self.mission.current,
+            mission_total=self.mission.total, mission_state=self.mission.reported_state)

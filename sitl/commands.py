@@ -78,8 +78,8 @@ class Dispatcher:
             self.ap.server.handle(msg, t_s)
         elif kind == "MISSION_SET_CURRENT":
             log.info("sitl: received %s", msg)
-            if self.ap.set_mission_current(msg.seq, t_s) != OK and self.ap.flavour.name == "px4":
-                self.ap.send_mission_current()
+            if self.ap.mission.set_current(msg.seq, t_s) != OK and self.ap.flavour.name == "px4":
+                self.ap.mission.send_current()
         elif kind == "SET_MODE":
             log.info("sitl: received %s", msg)
             mode = self.ap.flavour.mode_from_custom(msg.custom_mode)
@@ -130,12 +130,12 @@ class Dispatcher:
             if result != OK:
                 return result
             if ap.store.first_index < first < len(ap.store):
-                return ap.set_mission_current(first, t_s)
-            if not ap.mission_active:
-                ap.enter_mission(t_s)
+                return ap.mission.set_current(first, t_s)
+            if not ap.mission.active:
+                ap.mission.enter(t_s)
             return OK
         if c == M.MAV_CMD_DO_SET_MISSION_CURRENT:
-            return ap.set_mission_current(_int(p[0], -1), t_s)
+            return ap.mission.set_current(_int(p[0], -1), t_s)
         if c == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return ap.set_mode(ap.flavour.mode(ap.flavour.rtl_mode), t_s)
         if c == M.MAV_CMD_NAV_LAND:

@@ -310,7 +310,7 @@ class Sitl:
     @property
     def reached(self) -> list[int]:
         with self._lock:
-            return list(self.autopilot.reached)
+            return list(self.autopilot.mission.reached)
 
     @property
     def frames_dir(self) -> Path | None:
