@@ -75,10 +75,6 @@ class Link:
         host = "127.0.0.1" if self.host in ("0.0.0.0", "") else self.host
         return {"udpin": "udpout", "udpout": "udpin", "tcpin": "tcp"}[self.kind] + f":{host}:{self.port}"
 
-    @property
-    def peer_count(self) -> int:
-        return len(self._tcp_clients) if self.kind == "tcpin" else len(self._udp_peers)
-
     def poll(self, timeout_s: float) -> list[mavlink.MAVLink_message]:
         """Wait up to ``timeout_s`` for traffic, then return every complete message that has arrived."""
         sockets = [self._sock, *self._tcp_clients]

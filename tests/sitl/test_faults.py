@@ -54,6 +54,7 @@ def test_duplication_delivers_messages_twice(make_sitl) -> None:
                                  0, 0, 0, 0, 0, 0)
     acks = [m for m in client.collect(0.3) if m.get_type() == "COMMAND_ACK"]
     assert len(acks) == 4  # the command arrived twice, each ACK went out twice
+    assert sim.faults.messages_duplicated >= 2 * len(counts)
 
 
 def test_link_drop_silences_the_link_for_its_duration(make_sitl) -> None:

@@ -243,3 +243,15 @@ def test_udpout_endpoint_sends_to_a_listening_client() -> None:
     finally:
         client.close()
         sim.stop()
+
+
+def test_every_udp_client_gets_the_traffic(make_sitl) -> None:
+    """A companion and a GCS on one UDP port (as in ``companion --sitl``) both see the vehicle."""
+    sim, companion = make_sitl(flavour="px4")
+    gcs = Client(sim.endpoint, system_id=254, component_id=190)
+    try:
+        assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == 0
+        assert companion.wait("AUTOPILOT_VERSION", 2.0) is not None  # broadcast to every peer
+        assert gcs.wait("HEARTBEAT", 2.0) is not None and companion.wait("HEARTBEAT", 2.0) is not None
+    finally:
+        gcs.close()
