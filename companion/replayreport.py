@@ -218,13 +218,14 @@ def budget_figure(rebuilt: Replay) -> Figure:
     return fig
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
+    """``value`` with non-finite floats as ``None`` (JSON has no NaN) and tuples as lists."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     return value
 
 
@@ -290,7 +291,7 @@ def write_report(rebuilt: Replay, out: Path) -> dict[str, Any]:
         "steps": [{"index": s.index, "elapsed_s": s.elapsed_s, "pose_m": s.pose_m, "roi_trace": s.roi_trace,
                    "roi_rmse": s.roi_rmse} for s in rebuilt.steps],
     }
-    (out / "report.json").write_text(json.dumps(_json_safe(report), indent=1, allow_nan=False) + "\n",
+    (out / "report.json").write_text(json.dumps(json_safe(report), indent=1, allow_nan=False) + "\n",
                                      encoding="utf-8")
     (out / "report.md").write_text(report_markdown(rebuilt, figures) + "\n", encoding="utf-8")
     return report

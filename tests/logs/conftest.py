@@ -46,3 +46,16 @@ def field_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def missions(tmp_path_factory: pytest.TempPathFactory, field_file: Path) -> list[Flown]:
     """Two missions over the same field with different seeds (noise, planner)."""
     return [fly_mission(tmp_path_factory.mktemp(f"sitl{seed}"), field_file, seed) for seed in (1, 2)]
+
+
+@pytest.fixture(scope="session")
+def tiny_model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained network small enough that the search, not convolutions, dominates."""
+    from planning.alphazero.model import new_model, save_model
+    from planning.alphazero.network import Architecture
+    from planning.problem import PlanningProblem
+
+    path = tmp_path_factory.mktemp("model") / "tiny.pt"
+    architecture = Architecture(channels=8, blocks=2, pooling_every=1, pooled_channels=4, head_channels=4)
+    save_model(new_model(PlanningProblem.from_preset(PRESET), architecture, seed=3), path)
+    return path

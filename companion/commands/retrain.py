@@ -1,0 +1,119 @@
+"""``companion retrain``: fine-tune the learned planner on worlds made from mission logs.
+
+    companion retrain --logs DIR [DIR ...] [--model IN] --out OUT [--iterations N] [--holdout K]
+                      [--worlds W] [--mix F] [--episodes E] [--config FILE] [--force]
+
+Each ``DIR`` is a mission directory or a state directory (all its missions are used); all logs must map the
+same grid and altitudes. For each mission: an ML-II refit of the GP hyperparameters on its images (printed and
+reported), ``W`` training worlds (its posterior mean and perturbations) and ``K`` held-out worlds. ``N``
+iterations of self-play on a mix of log worlds (share ``F``) and random fields, then the paired comparison of
+the network before and after on the held-out worlds (see :mod:`planning.alphazero.logworlds`).
+
+``OUT`` receives ``report.json`` and ``report.png`` always, and ``model.pt`` only if the fine-tuned network is
+not worse (mean final ROI uncertainty over the held-out worlds did not grow), or with ``--force``. ``--model``
+defaults to the shipped model. ``--config FILE`` (YAML) holds :class:`planning.alphazero.train.TrainConfig`
+keys (``simulations``, ``learning_rate``, ``episode: {max_steps: …}``, …); ``--workers`` and ``--seed`` override it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--logs", nargs="+", required=True, type=Path, help="mission or state directories")
+    parser.add_argument("--model", type=Path, help="model to fine-tune (default: the shipped model)")
+    parser.add_argument("--out", type=Path, required=True, help="directory for model.pt, report.json, report.png")
+    parser.add_argument("--iterations", type=int, default=4, help="fine-tuning iterations (default 4)")
+    parser.add_argument("--holdout", type=int, default=2, help="held-out worlds per mission (default 2)")
+    parser.add_argument("--worlds", type=int, default=8,
+                        help="training worlds per mission: its posterior mean and perturbations (default 8)")
+    parser.add_argument("--mix", type=float, default=0.5,
+                        help="share of self-play episodes on log worlds, the rest on random fields (default 0.5)")
+    parser.add_argument("--episodes", type=int, default=16, help="self-play episodes per iteration (default 16)")
+    parser.add_argument("--perturbation-scale", type=float, default=1.0,
+                        help="perturbations in posterior standard deviations (default 1)")
+    parser.add_argument("--eval-simulations", type=int,
+                        help="search simulations per step in the comparison (default: the missions' setting)")
+    parser.add_argument("--config", type=Path, help="YAML with TrainConfig keys")
+    parser.add_argument("--workers", type=int, help="self-play processes (overrides the config)")
+    parser.add_argument("--seed", type=int, help="seed (overrides the config)")
+    parser.add_argument("--force", action="store_true", help="write the model even if it is worse")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _fail(message: str) -> int:
+    print(f"companion retrain: {message}", file=sys.stderr)
+    return 2
+
+
+def _recipe(args: argparse.Namespace) -> Any:
+    import yaml
+
+    from planning.alphazero.train import TrainConfig
+    from planning.config import replace_from_mapping
+
+    data: Any = {}
+    if args.config is not None:
+        try:
+            data = yaml.safe_load(args.config.read_text(encoding="utf-8")) or {}
+        except OSError as exc:
+            raise ValueError(f"config file {args.config}: cannot be read ({exc.strerror})") from None
+        except yaml.YAMLError as exc:
+            raise ValueError(f"config file {args.config}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"config file {args.config}: must be a mapping of TrainConfig keys")
+    overrides = {k: v for k, v in (("workers", args.workers), ("seed", args.seed)) if v is not None}
+    return replace_from_mapping(TrainConfig(), {**data, **overrides}, path="train")
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.missionlog import LogError
+    from companion.replayreport import json_safe
+    from companion.retrain import RetrainError, report_figure, retrain
+    from planning.alphazero.logworlds import FinetuneConfig, WorldConfig
+    from planning.config import ConfigError, to_mapping
+
+    if args.eval_simulations is not None and args.eval_simulations < 1:
+        return _fail(f"--eval-simulations must be ≥ 1, got {args.eval_simulations}")
+    try:
+        recipe = _recipe(args)
+        finetune = FinetuneConfig(iterations=args.iterations, episodes=args.episodes, log_share=args.mix)
+        worlds = WorldConfig(worlds=args.worlds, holdout=args.holdout, perturbation_scale=args.perturbation_scale)
+    except ConfigError as exc:
+        # Flags map onto config keys: name the flag the user typed.
+        flags = {"iterations": "--iterations", "episodes": "--episodes", "log_share": "--mix",
+                 "worlds": "--worlds", "holdout": "--holdout", "perturbation_scale": "--perturbation-scale"}
+        return _fail(f"{flags[exc.key]} {exc.problem}" if exc.key in flags else str(exc))
+    except ValueError as exc:
+        return _fail(str(exc))
+    say = (lambda _line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    try:
+        outcome = retrain(args.logs, args.out, model_path=args.model, recipe=recipe, finetune=finetune,
+                          world_config=worlds, eval_simulations=args.eval_simulations, force=args.force, log=say)
+    except (LogError, RetrainError, ConfigError) as exc:
+        return _fail(str(exc))
+    except OSError as exc:
+        return _fail(f"--out {args.out}: {exc.strerror}")
+    report = outcome.report
+    report["command"] = {"argv": sys.argv[1:], "train_config": to_mapping(recipe)}
+    (args.out / "report.json").write_text(json.dumps(json_safe(report), indent=1, allow_nan=False) + "\n",
+                                          encoding="utf-8")
+    report_figure(outcome).savefig(args.out / "report.png", dpi=110)
+    for warning in report["warnings"]:
+        print(f"companion retrain: warning: {warning}", file=sys.stderr)
+    paired = report["evaluation"]["paired"]
+    t, e = paired["roi_trace"], paired["roi_rmse"]
+    print(f"held-out worlds: {t['worlds']} (paired)")
+    print(f"{'':<22}{'before':>10}{'after':>10}{'after − before':>18}")
+    print(f"{'final ROI uncertainty':<22}{t['before']:>10.2f}{t['after']:>10.2f}"
+          f"{t['difference_mean']:>+12.2f} ± {t['difference_std']:.2f}")
+    print(f"{'final ROI RMSE':<22}{e['before']:>10.4f}{e['after']:>10.4f}"
+          f"{e['difference_mean']:>+12.4f} ± {e['difference_std']:.4f}")
+    print(f"model: {report['decision']}" + (f" → {report['model_out']}" if report["model_out"] else ""))
+    print(f"wrote {args.out}/report.json, report.png")
+    return 0

@@ -1,0 +1,195 @@
+"""``companion retrain``: ML-II from logged images, worlds from logs, the mix, the decision, errors, a smoke run."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.cli import main
+from companion.missionlog import MissionLogWriter, read_log
+from companion.retrain import decide, read_missions
+from mapping import CameraModel, GPParams, Grid, fit_hyperparameters, prior_covariance
+from planning.alphazero.logworlds import (
+    FinetuneConfig,
+    WorldConfig,
+    episode_truths,
+    mission_worlds,
+    observations,
+)
+from planning.alphazero.model import load_model
+from tests.logs.conftest import Flown
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def write_log(directory: Path, grid: Grid, truth: np.ndarray, poses: list[tuple[float, float, float]],
+              rng: np.random.Generator, version: int | None = None) -> Path:
+    """A mission log as the service writes it (header, one ``measurement`` record per image, ``end``)."""
+    header = {"config": {"problem": {}}, "planner": "greedy",
+              "grid": {"rows": grid.rows, "cols": grid.cols, "resolution_m": grid.resolution_m},
+              "gp": {"variance": 1.82, "lengthscale_m": 3.67, "mean": 0.5}}
+    if version is not None:
+        header["version"] = version
+    camera = CameraModel()
+    with MissionLogWriter(directory, header, fsync=False) as w:
+        for pose in poses:
+            m = camera.measurement_model(grid, *pose)
+            w.append("measurement", {"pose_m": list(pose), "cells": m.cells, "h": m.h, "z": m.simulate(truth, rng),
+                                     "noise_variance": m.noise_variance, "altitude_m": m.altitude_m})
+        w.append("end", {"reason": "test"})
+    return directory
+
+
+def test_ml2_fit_on_logged_images_recovers_known_hyperparameters_within_15_percent(tmp_path: Path) -> None:
+    """Six missions over six GP draws (σ² 0.5, ℓ 4 m), each a 4 × 4 survey at 8 m and four images between its
+    lines (cells seen twice tell noise from signal), through the camera model and the mission log; the images of
+    each log form one dataset of the joint ML-II fit."""
+    rng = np.random.default_rng(5)
+    grid = Grid(15, 15, 2.5)
+    variance, lengthscale_m = 0.5, 4.0
+    chol = np.linalg.cholesky(prior_covariance(grid, GPParams(variance, lengthscale_m)) + 1e-10 * np.eye(225))
+    poses = [(x, y, 8.0) for y in (5.0, 15.0, 25.0, 33.75) for x in (5.0, 15.0, 25.0, 33.75)]
+    poses += [(10.0, 10.0, 8.0), (20.0, 20.0, 8.0), (30.0, 30.0, 8.0), (10.0, 30.0, 8.0)]
+    for k in range(6):
+        write_log(tmp_path / f"m{k}", grid, 0.5 + chol @ rng.standard_normal(225), poses, rng)
+    missions, warnings = read_missions([tmp_path / f"m{k}" for k in range(6)])
+    assert len(missions) == 6 and warnings == []
+    data = [observations(m.data.models, m.data.values) for m in missions]
+    assert all(d.h.shape == (len(d.z), 225) and len(d.z) == 289 for d in data)
+    fit = fit_hyperparameters(grid, data, rng=np.random.default_rng(0), restarts=1)
+    assert fit.variance == pytest.approx(variance, rel=0.15)
+    assert fit.lengthscale_m == pytest.approx(lengthscale_m, rel=0.15)
+    assert fit.noise_variance == pytest.approx(CameraModel().noise_variance(8.0), rel=0.15)
+    assert fit.mean == pytest.approx(0.5, abs=0.15)
+
+
+def test_observations_stack_images_over_the_union_of_their_cells() -> None:
+    grid = Grid(10, 10, 4.0)
+    camera = CameraModel()
+    a, b = camera.measurement_model(grid, 6, 6, 8), camera.measurement_model(grid, 14, 6, 14)
+    truth = np.random.default_rng(0).random(100)
+    obs = observations([a, b], [a.simulate(truth, None), b.simulate(truth, None)])
+    assert np.array_equal(obs.cells, np.union1d(a.cells, b.cells))
+    dense = np.zeros((len(obs.z), 100))
+    dense[:, obs.cells] = obs.h
+    np.testing.assert_allclose(dense @ truth, obs.z, rtol=0, atol=1e-12)
+
+
+def test_worlds_are_the_logged_mean_and_perturbations_tied_to_the_measurements(missions: list[Flown]) -> None:
+    (mission,), _ = read_missions([missions[0].directory])
+    grid = mission.problem.grid
+    worlds = mission_worlds(grid, mission.data, mission.problem.gp, WorldConfig(worlds=40, holdout=3), 7, 0)
+    assert worlds.train.shape == (40, grid.n_cells) and worlds.holdout.shape == (3, grid.n_cells)
+    np.testing.assert_array_equal(worlds.train[0], np.clip(missions[0].belief.mean, 0.0, 1.0))
+    assert worlds.train.min() >= 0.0 and worlds.train.max() <= 1.0
+    assert not np.isclose(worlds.holdout[:, None, :], worlds.train[None, 1:, :]).all(axis=2).any()
+    seen = np.unique(np.concatenate([m.cells for m in mission.data.models]))
+    unseen = np.setdiff1d(np.arange(grid.n_cells), seen)
+    assert unseen.size > 0
+    spread = np.abs(worlds.train[1:] - worlds.train[0]).mean(axis=0)
+    assert spread[unseen].mean() > 1.5 * spread[seen].mean()  # perturbed most where nobody looked
+    again = mission_worlds(grid, mission.data, mission.problem.gp, WorldConfig(worlds=40, holdout=3), 7, 0)
+    np.testing.assert_array_equal(again.holdout, worlds.holdout)
+    assert 0.0 < worlds.fitted.variance and 0.0 < worlds.fitted.lengthscale_m
+
+
+def test_episode_mix_takes_log_worlds_in_turn_and_random_fields_for_the_rest() -> None:
+    worlds = np.arange(3 * 4, dtype=np.float64).reshape(3, 4)
+    config = FinetuneConfig(episodes=8, log_share=0.25)
+    first, second = episode_truths(worlds, config, 0), episode_truths(worlds, config, 1)
+    assert [t is None for t in first] == [False, False] + [True] * 6
+    assert [float(t[0]) for t in first[:2] + second[:2] if t is not None] == [0.0, 4.0, 8.0, 0.0]
+    assert all(t is None for t in episode_truths(worlds, FinetuneConfig(episodes=4, log_share=0.0), 0))
+
+
+def test_self_play_flies_the_given_world(tiny_model_file: Path) -> None:
+    from planning.alphazero.features import FeatureEncoder
+    from planning.alphazero.inference import make_evaluator
+    from planning.alphazero.search import SearchConfig, TreeSearch
+    from planning.alphazero.selfplay import EpisodeConfig, play_episode
+    from planning.problem import PlanningProblem
+
+    problem = PlanningProblem.from_preset("ablation")
+    model = load_model(tiny_model_file)
+    encoder = FeatureEncoder(problem, model.config.architecture.encoding)
+    search = TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
+                        SearchConfig(simulations=2, training=True))
+    config = EpisodeConfig(max_steps=2, prior_perturbation=0.0)
+    low = play_episode(problem, search, config, np.random.default_rng(0), np.full(100, 0.1))
+    high = play_episode(problem, search, config, np.random.default_rng(0), np.full(100, 0.9))
+    assert low.initial_roi_trace == 0.0  # nothing reaches the ROI threshold in that world
+    assert high.initial_roi_trace == pytest.approx(100 * 1.82)
+
+
+def test_decision_keeps_a_worse_model_only_when_forced() -> None:
+    assert decide(True, False) == (True, "written")
+    write, why = decide(False, False)
+    assert not write and "worse" in why and "--force" in why
+    assert decide(False, True)[0] is True
+
+
+def _fail(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("companion retrain: ")
+    return err
+
+
+def test_wrong_geometry_and_version_are_one_line_errors_naming_the_log(
+        missions: list[Flown], tiny_model_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rng = np.random.default_rng(0)
+    small = Grid(6, 5, 2.0)
+    poses = [(3.0, 3.0, 8.0), (6.0, 7.0, 8.0), (4.0, 9.0, 8.0)]
+    other = write_log(tmp_path / "other-map", small, rng.random(30), poses, rng)
+    base = ["retrain", "--model", str(tiny_model_file), "--out", str(tmp_path / "out"), "--logs"]
+    err = _fail([*base, str(missions[0].directory), str(other)], capsys)
+    assert str(other) in err and "6×5 grid of 2 m cells" in err and "one map geometry" in err
+    newer = write_log(tmp_path / "newer", small, rng.random(30), poses, rng, version=99)
+    err = _fail([*base, str(newer)], capsys)
+    assert str(newer) in err and "version 99" in err
+    older = write_log(tmp_path / "older", small, rng.random(30), poses, rng, version=0)
+    err = _fail([*base, str(older)], capsys)
+    assert str(older) in err and "format version 0" in err
+    err = _fail([*base, str(tmp_path / "nowhere")], capsys)
+    assert "does not exist" in err
+    assert "--mix must be ≤ 1" in _fail([*base, str(older), "--mix", "1.5"], capsys)
+    assert not (tmp_path / "out" / "model.pt").exists()
+
+
+def test_retrain_smoke_run_in_a_subprocess(missions: list[Flown], tiny_model_file: Path, tmp_path: Path) -> None:
+    config = tmp_path / "tiny.yaml"
+    config.write_text("simulations: 3\nbatch_size: 16\nepisode: {max_steps: 5}\n")
+    out = tmp_path / "retrained"
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "companion.cli", "retrain", "--logs", *(str(m.directory) for m in missions),
+           "--model", str(tiny_model_file), "--out", str(out), "--iterations", "1", "--episodes", "4",
+           "--worlds", "3", "--holdout", "1", "--mix", "0.5", "--eval-simulations", "3", "--workers", "1",
+           "--config", str(config), "--force"]
+    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "final ROI uncertainty" in done.stdout and "ML-II fit" in done.stderr
+    model = load_model(out / "model.pt")
+    assert model.provenance["iterations_done"] == 1
+    assert model.provenance["retrained"][-1]["logs"] == [str(m.directory) for m in missions]
+    report = json.loads((out / "report.json").read_text())
+    assert [m["log"] for m in report["missions"]] == [str(m.directory) for m in missions]
+    for m, flown in zip(report["missions"], missions, strict=True):
+        assert m["images"] == flown.summary["measurements"]
+        assert all(math.isfinite(m["fit"][k]) and m["fit"][k] > 0 for k in ("variance", "lengthscale_m"))
+    evaluation = report["evaluation"]
+    assert evaluation["worlds"] == 2 and len(evaluation["per_world"]) == 2
+    paired = evaluation["paired"]["roi_trace"]
+    assert paired["difference_mean"] == pytest.approx(paired["after"] - paired["before"])
+    assert set(evaluation["summary"]) == {"before", "after"}
+    assert report["finetune"]["iterations_log"][0]["log_episodes"] == 2
+    assert report["model_out"] == str(out / "model.pt") and report["decision"].startswith("written")
+    assert (out / "report.png").stat().st_size > 20_000
+    assert not list(out.glob(".candidate-*"))
+    assert read_log(missions[0].directory).finished  # the logs are read, never written
