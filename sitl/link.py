@@ -9,8 +9,9 @@ Endpoints use pymavlink's spelling, seen from the vehicle:
 - ``tcpin:HOST:PORT``: TCP server (like ArduPilot SITL's 5760), any number of clients, each sees all traffic.
   Clients connect with ``tcp:HOST:PORT``.
 
-Incoming bytes are parsed per peer with pymavlink's MAVLink 2 parser (``ardupilotmega`` dialect); garbage is
-skipped. Outgoing messages are packed once and written to every peer.
+Incoming bytes are parsed per peer with pymavlink's MAVLink 2 parser (``ardupilotmega`` dialect); garbage, and
+with a signing key unsigned or badly signed messages, are skipped. Outgoing messages are packed once and written
+to every peer.
 """
 
 from __future__ import annotations
@@ -39,17 +40,21 @@ def parse_endpoint(endpoint: str) -> tuple[str, str, int]:
     return kind, host, port
 
 
-def _parser() -> mavlink.MAVLink:
+def _parser(signing_key: bytes | None) -> mavlink.MAVLink:
     p = mavlink.MAVLink(None)
     p.robust_parsing = True
+    if signing_key is not None:
+        p.signing.secret_key = signing_key
+        p.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS
     return p
 
 
 class Link:
     """One endpoint with any number of peers. Not thread-safe: the simulation thread owns it."""
 
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str, signing_key: bytes | None = None) -> None:
         self.kind, host, port = parse_endpoint(endpoint)
+        self._signing_key = signing_key
         self._parsers: dict[object, mavlink.MAVLink] = {}
         self._udp_peers: list[tuple[str, int]] = []
         self._tcp_clients: list[socket.socket] = []
@@ -119,7 +124,7 @@ class Link:
         client.settimeout(1.0)
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._tcp_clients.append(client)
-        self._parsers[client] = _parser()
+        self._parsers[client] = _parser(self._signing_key)
 
     def _close_client(self, client: socket.socket) -> None:
         self._tcp_clients.remove(client)
@@ -147,7 +152,9 @@ class Link:
             self._decode(peer, data, out)
 
     def _decode(self, peer: object, data: bytes, out: list[mavlink.MAVLink_message]) -> None:
-        parser = self._parsers.setdefault(peer, _parser())
+        parser = self._parsers.get(peer)
+        if parser is None:
+            parser = self._parsers[peer] = _parser(self._signing_key)
         try:
             messages = parser.parse_buffer(data) or []
         except mavlink.MAVError:

@@ -42,6 +42,7 @@ _MIN_SLEEP_S = 0.002
 """Shortest wait between loop iterations: at high speed-ups several steps run per wake-up."""
 _MAX_LAG_S = 0.5
 """Wall-clock lag after which the pacing is re-anchored instead of catching up."""
+_SIGNING_EPOCH_UNIX_S = 1420070400.0
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,9 @@ class SitlConfig:
     epoch_unix_s: float | None = None
     step_s: float = 0.02
     faults: FaultConfig = field(default_factory=FaultConfig)
+    signing_key: bytes | None = None
+    """MAVLink 2 signing (32-byte key): outgoing messages are signed, incoming ones without a valid signature are
+    dropped (RADIO_STATUS excepted, as ArduPilot does). ``None``: no signing, signed messages are accepted."""
 
     def __post_init__(self) -> None:
         flavour_named(self.flavour)
@@ -106,6 +110,8 @@ class SitlConfig:
         if self.image_px < 1:
             raise ValueError(f"sitl: image_px must be ≥ 1, got {self.image_px!r}")
         Grid(self.grid_rows, self.grid_cols, self.resolution_m)
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError(f"sitl: signing_key must be 32 bytes, got {len(self.signing_key)}")
 
 
 class _Outbox:
@@ -140,12 +146,17 @@ class Sitl:
         self.faults = Faults(config.faults, np.random.default_rng(fault_seq))
         self._outbox = _Outbox()
         self.mav = mavlink.MAVLink(self._outbox, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        epoch = config.epoch_unix_s if config.epoch_unix_s is not None else float(round(time.time()))
+        if config.signing_key is not None:
+            self.mav.signing.secret_key = config.signing_key
+            self.mav.signing.sign_outgoing = True
+            # Signing timestamps count 10 µs units since 2015-01-01 and must grow per stream.
+            self.mav.signing.timestamp = max(0, round((epoch - _SIGNING_EPOCH_UNIX_S) * 1e5))
         camera = Camera(self.grid, self.map_frame, self.truth, config.camera, config.image_px, config.image_px,
                         config.frames_dir, np.random.default_rng(camera_seq))
         settings = Settings(config.speed_m_s, config.acceleration_m_s2, self.flavour.rtl_altitude_m,
                             self.flavour.land_speed_m_s,
                             self.flavour.takeoff_altitude_m, config.auto_disarm_s)
-        epoch = config.epoch_unix_s if config.epoch_unix_s is not None else float(round(time.time()))
         self.autopilot = Autopilot(self.flavour, config.home, settings, camera, self.faults, self.mav,
                                    self.mav.send, config.gps_fix_delay_s, epoch)
         self.streams = Streams(self.flavour, config.step_s)
@@ -159,6 +170,7 @@ class Sitl:
         self._in_queue: list[tuple[float, int, mavlink.MAVLink_message]] = []
         self._out_queue: list[tuple[float, int, bytes]] = []
         self.steps = 0
+        self.error: Exception | None = None
         self.messages_received = 0
         self.messages_sent = 0
 
@@ -166,7 +178,7 @@ class Sitl:
     def open(self) -> str:
         """Bind the link (once) and return the connection string a client uses."""
         if self._link is None:
-            self._link = Link(self.config.endpoint)
+            self._link = Link(self.config.endpoint, self.config.signing_key)
             log.info("sitl: %s vehicle on %s (clients: %s), speed-up %g", self.flavour.name, self.config.endpoint,
                      self._link.client_endpoint, self.config.speedup)
         return self._link.client_endpoint
@@ -204,7 +216,17 @@ class Sitl:
         self.stop()
 
     def serve(self) -> None:
-        """Run the simulation loop in the calling thread until :meth:`stop` (or KeyboardInterrupt)."""
+        """Run the simulation loop in the calling thread until :meth:`stop` (or KeyboardInterrupt).
+
+        An unexpected error ends the loop; it is logged and kept in :attr:`error`.
+        """
+        try:
+            self._serve()
+        except Exception as exc:  # noqa: BLE001 - reported, then the vehicle is gone like a crashed autopilot
+            self.error = exc
+            log.exception("sitl: the simulation stopped on an error")
+
+    def _serve(self) -> None:
         self.open()
         link = self._link
         assert link is not None

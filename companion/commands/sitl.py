@@ -71,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="loss=PCT, latency=S, duplicate=PCT, drop=AT:DURATION, mode-change=AT, "
                              "reject-upload[=N], lose-final-ack[=N], gps-glitch=AT:DURATION:NORTH:EAST "
                              "(repeatable; times in simulation seconds)")
+    parser.add_argument("--signing-key", default=None, metavar="FILE",
+                        help="MAVLink 2 signing: a file with the 32-byte key as 64 hex digits, or a passphrase "
+                             "(its SHA-256 is the key, as MAVProxy's); unsigned incoming messages are dropped")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after this many simulation seconds")
     parser.add_argument("--quiet", action="store_true", help="log warnings only")
@@ -90,6 +93,14 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
     if args.home is not None:
         lat, lon, alt = _floats(args.home, 3, "--home")
         config = replace(config, home=(lat, lon, alt))
+    if args.signing_key is not None:
+        from companion.link import load_signing_key
+
+        try:
+            key = load_signing_key(args.signing_key)
+        except OSError as exc:
+            raise ValueError(f"--signing-key {args.signing_key}: cannot be read ({exc.strerror})") from None
+        config = replace(config, signing_key=key)
     if args.origin is not None:
         lat, lon = _floats(args.origin, 2, "--origin")
         config = replace(config, map_origin=(lat, lon))

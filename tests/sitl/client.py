@@ -65,9 +65,12 @@ def survey(flavour: str, home: tuple[float, float, float], points_enu: Sequence[
 class Client:
     """A GCS-like pymavlink client that records every message it receives."""
 
-    def __init__(self, endpoint: str, system_id: int = 255, component_id: int = 190) -> None:
+    def __init__(self, endpoint: str, system_id: int = 255, component_id: int = 190,
+                 signing_key: bytes | None = None) -> None:
         self.conn = mavutil.mavlink_connection(endpoint, source_system=system_id, source_component=component_id,
                                                dialect="ardupilotmega")
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
         self.log: list[mavlink.MAVLink_message] = []
         self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         hb = self.wait("HEARTBEAT", 5.0)

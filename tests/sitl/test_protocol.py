@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl import Sitl, SitlConfig
 from sitl.flavours import px4_custom_mode
@@ -255,3 +256,23 @@ def test_every_udp_client_gets_the_traffic(make_sitl) -> None:
         assert gcs.wait("HEARTBEAT", 2.0) is not None and companion.wait("HEARTBEAT", 2.0) is not None
     finally:
         gcs.close()
+
+
+def test_signing_accepts_only_signed_messages() -> None:
+    key = bytes(range(32))
+    sim = Sitl(SitlConfig(speedup=20, signing_key=key, gps_fix_delay_s=0.0))
+    signed = Client(sim.start(), signing_key=key)
+    unsigned = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert signed.heartbeat.get_signed()
+        assert signed.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == 0
+        gcs = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)
+        arm = gcs.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs)
+        unsigned.sendto(arm, ("127.0.0.1", int(sim.endpoint.rsplit(":", 1)[1])))
+        signed.collect(0.3)
+        assert not sim.state().armed  # the unsigned command was dropped, not refused
+        assert not [m for m in signed.log if m.get_type() == "COMMAND_ACK" and m.command == 400]
+    finally:
+        unsigned.close()
+        signed.close()
+        sim.stop()
