@@ -276,3 +276,18 @@ def test_signing_accepts_only_signed_messages() -> None:
         unsigned.close()
         signed.close()
         sim.stop()
+
+
+def test_legacy_float_mission_items_are_accepted(make_sitl) -> None:
+    sim, client = make_sitl(flavour="ardupilot")
+    items = survey("ardupilot", sim.config.home, [(5.0, 5.0, 8.0)])
+    client.mav.mission_count_send(1, 1, len(items), 0)
+    while (msg := client.wait(("MISSION_REQUEST", "MISSION_ACK"), 2.0)) is not None and msg.get_type() != "MISSION_ACK":
+        it = items[msg.seq]
+        scale = 1e-7 if it.frame != M.MAV_FRAME_MISSION else 1.0
+        frame = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT}.get(it.frame, it.frame)
+        client.mav.mission_item_send(1, 1, msg.seq, frame, it.command, 0, 1, *it.params, it.x * scale,
+                                     it.y * scale, it.z, 0)
+    assert msg is not None and msg.type == M.MAV_MISSION_ACCEPTED
+    down = client.download()
+    assert down[2].x == pytest.approx(items[2].x, abs=50) and down[3].x == 1  # DO_DIGICAM param5 stays 1
