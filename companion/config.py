@@ -127,9 +127,13 @@ class PlannerConfig:
     """The planner's own keys (see ``companion evaluate``'s planner settings); ``null``: its defaults."""
     seed: int = 0
     """Seed of the planner's random generator."""
+    isolation: Literal["process", "thread"] = "process"
+    """Run the planner in a worker process (default: it never slows the MAVLink loop down, see
+    :mod:`companion.planner_host`) or in a thread of the service."""
     queue_depth: int = setting(1, ge=1, le=5)
-    """Waypoints kept queued beyond the one being flown to. Planning runs while the vehicle flies them, so
-    the vehicle only waits when planning takes longer than the queued legs."""
+    """Waypoints kept queued beyond the one being flown to (at least 2 on ArduPilot, see
+    :mod:`companion.profiles`). Planning runs while the vehicle flies them, so the vehicle only waits when
+    planning takes longer than the queued legs."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -154,6 +158,10 @@ class MissionConfig:
 
     end_action: Literal["RTL", "LAND", "LOITER"] = "RTL"
     """The last item of every uploaded mission, and the command sent when the budget is spent."""
+    hold_s: float = setting(10.0, ge=0.0, le=600.0)
+    """Every mission ends with a NAV_LOITER_TIME of this long at its last waypoint before the end action: a
+    vehicle whose next waypoint is late waits there instead of starting the end action; a vehicle whose
+    companion is gone longer carries on with the end action by itself. 0: no hold (seconds)."""
     reserve_s: float = setting(0.0, ge=0.0)
     """Seconds of ``problem.budget_s`` held back from planning (e.g. to fly home when the budget is the
     vehicle's whole endurance)."""

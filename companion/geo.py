@@ -25,6 +25,7 @@ MAV_FRAME_MISSION = 2
 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 MAV_CMD_NAV_WAYPOINT = 16
 MAV_CMD_NAV_LOITER_UNLIM = 17
+MAV_CMD_NAV_LOITER_TIME = 19
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
@@ -177,6 +178,13 @@ def takeoff_item(area: MissionArea, position_m: Position) -> MissionItem:
     """``NAV_TAKEOFF`` to the altitude of ``position_m`` above the given position."""
     lat, lon, alt = area.to_geodetic(position_m)
     return MissionItem(MAV_CMD_NAV_TAKEOFF, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                       x=round(lat * 1e7), y=round(lon * 1e7), z=round(alt, 3))
+
+
+def hold_item(area: MissionArea, position_m: Position, hold_s: float) -> MissionItem:
+    """``NAV_LOITER_TIME`` of ``hold_s`` seconds at ``position_m``."""
+    lat, lon, alt = area.to_geodetic(position_m)
+    return MissionItem(MAV_CMD_NAV_LOITER_TIME, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, param1=hold_s,
                        x=round(lat * 1e7), y=round(lon * 1e7), z=round(alt, 3))
 
 

@@ -41,6 +41,7 @@ MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
 _COMMAND_MESSAGES = frozenset({75, 76})  # COMMAND_INT, COMMAND_LONG
 _READ_CHUNK = 4096
+_MAX_READS = 256
 
 
 def load_signing_key(path: str | Path) -> bytes:
@@ -57,15 +58,19 @@ def load_signing_key(path: str | Path) -> bytes:
 
 
 class Tlog:
-    """Append-only ``.tlog`` writer (unbuffered: what was written survives the process being killed)."""
+    """Append-only ``.tlog`` writer, buffered and flushed by :meth:`flush` (the service calls it a few times a
+    second): a write syscall per message would hand the interpreter lock to the planner thread each time."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._file = open(path, "ab", buffering=0)  # noqa: SIM115 - lives as long as the link
+        self._file = open(path, "ab")  # noqa: SIM115 - lives as long as the link
 
     def write(self, packet: bytes, unix_time_s: float | None = None) -> None:
         usec = int((time.time() if unix_time_s is None else unix_time_s) * 1e6) & ~3
         self._file.write(struct.pack(">Q", usec) + bytes(packet))
+
+    def flush(self) -> None:
+        self._file.flush()
 
     def close(self) -> None:
         self._file.close()
@@ -157,29 +162,34 @@ class Link:
         return self._conn.mav
 
     def poll(self, timeout_s: float) -> list[Any]:
-        """Messages received within ``timeout_s`` (returns as soon as some arrive); ``[]`` when none or closed."""
+        """Messages received within ``timeout_s`` (returns as soon as some arrive); ``[]`` when none or closed.
+
+        Everything already waiting is read (up to ``_MAX_READS`` chunks or datagrams), so a busy link is drained
+        in one call.
+        """
         if self._conn is None and not self._open():
             time.sleep(min(timeout_s, 0.05))
             return []
         conn = self._conn
+        out: list[Any] = []
         try:
             fd = conn.fd
             if fd is not None:
                 readable, _, _ = select.select([fd], [], [], timeout_s)
                 if not readable:
                     return []
-            data = conn.recv(_READ_CHUNK)
+            for i in range(_MAX_READS):
+                data = conn.recv(_READ_CHUNK)
+                if not data:
+                    if i == 0 and self._stream:
+                        self._drop("connection closed by the other end")  # readable, yet nothing: EOF
+                    elif i == 0 and fd is None:
+                        time.sleep(min(timeout_s, 0.01))
+                    break
+                out += self._parse(conn, data)
         except Exception as exc:  # noqa: BLE001 - any transport error: reopen later
             self._drop(f"{type(exc).__name__}: {exc}")
-            return []
-        if not data:
-            if self._stream or fd is None:
-                if self._stream:
-                    self._drop("connection closed by the other end")
-                else:
-                    time.sleep(min(timeout_s, 0.01))
-            return []
-        return self._parse(conn, data)
+        return out
 
     def _parse(self, conn: Any, data: bytes) -> list[Any]:
         out = []

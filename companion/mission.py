@@ -165,6 +165,10 @@ class _UploadPhase:
     requested: set[int] = field(default_factory=set)
     last_sent: int | None = None
     all_sent: bool = False
+    opened: int = 0
+    """How many times the opening message went out in this attempt."""
+    refused_s: float | None = None
+    """When an error ACK came while an earlier opening of this attempt may still be running on the vehicle."""
 
 
 class MissionUpload(_Transfer):
@@ -193,8 +197,10 @@ class MissionUpload(_Transfer):
         self.stats.started_s = now_s
         self._open(now_s)
 
-    def _open(self, now_s: float) -> None:
-        self._phase = _UploadPhase()
+    def _open(self, now_s: float, again: bool = False) -> None:
+        opened = self._phase.opened + 1 if again else 1
+        self._phase = _UploadPhase() if not again else self._phase
+        self._phase.opened = opened
         if self.partial is None:
             self.send(self.mav.mission_count_encode(*self.target, len(self.items), MAV_MISSION_TYPE_MISSION))
         else:
@@ -228,6 +234,7 @@ class MissionUpload(_Transfer):
             lo, hi = self._range
             if lo <= seq <= hi:
                 self._tries_left = self.retries
+                self._phase.refused_s = None
                 self._send_item(seq, now_s)
         elif kind == "MISSION_ACK":
             result = int(msg.type)
@@ -236,6 +243,11 @@ class MissionUpload(_Transfer):
                     self._finish(Outcome.DONE, now_s)
             elif result == MAV_MISSION_INVALID_SEQUENCE:
                 self._arm_timer(now_s)  # recoverable: the vehicle asks again for what it needs
+            elif self._phase.opened > 1 or self._phase.requested:
+                # The vehicle may be refusing the resent opening because it is still in the transfer the first
+                # one started (ArduPilot refuses a partial write then): keep serving its requests for a while.
+                self._phase.refused_s = now_s
+                self._arm_timer(now_s)
             else:
                 self._restart(now_s, f"upload rejected (MISSION_ACK type {result})")
 
@@ -268,6 +280,9 @@ class MissionUpload(_Transfer):
             return
         if now_s < self._deadline_s:
             return
+        if self._phase.refused_s is not None:
+            self._restart(now_s, "upload refused by the vehicle")
+            return
         if self._phase.all_sent:
             # Every item went out but no ACK came: it may have been lost. Ask the vehicle what it has.
             self._verify = MissionDownload(self.mav, self.send, self.target, self.timeout_s, self.retries)
@@ -277,7 +292,7 @@ class MissionUpload(_Transfer):
             return
         self.stats.resends += 1
         if self._phase.last_sent is None:
-            self._open(now_s)
+            self._open(now_s, again=True)
         else:
             self._send_item(self._phase.last_sent, now_s)
 

@@ -9,11 +9,13 @@ Every record is a JSON object with ``kind`` (what it is), ``seq`` (0, 1, 2, ... 
 the config, the map geometry). Numeric arrays are stored exactly, as ``{"dtype": "<f8", "shape": [...],
 "b64": "..."}`` (little-endian bytes in base64), so a replay reproduces the logged map bit for bit.
 
-Crash safety: each record is written with one ``write`` of the whole line, flushed and ``fsync``-ed before the
-writer returns, so after a crash (``kill -9``, power loss) at most the last line is torn. Readers skip any line
-whose checksum or JSON does not verify (a torn last record, or a record cut off by a crash before a resume) and
-count it in :attr:`MissionLog.skipped`; it is never fatal. A writer reopening a log whose last line is torn first
-ends that line, so new records start on a line of their own.
+Crash safety: each record is written with one ``write`` of the whole line before the writer returns, so a killed
+process (``kill -9``) loses nothing that was appended; a background thread then ``fsync``-s the file (the
+service's loop never waits on the disk, which on an SD card can take a few hundred milliseconds), so after a
+power loss at most the records of the last ``fsync`` are missing and at most the last line is torn. Readers
+skip any line whose checksum or JSON does not verify (a torn last record, or a record cut off by a crash before a
+resume) and count it in :attr:`MissionLog.skipped`; it is never fatal. A writer reopening a log whose last line
+is torn first ends that line, so new records start on a line of their own.
 
 Record kinds written by the service are listed in ``docs/companion.md``; the ones this module interprets:
 ``header``, ``measurement`` (``cells [k]``, ``h [m, k]``, ``z [m]``, ``noise_variance``, ``altitude_m``: the
@@ -27,6 +29,7 @@ import base64
 import json
 import math
 import os
+import threading
 import time
 import zlib
 from collections.abc import Iterator, Mapping
@@ -111,9 +114,14 @@ class MissionLogWriter:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.path = self.directory / LOG_NAME
-        self._fsync = fsync
         existing = read_log(self.path) if self.path.exists() and self.path.stat().st_size > 0 else None
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self._dirty = threading.Event()
+        self._closing = False
+        self._syncer: threading.Thread | None = None
+        if fsync:
+            self._syncer = threading.Thread(target=self._sync_loop, name="missionlog-fsync", daemon=True)
+            self._syncer.start()
         if existing is None:
             if header is None:
                 raise LogError(f"mission log {self.path}: a new log needs a header")
@@ -128,13 +136,24 @@ class MissionLogWriter:
     def tlog_path(self) -> Path:
         return self.directory / TLOG_NAME
 
+    def _sync_loop(self) -> None:
+        while True:
+            self._dirty.wait()
+            self._dirty.clear()
+            if self._fd >= 0:
+                try:
+                    os.fsync(self._fd)
+                except OSError:
+                    pass  # closed under us; close() syncs once more itself
+            if self._closing:
+                return
+
     def _write(self, data: bytes) -> None:
         os.write(self._fd, data)
-        if self._fsync:
-            os.fsync(self._fd)
+        self._dirty.set()
 
     def append(self, kind: str, payload: Mapping[str, Any] | None = None) -> int:
-        """Write one record durably; returns its ``seq``."""
+        """Write one record (one ``write`` call); returns its ``seq``."""
         seq = self._seq
         record = {"kind": kind, "seq": seq, "wall_time_s": time.time(), **(payload or {})}
         self._write(encode_record(record))
@@ -142,9 +161,15 @@ class MissionLogWriter:
         return seq
 
     def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
+        if self._fd < 0:
+            return
+        if self._syncer is not None:
+            self._closing = True
+            self._dirty.set()
+            self._syncer.join()
+            os.fsync(self._fd)
+        os.close(self._fd)
+        self._fd = -1
 
     def __enter__(self) -> MissionLogWriter:
         return self

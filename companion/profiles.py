@@ -12,6 +12,9 @@ A profile is chosen from the autopilot's HEARTBEAT (``autopilot`` = 3 ArduPilot,
   into the live mission item by item and keeps the current index, so when the current item must change the
   profile follows the upload with ``DO_SET_MISSION_CURRENT``; PX4 switches the whole mission in atomically after
   the last item and retargets to the item flagged ``current``, so the flag goes into the upload itself;
+- how far ahead waypoints must be queued: ArduCopter's mission change detector restarts the current command
+  (braking to re-fly the leg) when any of the current item and the three after it change; with two waypoints
+  queued beyond the current one an appended waypoint lands four items past it, outside that window;
 - the camera messages to expect: ``CAMERA_FEEDBACK`` (ArduPilot), ``CAMERA_TRIGGER`` + ``CAMERA_IMAGE_CAPTURED``
   (PX4). The companion accepts all three from either; the profile only says which rates to request.
 
@@ -55,6 +58,8 @@ class AutopilotProfile:
     """Uploads replace the mission only after the last item arrives (PX4)."""
     camera_messages: tuple[int, ...]
     """Message ids of the camera events this autopilot emits."""
+    min_queue_depth: int
+    """Waypoints to keep queued beyond the one being flown to, so that appending does not disturb it."""
 
     @property
     def first_seq(self) -> int:
@@ -94,9 +99,9 @@ class AutopilotProfile:
 
 
 ARDUPILOT = AutopilotProfile("ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA, home_is_item0=True, atomic_upload=False,
-                             camera_messages=(MSG_CAMERA_FEEDBACK,))
+                             camera_messages=(MSG_CAMERA_FEEDBACK,), min_queue_depth=2)
 PX4 = AutopilotProfile("px4", MAV_AUTOPILOT_PX4, home_is_item0=False, atomic_upload=True,
-                       camera_messages=(MSG_CAMERA_TRIGGER, MSG_CAMERA_IMAGE_CAPTURED))
+                       camera_messages=(MSG_CAMERA_TRIGGER, MSG_CAMERA_IMAGE_CAPTURED), min_queue_depth=1)
 PROFILES = {p.name: p for p in (ARDUPILOT, PX4)}
 
 

@@ -155,20 +155,27 @@ class FramesSource:
         self.camera = camera
         self.truth: FloatArray | None = None
         self._index: dict[int, list[tuple[Path, dict[str, Any]]]] = {}
-        self._seen: set[Path] = set()
+        self._seen: dict[Path, tuple[int, int]] = {}
 
     def _scan(self) -> None:
         if not self.directory.is_dir():
             return
         for meta_path in self.directory.glob("*.json"):
-            if meta_path in self._seen:
+            try:
+                st = meta_path.stat()
+            except OSError:
+                continue
+            stamp = (st.st_mtime_ns, st.st_size)
+            if self._seen.get(meta_path) == stamp:
                 continue
             try:
                 meta = json.loads(meta_path.read_text())
                 index = int(meta["image_index"])
             except (OSError, ValueError, KeyError, TypeError):
                 continue  # not (yet) a complete metadata file of a frame
-            self._seen.add(meta_path)
+            self._seen[meta_path] = stamp
+            for entries in self._index.values():  # a rewritten file replaces what it said before
+                entries[:] = [e for e in entries if e[0] != meta_path]
             self._index.setdefault(index, []).append((meta_path, meta))
 
     def find(self, image_index: int, time_s: float | None = None) -> tuple[Path, dict[str, Any]] | None:

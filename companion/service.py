@@ -37,7 +37,6 @@ import statistics
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -49,16 +48,16 @@ from companion.link import Link, Tlog, load_signing_key
 from companion.mission import CommandLong, MissionDownload, MissionUpload, Outcome
 from companion.missionlog import MissionLogWriter, encode_array
 from companion.missionplan import CompanionMission, plan_upload
+from companion.planner_host import PlannerError, PlannerHost
 from companion.profiles import AutopilotProfile
 from companion.safety import flight_gate, preflight_gate
 from companion.sdnotify import Notifier
 from companion.sensing import SensingSource
-from companion.state import MissionRecord, find_resumable, new_mission_dir
+from companion.state import MissionRecord, belief_digest, find_resumable, new_mission_dir
 from companion.timesync import ClockMap
 from companion.vehicle import Capture, VehicleState
 from mapping import Belief, evaluate_map, predict_covariance, roi_trace, update
-from planning.planner import make_planner
-from planning.problem import Plan, PlanningProblem, PlanningState, Position
+from planning.problem import PlanningProblem, PlanningState, Position
 
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_SET_MISSION_CURRENT = 224
@@ -71,9 +70,11 @@ _RATES_HZ = {33: None, 42: 1.0, 242: 1.0, 245: 1.0, 2: 1.0}  # GLOBAL_POSITION_I
 # HOME_POSITION, EXTENDED_SYS_STATE, SYSTEM_TIME
 _MSG_HOME_POSITION = 242
 _STATUS_PER_S = 2.0
-_PENDING_POSE_S = 0.3
-"""Local seconds to wait for the measured pose of an image first announced without one (PX4 sends both)."""
+_POSE_WAIT = 0.1
+"""Wait this fraction of ``link.heartbeat_timeout_s`` (0.3 s by default) for the measured pose of an image
+first announced without one (PX4 sends CAMERA_TRIGGER, then CAMERA_IMAGE_CAPTURED)."""
 _ASSOCIATE_AHEAD = 4
+_TLOG_FLUSH_S = 0.25
 
 
 class Service:
@@ -92,8 +93,8 @@ class Service:
         self.area = MissionArea.with_geofence(config.area.grid, config.area.frame, config.area.min_altitude_m,
                                               config.area.max_altitude_m, config.area.geofence)
         self.planner_name = config.planner.name
-        self.planner = make_planner(self.planner_name, self.problem, config.planner.settings)
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
+        self.planner = PlannerHost(self.planner_name, config.problem, config.planner.settings,
+                                   config.planner.isolation)
         self.vehicle = VehicleState()
         self.clock_map = ClockMap()
         self.state = "connecting"
@@ -108,7 +109,8 @@ class Service:
             self.log = MissionLogWriter(resumed.directory, fsync=config.log.fsync)
             self.record = resumed.record
             self._event("resume", measurements=self.record.measurements, waypoints=len(self.record.waypoints),
-                        budget_start_s=self.record.budget_start_s, pid=os.getpid())
+                        budget_start_s=self.record.budget_start_s, belief_sha256=belief_digest(self.record.belief),
+                        pid=os.getpid())
 
         key = load_signing_key(config.link.signing_key_file) if config.link.signing_key_file else None
         self.link = Link(config.link.connection, component_id=config.link.component_id,
@@ -124,6 +126,7 @@ class Service:
         self._next_heartbeat_s = 0.0
         self._next_timesync_s = 0.0
         self._next_watchdog_s = 0.0
+        self._next_flush_s = 0.0
         self._timesync_sent: dict[int, float] = {}
         self._status_queue: deque[tuple[int, str]] = deque()
         self._next_status_s = 0.0
@@ -138,11 +141,12 @@ class Service:
         self._user_handover = False
         self._switch_mode_pending = False
         self._upload_wanted = False
-        self._future: Future[Plan] | None = None
-        self._plan_started_s = 0.0
         self._plan_for = 0
         self._pending_captures: list[tuple[Capture, float]] = []
         self._end_sent_s: float | None = None
+        self._passed_end_s: float | None = None
+        self._last_refusal: tuple[str, str] | None = None
+        self._last_capture_s: float | None = None
         self._history: deque[tuple[Belief, Position]] = deque(maxlen=2)
 
     def _open_new_log(self) -> None:
@@ -196,7 +200,7 @@ class Service:
         return self.summary()
 
     def close(self) -> None:
-        self._executor.shutdown(wait=True, cancel_futures=True)
+        self.planner.close()
         self.link.close()
         self.log.close()
         self.notifier.stopping()
@@ -216,9 +220,13 @@ class Service:
     # ---------------------------------------------------------------------------------------------------------
     # time
     def autopilot_now(self) -> float | None:
-        """Autopilot seconds since boot now (TIMESYNC map; the latest telemetry time until it is fitted)."""
-        t = self.clock_map.remote_s(self.clock())
-        return t if t is not None else self.vehicle.boot_time_s
+        """Autopilot seconds since boot now: the TIMESYNC map once its rate is fitted, never earlier than the
+        newest autopilot timestamp received (a hard lower bound), that timestamp alone before the fit."""
+        latest = self.vehicle.boot_time_s
+        t = self.clock_map.remote_s(self.clock()) if self.clock_map.fitted else None
+        if t is None:
+            return latest
+        return t if latest is None else max(t, latest)
 
     def elapsed_s(self) -> float:
         """Effective mission time spent: autopilot seconds since the budget clock started."""
@@ -299,8 +307,12 @@ class Service:
         if now >= self._next_heartbeat_s:
             self._next_heartbeat_s = now + 1.0
             self.link.heartbeat()
+        if now >= self._next_flush_s and self.link.tlog is not None:
+            self._next_flush_s = now + _TLOG_FLUSH_S
+            self.link.tlog.flush()
         if now >= self._next_timesync_s and self.vehicle.known and self.link.is_open:
-            self._next_timesync_s = now + 1.0
+            # Fast until the clock's rate is known (a sped-up simulator runs many seconds per second), then 1 Hz.
+            self._next_timesync_s = now + (1.0 if self.clock_map.fitted else 0.05)
             ns = time.monotonic_ns()
             self._timesync_sent = {k: v for k, v in self._timesync_sent.items() if now - v < 5.0}
             self._timesync_sent[ns] = now
@@ -389,7 +401,10 @@ class Service:
     # the state machine
     def _advance(self, now: float) -> None:
         v = self.vehicle
-        lost = v.heartbeat_age_s(now) > self.config.link.heartbeat_timeout_s
+        # The link is lost when the autopilot falls silent. A late HEARTBEAT alone (two lost in a row on a lossy
+        # link) only closes the safety gate until the next one arrives.
+        lost = v.silence_s(now) > self.config.link.heartbeat_timeout_s or \
+            v.heartbeat_age_s(now) > 2 * self.config.link.heartbeat_timeout_s
         if self.state != "connecting" and lost:
             self._lose_link(now)
         elif self.state == "connecting":
@@ -412,7 +427,8 @@ class Service:
             self._set_state("passive", "ready for the next flight")
 
     def _lose_link(self, now: float) -> None:
-        self._set_state("connecting", f"autopilot heartbeat lost ({self.vehicle.heartbeat_age_s(now):.1f} s)")
+        self._set_state("connecting", f"autopilot link lost (silent {self.vehicle.silence_s(now):.1f} s, heartbeat "
+                                      f"{self.vehicle.heartbeat_age_s(now):.1f} s old)")
         self._transfer = self._transfer_done = None
         self._commands.clear()
         self._command = None
@@ -436,7 +452,7 @@ class Service:
         def synced(items: list[MissionItem] | None) -> None:
             self.vehicle_items = items
             mine = self._my_mission()
-            same = mine is not None and items is not None and mine.matches(items, self.area, self.profile)
+            same = mine is not None and items is not None and mine.accepts(items, self.area, self.profile)
             self._event("synced", items=None if items is None else len(items), companion_mission=same)
             if items is None:
                 self.vehicle_items = []  # unknown contents; treated as "not the companion's"
@@ -447,7 +463,8 @@ class Service:
         r = self.record
         if not r.waypoints:
             return None
-        return CompanionMission(tuple(r.waypoints), self.config.mission.end_action, r.takeoff_m)
+        return CompanionMission(tuple(r.waypoints), self.config.mission.end_action, r.takeoff_m,
+                                self.config.mission.hold_s)
 
     def _flying(self) -> bool:
         return self.vehicle.armed and self.vehicle.airborne(self.config.handover.airborne_altitude_m)
@@ -455,12 +472,13 @@ class Service:
     # --- passive -----------------------------------------------------------------------------------------------
     def _passive(self) -> None:
         v, h, r = self.vehicle, self.config.handover, self.record
-        if self._transfer is not None or self._future is not None:
+        if self._transfer is not None or self.planner.busy:
             return
         if not self._flying():
             self._handover_checked = None
             self._user_handover = False
-            if h.preflight_upload and not v.armed and v.home is not None:
+            if h.preflight_upload and not v.armed and v.home is not None and r.budget_start_s is None \
+                    and not v.airborne(h.airborne_altitude_m):
                 if not r.waypoints:
                     self._preflight()
                 elif r.uploaded_waypoints < len(r.waypoints) or self._upload_wanted:
@@ -480,7 +498,7 @@ class Service:
         def downloaded(items: list[MissionItem] | None) -> None:
             self.vehicle_items = items
             mine = self._my_mission()
-            if items is not None and mine is not None and mine.matches(items, self.area, self.profile) \
+            if items is not None and mine is not None and mine.accepts(items, self.area, self.profile) \
                     and self.vehicle.mode == h.mode:
                 self._activate(f"handed over in {h.mode}")
             else:
@@ -534,12 +552,18 @@ class Service:
         mission = self._my_mission()
         k = r.next_waypoint
         if mission is not None and current is not None and r.budget_start_s is not None:
-            if current >= mission.end_seq(self.profile):
+            if current >= mission.tail_seq(self.profile):
                 return max(k, len(r.waypoints))
             at = mission.waypoint_of_seq(current, self.profile)
             if at is not None:
                 k = max(k, at)
         return k
+
+    @property
+    def _queue_depth(self) -> int:
+        """``planner.queue_depth``, raised to what the autopilot needs (ArduPilot: 2)."""
+        depth = self.config.planner.queue_depth
+        return max(depth, self.profile.min_queue_depth) if self.vehicle.profile is not None else depth
 
     def _queued_ahead(self) -> int:
         """Committed waypoints beyond the one the vehicle is flying to."""
@@ -563,20 +587,37 @@ class Service:
             self._queue_command(MAV_CMD_DO_SET_MODE, self.profile.mode_params(self.config.handover.mode))
         if self._upload_wanted and self._transfer is None:
             self._upload()
-        if not r.planning_done and self._future is None and self._queued_ahead() < self.config.planner.queue_depth:
+        if not r.planning_done and not self.planner.busy and self._queued_ahead() < self._queue_depth:
             self._plan_next()
-        flown = self._flying_to() >= len(r.waypoints)
         if self._flying_to() >= r.uploaded_waypoints and r.waypoints and r.waiting_since_s is None \
                 and not r.planning_done:
             since = self.autopilot_now()
             if since is not None:
                 r.waiting_since_s = since
                 self._event("hover_start", since_s=since)
-        if r.planning_done and flown and self._transfer is None and not self._upload_wanted:
+        if r.budget_start_s is not None and self.budget_left_s() <= 0:
+            # Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now.
             for missed in range(r.next_waypoint, len(r.waypoints)):
-                self._event("waypoint_missed", index=missed)
+                self._event("waypoint_missed", index=missed, reason="budget spent")
             r.next_waypoint = len(r.waypoints)
-            self._begin_end("budget spent" if r.waypoints else "nothing affordable to measure")
+            if not r.planning_done:
+                r.planning_done = True
+                self._event("plan", chosen_m=None, planning_ms=0.0, budget_left_s=self.budget_left_s())
+            self._begin_end("budget spent", at_last_image=False)
+            return
+        if r.planning_done and self._transfer is None and not self._upload_wanted:
+            if r.next_waypoint >= len(r.waypoints):
+                self._begin_end("budget spent" if r.waypoints else "nothing affordable to measure")
+            elif self._flying_to() >= len(r.waypoints):
+                # The vehicle went past its last waypoint; give a late image (or its frame) time to arrive.
+                if self._passed_end_s is None:
+                    self._passed_end_s = self.clock()
+                elif self.clock() - self._passed_end_s > self.config.sensing.frame_timeout_s \
+                        and not self._pending_captures:
+                    for missed in range(r.next_waypoint, len(r.waypoints)):
+                        self._event("waypoint_missed", index=missed)
+                    r.next_waypoint = len(r.waypoints)
+                    self._begin_end("budget spent", at_last_image=False)
 
     def _takeover_reason(self) -> str | None:
         v, h = self.vehicle, self.config.handover
@@ -611,6 +652,14 @@ class Service:
                            heartbeat_timeout_s=self.config.link.heartbeat_timeout_s, link_open=self.link.is_open,
                            positions_m=positions, area=self.area)
 
+    def _refused(self, action: str, why: str) -> None:
+        """Count a gate refusal; log and announce it when the reason changes (not on every loop pass)."""
+        self.record.gate_refusals += 1
+        if self._last_refusal != (action, why):
+            self._last_refusal = (action, why)
+            self._event("gate_refused", action=action, reason=why)
+            self.announce(f"{action} refused: {why}", "warning")
+
     # --- planning ----------------------------------------------------------------------------------------------
     def _queue_flight_s(self) -> float:
         """Flight time from the vehicle through the committed waypoints it has not reached yet."""
@@ -636,50 +685,64 @@ class Service:
     def _plan_next(self) -> None:
         r = self.record
         origin = r.waypoints[-1] if r.waypoints else r.start_m
-        if origin is None:
+        if origin is None or self.planner.busy or not self._planner_ready():
             return
-        spent = self.elapsed_s() + self._queue_flight_s()
+        # Legs take longer than the model when the vehicle restarts a command, yaws or fights wind: charge the
+        # overhead measured on the legs flown so far to each leg still ahead (the queued ones and the new one).
+        legs_ahead = len(r.waypoints) - self._flying_to() + 1
+        spent = self.elapsed_s() + self._queue_flight_s() + max(0.0, r.leg_overhead_s) * legs_ahead
         remaining = self.config.problem.budget_s - self.config.mission.reserve_s - spent
         state = PlanningState(self._planning_belief(), origin, remaining, spent, tuple(self._history))
-        rng = np.random.default_rng([self.config.planner.seed, len(r.waypoints)])
         self._history.appendleft((state.belief, origin))
-        self._plan_started_s = time.perf_counter()
         self._plan_for = len(r.waypoints)
-        self._future = self._executor.submit(self.planner.plan, state, rng)
+        self.planner.submit(state, (self.config.planner.seed, len(r.waypoints)))
+
+    def _planner_ready(self) -> bool:
+        try:
+            return self.planner.poll_ready()
+        except PlannerError as exc:
+            self._planner_failed(str(exc))
+            return False
+
+    def _planner_failed(self, why: str) -> None:
+        r = self.record
+        self._event("planner_error", error=why)
+        if not r.planning_done:
+            self.announce("planner failed: ending the mission", "warning")
+            r.planning_done = True
+            self._event("plan", chosen_m=None, planning_ms=0.0, budget_left_s=self.budget_left_s())
 
     def _poll_planner(self) -> None:
-        if self._future is None or not self._future.done():
+        try:
+            answer = self.planner.poll()
+        except PlannerError as exc:
+            self._planner_failed(str(exc))
             return
-        future, self._future = self._future, None
-        elapsed_ms = (time.perf_counter() - self._plan_started_s) * 1e3
+        if answer is None:
+            return
+        plan, planning_ms = answer
         r = self.record
+        latency_ms = (time.perf_counter() - self.planner.submitted_s) * 1e3
         if self._plan_for != len(r.waypoints) or self.state not in ("passive", "active") or (
                 self.state == "passive" and (self._flying() or r.budget_start_s is not None)):
             return  # stale: the mission moved on, or the pilot took over while it was planning
-        try:
-            plan = future.result()
-        except Exception as exc:  # noqa: BLE001 - a planner bug must not take the vehicle down with it
-            self._event("planner_error", error=f"{type(exc).__name__}: {exc}")
-            self.announce("planner failed: ending the mission", "warning")
-            r.planning_done = True
-            self._event("plan", chosen_m=None, planning_ms=elapsed_ms, budget_left_s=self.budget_left_s())
-            return
-        r.replan_ms.append(elapsed_ms)
+        r.replan_ms.append(planning_ms)
         if plan.done:
             r.planning_done = True
-            self._event("plan", chosen_m=None, planning_ms=elapsed_ms, budget_left_s=self.budget_left_s())
+            self._event("plan", chosen_m=None, planning_ms=planning_ms, latency_ms=latency_ms,
+                        budget_left_s=self.budget_left_s())
             return
         raw = plan.waypoints_m[0]
         wp = self.area.clip(raw)
         r.waypoints.append(wp)
         self._event("plan", index=len(r.waypoints) - 1, chosen_m=list(wp), clipped=wp != raw,
-                    horizon_m=[list(p) for p in plan.waypoints_m], planning_ms=elapsed_ms,
-                    budget_left_s=self.budget_left_s())
+                    horizon_m=[list(p) for p in plan.waypoints_m], planning_ms=planning_ms,
+                    latency_ms=latency_ms, budget_left_s=self.budget_left_s())
         if self.state == "active":
             self.announce(f"replanned, {self._queued_ahead() + 1} wp queued, {self.budget_left_s():.0f} s left",
                           replan_note=True)
             self._upload_wanted = True
-        elif len(r.waypoints) <= self.config.planner.queue_depth:
+        elif len(r.waypoints) <= self._queue_depth:
             self._plan_next()  # pre-flight: the first waypoint and the queue behind it, then one upload
         else:
             self._upload()
@@ -692,8 +755,7 @@ class Service:
             return
         why = self._gate(list(mission.waypoints_m))
         if why is not None:
-            self.record.gate_refusals += 1
-            self._event("gate_refused", action="upload", reason=why)
+            self._refused("upload", why)
             return
         profile = self.profile
         items = mission.items(self.area, profile)
@@ -702,38 +764,57 @@ class Service:
             self.record.uploaded_waypoints = len(mission.waypoints_m)
             self._upload_landed()
             return
-        transfer = MissionUpload(self.link.mav, self.link.send, self.target, list(up.items), up.partial,
-                                 up.set_current if profile.atomic_upload else None,
-                                 self.config.link.mission_timeout_s, self.config.link.mission_retries,
-                                 compare=lambda got: mission.matches(got, self.area, profile))
         n_waypoints = len(mission.waypoints_m)
+        skip = profile.first_seq if profile.home_is_item0 else 0
+        totals = {"items_sent": 0, "resends": 0, "restarts": 0, "verified": False, "started": self.clock()}
 
-        def done(t: MissionUpload) -> None:
+        def same(got: list[MissionItem], ref: tuple[MissionItem, ...]) -> bool:
+            return len(got) == len(ref) and all(a.same_as(b) for a, b in zip(got[skip:], ref[skip:], strict=True))
+
+        def start(i: int) -> None:
+            step = up.steps[i]
+            last = i == len(up.steps) - 1
+            transfer = MissionUpload(self.link.mav, self.link.send, self.target, list(step.items), step.partial,
+                                     up.set_current if profile.atomic_upload and last else None,
+                                     self.config.link.mission_timeout_s, self.config.link.mission_retries,
+                                     compare=lambda got: same(got, step.items))
+            self._start_transfer(transfer, lambda t: done(i, t))
+
+        def done(i: int, t: MissionUpload) -> None:
             ok = t.outcome is Outcome.DONE
+            totals["items_sent"] += t.stats.items_sent
+            totals["resends"] += t.stats.resends
+            totals["restarts"] += t.stats.restarts
+            totals["verified"] = bool(totals["verified"] or t.stats.verified_by_download)
+            if ok:
+                self.vehicle_items = list(up.steps[i].items)
+                if i + 1 < len(up.steps):
+                    start(i + 1)
+                    return
             r = self.record
             r.uploads += 1
-            r.upload_retries += t.stats.retries
-            r.items_sent += t.stats.items_sent
-            self._event("upload", ok=ok, waypoints=n_waypoints, count=len(up.items),
-                        items_sent=t.stats.items_sent, partial=None if up.partial is None else list(up.partial),
-                        first_changed=up.first_changed, set_current=up.set_current, resends=t.stats.resends,
-                        restarts=t.stats.restarts, verified_by_download=t.stats.verified_by_download,
-                        error=t.stats.error, duration_ms=(t.stats.finished_s - t.stats.started_s) * 1e3,
-                        items=[i.as_dict() for i in up.items])
+            r.upload_retries += int(totals["resends"]) + int(totals["restarts"])
+            r.items_sent += int(totals["items_sent"])
+            self._event("upload", ok=ok, waypoints=n_waypoints, count=len(up.items), steps=i + 1,
+                        items_sent=totals["items_sent"], partial=[list(st.partial) if st.partial else None
+                                                                 for st in up.steps[:i + 1]],
+                        first_changed=up.first_changed, set_current=up.set_current, resends=totals["resends"],
+                        restarts=totals["restarts"], verified_by_download=totals["verified"], error=t.stats.error,
+                        duration_ms=(self.clock() - float(totals["started"])) * 1e3,
+                        items=[it.as_dict() for it in up.items])
             if not ok:
                 r.upload_failures += 1
                 self.vehicle_items = None  # unknown now: the next upload sends everything
                 self.announce(f"upload failed: {t.stats.error}", "warning")
                 self._upload_wanted = self.state == "active"
                 return
-            self.vehicle_items = list(up.items)
             r.uploaded_waypoints = n_waypoints
             self._upload_landed()
             if up.set_current is not None and not profile.atomic_upload and self.state == "active" \
                     and self._gate([]) is None:
                 self._queue_command(MAV_CMD_DO_SET_MISSION_CURRENT, (float(up.set_current),))
 
-        self._start_transfer(transfer, done)
+        start(0)
 
     def _upload_landed(self) -> None:
         """The vehicle holds the new waypoints: a running hover wait ends."""
@@ -748,9 +829,10 @@ class Service:
     # --- measurements ------------------------------------------------------------------------------------------
     def _process_captures(self, now: float) -> None:
         keep = []
+        pose_wait_s = _POSE_WAIT * self.config.link.heartbeat_timeout_s
         for capture, seen in self._pending_captures:
             best = self.vehicle.best_capture(capture.image_index) or capture
-            if (not best.pose_measured and now - seen < _PENDING_POSE_S) or not self._measure(best, now, seen):
+            if (not best.pose_measured and now - seen < pose_wait_s) or not self._measure(best, now, seen):
                 keep.append((capture, seen))
         self._pending_captures = keep
 
@@ -775,13 +857,12 @@ class Service:
             return False
         for missed in range(r.next_waypoint, k):
             self._event("waypoint_missed", index=missed)
+        self._time_leg(k, capture.time_s)
         if m is None:
             r.skipped_captures += 1
             self._event("capture_skipped", image_index=capture.image_index, reason="no frame for the image")
             self._event("waypoint_missed", index=k)
-            r.next_waypoint = k + 1
             return True
-        r.next_waypoint = k + 1
         if r.next_waypoint >= r.uploaded_waypoints and not r.planning_done and r.waiting_since_s is None:
             r.waiting_since_s = capture.time_s
             self._event("hover_start", since_s=capture.time_s)
@@ -791,12 +872,24 @@ class Service:
                     pose_m=list(m.pose_m), pose_measured=capture.pose_measured, message=capture.message,
                     lat_deg=capture.lat_deg, lon_deg=capture.lon_deg, relative_alt_m=capture.relative_alt_m,
                     cells=m.model.cells, h=m.model.h, z=m.z, noise_variance=m.model.noise_variance,
-                    altitude_m=m.model.altitude_m, elapsed_s=self.elapsed_s(), roi_trace=self.roi_trace(r.belief))
+                    altitude_m=m.model.altitude_m, elapsed_s=self.elapsed_s(), roi_trace=self.roi_trace(r.belief),
+                    leg_overhead_s=r.leg_overhead_s, legs_timed=r.legs_timed)
         if r.measurements % self.config.log.checkpoint_every == 0:
             self._checkpoint()
         if self.on_progress is not None:
             self.on_progress(self.progress())
         return True
+
+    def _time_leg(self, k: int, capture_time_s: float) -> None:
+        """Waypoint ``k`` was reached at ``capture_time_s``: update the measured per-leg overhead."""
+        r = self.record
+        if self._last_capture_s is not None and k >= 1 and r.next_waypoint == k:
+            predicted = float(self.problem.flight.cost_s(math.dist(r.waypoints[k - 1], r.waypoints[k])))
+            overhead = capture_time_s - self._last_capture_s - predicted
+            r.legs_timed += 1
+            r.leg_overhead_s += (overhead - r.leg_overhead_s) / r.legs_timed
+        r.next_waypoint = k + 1
+        self._last_capture_s = capture_time_s
 
     def roi_trace(self, belief: Belief) -> float:
         """Uncertainty over the ROI: the ground truth's (≥ 0.4) when known, else the belief's planning ROI."""
@@ -809,8 +902,13 @@ class Service:
         self._event("checkpoint", measurements=r.measurements, mean=r.belief.mean, cov=r.belief.cov)
 
     # --- ending ------------------------------------------------------------------------------------------------
-    def _begin_end(self, reason: str) -> None:
-        self.record.mission_time_s = self.elapsed_s()
+    def _begin_end(self, reason: str, at_last_image: bool = True) -> None:
+        r = self.record
+        # After the last waypoint the informative part ended with its image (capture time, autopilot clock);
+        # otherwise (out of time, nothing affordable) it ends now.
+        last = self._last_capture_s
+        r.mission_time_s = last - r.budget_start_s if at_last_image and last is not None and \
+            r.budget_start_s is not None else self.elapsed_s()
         self._event("end_action", action=self.config.mission.end_action, mission_time_s=self.record.mission_time_s)
         self._end_sent_s = None
         self.requested_modes.add(self.config.mission.end_action)
@@ -829,7 +927,7 @@ class Service:
             return
         why = self._gate([])
         if why is not None:
-            self._event("gate_refused", action="end action", reason=why)
+            self._refused("end action", why)
             return
         self._end_sent_s = now
 

@@ -11,12 +11,15 @@ A mission is resumable when its log has no ``end`` record and was written for th
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from companion.missionlog import LOG_NAME, LogError, MissionLog, read_log
 from mapping import Belief
@@ -46,6 +49,9 @@ class MissionRecord:
     waiting_since_s: float | None = None
     """Autopilot time since which the vehicle has had no queued waypoint left (hover wait running)."""
     hover_wait_s: float = 0.0
+    leg_overhead_s: float = 0.0
+    """Mean of (measured − modelled) time of the legs flown between consecutive waypoints, seconds."""
+    legs_timed: int = 0
     replan_ms: list[float] = field(default_factory=list)
     uploads: int = 0
     upload_retries: int = 0
@@ -57,6 +63,14 @@ class MissionRecord:
     @classmethod
     def fresh(cls, prior: Belief) -> MissionRecord:
         return cls(prior)
+
+
+def belief_digest(belief: Belief) -> str:
+    """SHA-256 of the map's exact bytes (mean, then covariance): equal digests mean the same map bit for bit."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(belief.mean).tobytes())
+    h.update(np.ascontiguousarray(belief.cov).tobytes())
+    return h.hexdigest()
 
 
 def _pos(v: Any) -> Position | None:
@@ -80,6 +94,8 @@ def restore(log: MissionLog) -> MissionRecord:
                 r.waypoints.append(_pos(rec["chosen_m"]))  # type: ignore[arg-type]
         elif kind == "measurement":
             r.measurements += 1
+            r.leg_overhead_s = float(rec.get("leg_overhead_s", r.leg_overhead_s))
+            r.legs_timed = int(rec.get("legs_timed", r.legs_timed))
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)
         elif kind == "waypoint_missed":
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)

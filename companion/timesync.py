@@ -26,8 +26,11 @@ class ClockMap:
         self._fit: tuple[float, float] | None = None
 
     @property
-    def ready(self) -> bool:
-        return self._fit is not None
+    def fitted(self) -> bool:
+        """Whether offset and rate come from at least 4 samples spanning ≥ 0.1 s (local)."""
+        if self._fit is None or len(self._samples) < 4:
+            return False
+        return self._samples[-1][0] - self._samples[0][0] >= 0.1
 
     def reset(self) -> None:
         """Forget every sample (the autopilot rebooted or a new link came up)."""

@@ -62,6 +62,8 @@ class VehicleState:
         self.profile: AutopilotProfile | None = None
         self.heartbeat_local_s: float | None = None
         """Local monotonic time of the last autopilot HEARTBEAT."""
+        self.heard_local_s: float | None = None
+        """Local monotonic time of the last message of any kind from the autopilot."""
         self.custom_mode: int | None = None
         self.armed = False
         self.system_status = 0
@@ -95,6 +97,10 @@ class VehicleState:
 
     def heartbeat_age_s(self, local_now_s: float) -> float:
         return math.inf if self.heartbeat_local_s is None else local_now_s - self.heartbeat_local_s
+
+    def silence_s(self, local_now_s: float) -> float:
+        """Seconds since anything at all was heard from the autopilot."""
+        return math.inf if self.heard_local_s is None else local_now_s - self.heard_local_s
 
     def airborne(self, min_altitude_m: float) -> bool:
         if self.landed_state != MAV_LANDED_STATE_UNDEFINED:
@@ -136,6 +142,7 @@ class VehicleState:
             return None
         if not self.is_autopilot(msg):
             return None
+        self.heard_local_s = local_now_s
         boot_ms = getattr(msg, "time_boot_ms", None)
         if boot_ms is not None:
             self._clock(boot_ms / 1e3)
@@ -180,7 +187,7 @@ class VehicleState:
             self.system_id, self.component_id, self.profile = msg.get_srcSystem(), msg.get_srcComponent(), profile
         elif msg.get_srcSystem() != self.system_id:
             return
-        self.heartbeat_local_s = local_now_s
+        self.heartbeat_local_s = self.heard_local_s = local_now_s
         self.custom_mode = int(msg.custom_mode)
         self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         self.system_status = int(msg.system_status)

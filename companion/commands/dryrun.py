@@ -58,7 +58,8 @@ def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: in
     problem = preset(preset_name)
     frame = GeoFrame(*_MAP_ORIGIN)
     home_lat, home_lon = frame.to_geodetic(problem.start_m[0], problem.start_m[1])
-    frames_dir = log_dir / "frames"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    frames_dir = Path(tempfile.mkdtemp(prefix="frames-", dir=log_dir))
     sitl_config = SitlConfig(
         flavour=flavour, speedup=speedup, seed=seed, home=(home_lat, home_lon, _HOME_ALT_M),
         map_origin=_MAP_ORIGIN, grid_rows=problem.grid.rows, grid_cols=problem.grid.cols,
@@ -67,16 +68,21 @@ def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: in
         speed_m_s=problem.flight.max_speed_m_s, acceleration_m_s2=problem.flight.acceleration_m_s2,
         faults=FaultConfig.parse(faults or []))
     problem_map = {k: v for k, v in to_mapping(problem).items() if k not in ("grid", "start_m")}
+    # The companion's time constants are real-time seconds; the simulated world runs `speedup` times faster,
+    # so every one of them shrinks by the same factor (a 3 s heartbeat timeout is 3 simulated seconds).
+    s = 1.0 / speedup
     config: dict[str, Any] = {
         "area": {"origin_lat_deg": _MAP_ORIGIN[0], "origin_lon_deg": _MAP_ORIGIN[1], "rows": problem.grid.rows,
                  "cols": problem.grid.cols, "resolution_m": problem.grid.resolution_m,
                  "min_altitude_m": min(problem.altitudes_m), "max_altitude_m": max(problem.altitudes_m)},
         "problem": problem_map,
         "planner": {"name": planner, "seed": seed},
-        "link": {"connection": "udpout:127.0.0.1:1"},
+        "link": {"connection": "udpout:127.0.0.1:1", "heartbeat_timeout_s": 3.0 * s, "mission_timeout_s": 1.5 * s,
+                 "command_timeout_s": 1.5 * s, "reconnect_interval_s": 1.0 * s},
+        "mission": {"end_timeout_s": 5.0 * s},
         "sensing": {"source": sensing, "frames_dir": str(frames_dir) if sensing == "frames" else None,
-                    "field": field, "noise_seed": seed + 1},
-        "log": {"state_dir": str(log_dir), "resume": False},
+                    "field": field, "noise_seed": seed + 1, "frame_timeout_s": 5.0 * s},
+        "log": {"state_dir": str(log_dir), "resume": False, "statustext_interval_s": 1.0 * s},
     }
     for section, values in (overrides or {}).items():
         config[section] = {**config.get(section, {}), **values}
@@ -84,10 +90,11 @@ def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: in
 
 
 def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
-        timeout_s: float | None = None, during: Any = None) -> tuple[dict[str, Any], Any]:
+        timeout_s: float | None = None, during: Any = None, stop: Any = None) -> tuple[dict[str, Any], Any]:
     """Run the SITL, the companion and the operator until the mission is done; ``(summary, service)``.
 
-    ``during(service, sim, operator)`` is called every loop pass (tests inject faults there).
+    ``during(service, sim, operator)`` is called every loop pass (tests inject faults there); ``stop()`` ends
+    the run early when it returns true.
     """
     import numpy as np
 
@@ -141,7 +148,7 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
             if during is not None:
                 during(service, sim, operator)
 
-        summary = service.run(until_done=True, max_wall_s=limit, on_step=step)
+        summary = service.run(until_done=True, max_wall_s=limit, on_step=step, stop=stop)
         if service.stop_reason is not None:
             summary["error"] = service.stop_reason
         return summary, service

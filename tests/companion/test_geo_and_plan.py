@@ -63,28 +63,55 @@ def test_end_items() -> None:
         end_item("HOVER", AREA, (3.0, 3.0, 8.0))
 
 
-def test_replan_on_ardupilot_keeps_the_prefix_and_sets_current_only_when_the_vehicle_passed_it() -> None:
-    old = CompanionMission(((2.0, 2.0, 14.0), (6.0, 4.0, 8.0)))
+def _apply(old: list, up) -> list:
+    """What an ArduPilot-like vehicle holds after the steps (partial writes may append one item each)."""
+    live = list(old)
+    for step in up.steps:
+        if step.partial is None:
+            live = list(step.items)
+            continue
+        lo, hi = step.partial
+        assert 0 <= lo <= hi <= len(live), "ArduPilot accepts end_index ≤ count only"
+        for seq in range(lo, hi + 1):
+            if seq < len(live):
+                live[seq] = step.items[seq]
+            else:
+                live.append(step.items[seq])
+        assert live[-1].command == step.items[-1].command  # the live mission keeps ending with the end action
+    return live
+
+
+@pytest.mark.parametrize("hold_s", [0.0, 10.0])
+def test_replan_on_ardupilot_writes_only_the_changed_tail(hold_s) -> None:
+    old = CompanionMission(((2.0, 2.0, 14.0), (6.0, 4.0, 8.0)), hold_s=hold_s)
     new = old.extended(((9.0, 9.0, 8.0),))
     o, n = old.items(AREA, ARDUPILOT), new.items(AREA, ARDUPILOT)
     up = plan_upload(ARDUPILOT, o, n, vehicle_current=old.seq_of_waypoint(1, ARDUPILOT))
-    assert up is not None and up.partial is None and up.set_current is None
-    assert up.first_changed == old.end_seq(ARDUPILOT)
-    late = plan_upload(ARDUPILOT, o, n, vehicle_current=old.end_seq(ARDUPILOT))
+    assert up is not None and up.set_current is None
+    assert all(step.partial is not None for step in up.steps)
+    assert up.first_changed == old.tail_seq(ARDUPILOT)
+    assert [i.command for i in _apply(o, up)] == [i.command for i in n]
+    assert all(a.same_as(b) for a, b in zip(_apply(o, up)[1:], n[1:], strict=True))
+    assert up.items_sent == 2 + (3 if hold_s else 2)  # two appends, then waypoint + camera (+ hold)
+    late = plan_upload(ARDUPILOT, o, n, vehicle_current=old.tail_seq(ARDUPILOT))
     assert late is not None and late.set_current == new.seq_of_waypoint(2, ARDUPILOT)
     assert plan_upload(ARDUPILOT, n, n, vehicle_current=3) is None
-    # Same length, one waypoint moved: a partial write of just that range.
-    moved = CompanionMission(((2.0, 2.0, 14.0), (7.0, 4.0, 8.0)))
+    unknown = plan_upload(ARDUPILOT, None, n, vehicle_current=None)
+    assert unknown is not None and [s.partial for s in unknown.steps] == [None]
+    # Same length, one waypoint moved: a single partial write of just that item.
+    moved = CompanionMission(((2.0, 2.0, 14.0), (7.0, 4.0, 8.0)), hold_s=hold_s)
     part = plan_upload(ARDUPILOT, o, moved.items(AREA, ARDUPILOT), vehicle_current=1)
-    assert part is not None and part.partial == (3, 3) and part.items_sent == 1
+    assert part is not None and [s.partial for s in part.steps] == [(3, 5 if hold_s else 3)]  # the hold moves too
 
 
 def test_replan_on_px4_is_atomic_with_the_current_flag() -> None:
-    old = CompanionMission(((2.0, 2.0, 14.0),))
+    old = CompanionMission(((2.0, 2.0, 14.0),), hold_s=10.0)
     new = old.extended(((9.0, 9.0, 8.0),))
     o, n = old.items(AREA, PX4), new.items(AREA, PX4)
-    up = plan_upload(PX4, o, n, vehicle_current=old.end_seq(PX4))
-    assert up is not None and up.partial is None and up.set_current == new.seq_of_waypoint(1, PX4)
+    up = plan_upload(PX4, o, n, vehicle_current=old.tail_seq(PX4))
+    assert up is not None and [s.partial for s in up.steps] == [None]
+    assert up.set_current == new.seq_of_waypoint(1, PX4)
+    assert n[new.tail_seq(PX4)].command == 19 and n[new.tail_seq(PX4)].param1 == 10.0  # the hold
     assert plan_upload(PX4, o, n, vehicle_current=0).set_current is None
 
 
@@ -96,3 +123,17 @@ def test_profiles_decode_and_encode_modes() -> None:
     assert PX4.mode_name(3 << 16) == "POSCTL" and PX4.mode_params("LOITER") == (1.0, 4.0, 3.0)
     with pytest.raises(ValueError):
         ARDUPILOT.mode_params("OFFBOARD")
+
+
+@pytest.mark.parametrize("profile", [ARDUPILOT, PX4])
+def test_accepts_earlier_and_half_written_versions_of_the_mission(profile) -> None:
+    old = CompanionMission(((2.0, 2.0, 14.0), (6.0, 4.0, 8.0)), hold_s=10.0)
+    new = old.extended(((9.0, 9.0, 8.0),))
+    o, n = old.items(AREA, profile), new.items(AREA, profile)
+    assert new.accepts(n, AREA, profile) and new.accepts(o, AREA, profile)
+    half = o + [o[-1]]  # between the steps of a partial upload: the end action appended twice
+    assert new.accepts(half, AREA, profile)
+    other = CompanionMission(((20.0, 20.0, 14.0),), hold_s=10.0).items(AREA, profile)
+    assert not new.accepts(other, AREA, profile)
+    assert not new.accepts(n[:-1], AREA, profile)  # no end action at the end
+    assert not new.accepts([], AREA, profile)

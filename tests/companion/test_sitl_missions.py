@@ -1,0 +1,118 @@
+"""Whole missions against the SITL stand-in over real loopback MAVLink, clean and with each fault."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from companion.geo import MAV_CMD_NAV_WAYPOINT
+from tests.companion.sitl_helpers import check_complete_log, mission, records, uploaded_missions
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_full_mission_reduces_roi_uncertainty_within_budget(tmp_path, flavour) -> None:
+    summary, service = mission(tmp_path, flavour)
+    assert summary["state"] == "done", summary
+    assert summary["flavour"] == flavour and summary["planner"] == "greedy"
+    assert summary["final_roi_trace"] < 0.7 * summary["initial_roi_trace"]
+    assert 0 < summary["mission_time_s"] <= summary["budget_s"] + 0.5
+    assert summary["measurements"] >= 5 and summary["upload_failures"] == 0
+    assert summary["hover_wait_s"] <= 0.2 * summary["mission_time_s"]
+    states = [r["state"] for r in records(service, "state")]
+    assert states == ["syncing", "passive", "active", "ending", "done"]
+    assert "end action confirmed" in records(service, "end")[-1]["reason"]
+    check_complete_log(service, summary)
+
+
+def test_pilot_takeover_makes_the_companion_passive_and_silent(tmp_path) -> None:
+    taken: dict[str, float] = {}
+
+    def during(service, sim, operator) -> None:
+        if not taken and service.record.measurements >= 3:
+            sim.faults.pilot_mode_change()
+            taken["at"] = time.monotonic()
+
+    summary, service = mission(tmp_path, "ardupilot", budget_s=80.0, during=during,
+                               stop=lambda: bool(taken) and time.monotonic() - taken["at"] > 1.5)
+    assert service.state == "passive"
+    log = records(service)
+    passive = next(i for i, r in enumerate(log) if r["kind"] == "state" and r["state"] == "passive"
+                   and "pilot took over" in r["reason"])
+    after = log[passive + 1:]
+    assert not [r for r in after if r["kind"] in ("upload", "plan", "command")], "no commands after a takeover"
+    assert "LOITER" in log[passive]["reason"]
+
+
+def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
+    # 5 simulated seconds of silence, 20 s into the flight; speed-up 5 so the drop lasts a wall second.
+    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=40.0, faults=("drop=25:5",),
+                               timeout_s=90.0)
+    assert summary["state"] == "done", summary
+    states = [(r["state"], r["reason"]) for r in records(service, "state")]
+    lost = next(i for i, (s, why) in enumerate(states) if s == "connecting" and "link lost" in why)
+    assert [s for s, _ in states[lost:]][:4] == ["connecting", "syncing", "passive", "active"]
+    synced = records(service, "synced")
+    assert len(synced) == 2 and synced[1]["companion_mission"] is True  # re-learnt by download first
+    measured_after = [r for r in records(service, "measurement")
+                      if r["seq"] > records(service, "synced")[1]["seq"]]
+    assert measured_after and summary["upload_failures"] == 0
+
+
+def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
+    summary, service = mission(tmp_path, "ardupilot", faults=("loss=20",), sensing="simulated", timeout_s=120.0)
+    assert summary["state"] == "done", summary
+    assert summary["measurements"] >= 2
+    assert summary["final_roi_trace"] < summary["initial_roi_trace"]
+    assert summary["mission_time_s"] <= summary["budget_s"] + 1.0  # late uploads cost hover, never the budget
+    assert summary["upload_retries"] > 0  # lost items were sent again
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_rejected_upload_and_lost_final_ack_are_recovered(tmp_path, flavour) -> None:
+    summary, service = mission(tmp_path, flavour, faults=("reject-upload=1", "lose-final-ack=2"),
+                               sensing="simulated")
+    assert summary["state"] == "done", summary
+    assert summary["upload_failures"] == 0
+    ups = records(service, "upload")
+    assert ups[0]["restarts"] >= 1  # the rejected first upload was started again
+    assert any(u["verified_by_download"] for u in ups)  # a lost final ACK was checked by download
+
+
+def test_gps_glitch_never_puts_a_waypoint_outside_the_area(tmp_path) -> None:
+    # 25 m north for 8 simulated seconds, mid-mission: reported positions and image poses jump off the map.
+    summary, service = mission(tmp_path, "ardupilot", faults=("gps-glitch=25:8:25:0",), sensing="simulated")
+    assert summary["state"] == "done", summary
+    for items in uploaded_missions(service):
+        for item in items[1:]:
+            if item.command == MAV_CMD_NAV_WAYPOINT:
+                assert service.area.is_valid(service.area.position_of(item), tolerance_m=0.05)
+    skipped = records(service, "capture_skipped")
+    assert skipped and all(r["distance_m"] > 5.0 for r in skipped if "distance_m" in r)
+
+
+def test_garbage_and_malformed_bytes_on_the_link_are_ignored(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    good = bytes.fromhex("fd09000001010000000000000000000000020303")  # a HEARTBEAT frame with a bad CRC
+    sent = {"n": 0}
+
+    def during(service, sim, operator) -> None:
+        conn = service.link._conn
+        if conn is None or sent["n"] > 400:
+            return
+        port = conn.port.getsockname()[1]
+        junk = [rng.bytes(int(rng.integers(1, 300))), good, good[:7], b"\xfd\xff" + rng.bytes(40),
+                b"\xfe" + rng.bytes(10), os.urandom(2048)]
+        for j in junk:
+            sock.sendto(j, ("127.0.0.1", port))
+        sent["n"] += len(junk)
+
+    summary, service = mission(tmp_path, "px4", during=during, sensing="simulated")
+    sock.close()
+    assert summary["state"] == "done", summary
+    assert service.link.bad_packets > 50
+    assert summary["measurements"] >= 5 and summary["upload_failures"] == 0
