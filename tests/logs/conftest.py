@@ -24,10 +24,10 @@ class Flown:
     directory: Path
 
 
-def fly_mission(state_dir: Path, field: Path, seed: int) -> Flown:
+def fly_mission(state_dir: Path, field: Path, seed: int, sensing: str = "simulated") -> Flown:
     from companion.commands.dryrun import build, fly
 
-    sitl_config, config = build("ardupilot", PRESET, "greedy", 40.0, seed, str(field), "simulated", state_dir,
+    sitl_config, config = build("ardupilot", PRESET, "greedy", 40.0, seed, str(field), sensing, state_dir,
                                 overrides={"problem": {"budget_s": BUDGET_S}})
     summary, service = fly(sitl_config, config, timeout_s=60.0)
     assert summary["state"] == "done" and "error" not in summary, summary

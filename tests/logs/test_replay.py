@@ -14,7 +14,7 @@ from companion.cli import main
 from companion.missionlog import LOG_NAME, LogError, read_log
 from companion.replay import SUMMARY_KEYS, load, mission_dirs, replay, summary, summary_mismatch
 from companion.replayreport import FIGURES
-from tests.logs.conftest import Flown
+from tests.logs.conftest import Flown, fly_mission
 
 
 def test_replay_reproduces_the_live_map_bit_for_bit(missions: list[Flown]) -> None:
@@ -27,6 +27,17 @@ def test_replay_reproduces_the_live_map_bit_for_bit(missions: list[Flown]) -> No
         # Every metric the service logged after each image is recomputed exactly.
         assert all(s.roi_trace == s.logged_roi_trace for s in rebuilt.steps[1:])
         assert rebuilt.warnings == []
+
+
+def test_replay_of_a_frames_mission_matches_the_live_map_to_1e_12(field_file: Path, tmp_path: Path) -> None:
+    """With camera frames the fused ``H`` comes from the pixels (its memory order may differ from the logged
+    copy, so BLAS may round the mean differently in the last bit): within 1e-12 relative is the contract."""
+    flown = fly_mission(tmp_path, field_file, 3, sensing="frames")
+    rebuilt = load(flown.directory)
+    scale = np.abs(flown.belief.mean).max()
+    assert np.abs(rebuilt.final.mean - flown.belief.mean).max() <= 1e-12 * scale
+    assert np.abs(rebuilt.final.cov - flown.belief.cov).max() <= 1e-12 * np.abs(flown.belief.cov).max()
+    assert rebuilt.checkpoint_difference <= 1e-12 and rebuilt.warnings == []
 
 
 def test_replayed_summary_equals_the_live_summary(missions: list[Flown]) -> None:
