@@ -27,6 +27,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -231,6 +232,9 @@ def _train(args: argparse.Namespace, run_dir: _Run, preset_name: str, config: An
     pool = None
     if config.workers > 1:
         pool = multiprocessing.get_context("spawn").Pool(config.workers)
+    # A kill (SIGTERM) unwinds like Ctrl-C, so the workers are stopped instead of left orphaned.
+    signal.signal(signal.SIGTERM, _interrupt)
+    finished = False
     try:
         for i in range(start, args.iterations):
             t0 = time.perf_counter()
@@ -289,8 +293,20 @@ def _train(args: argparse.Namespace, run_dir: _Run, preset_name: str, config: An
             print(f"iter {i}: loss {r['loss']:.3f} (value {r['loss_value']:.3f}, policy {r['loss_policy']:.3f}), "
                       f"return {r['mean_return']:.2f}, final ROI trace {r['mean_final_roi_trace']:.1f}, "
                       f"{r['episodes_per_s']:.2f} episodes/s, {r['wall_s']:.0f} s", file=sys.stderr)
+        finished = True
+    except KeyboardInterrupt:
+        print(f"companion train: stopped; continue with --resume (finished iterations are kept in {run_dir.out})",
+              file=sys.stderr)
+        return 130
     finally:
         if pool is not None:
-            pool.close()
+            if finished:
+                pool.close()
+            else:
+                pool.terminate()
             pool.join()
     return 0
+
+
+def _interrupt(_signum: int, _frame: Any) -> None:
+    raise KeyboardInterrupt

@@ -35,6 +35,7 @@ from torch.nn import functional as F  # noqa: N812
 from planning.config import check_fields, setting
 
 Encoding = Literal["spatial", "covariance"]
+Reward = Literal["gain", "ratio"]
 
 
 @dataclass(frozen=True)
@@ -55,8 +56,13 @@ class Architecture:
     """Width of the three conv blocks in each head."""
     downsample: int = setting(0, ge=0)
     """ERFNet downsampler blocks after the stem (``covariance``: 2 turn 225² planes into 57²)."""
-    value_scale: float = setting(10.0, gt=0.0)
-    """``v = value_scale · softplus(z)``: returns are of order 1–50, the pre-activation of order 1."""
+    value_scale: float = setting(30.0, gt=0.0)
+    """``v = value_scale · softplus(z)``: returns are of order 10–150 (``gain``) or 1–50 (``ratio``), the
+    pre-activation of order 1."""
+    reward: Reward = "gain"
+    """The per-step reward the search adds up and whose sum (the return) the value head predicts; see
+    :func:`planning.alphazero.search.step_reward`. A property of the trained network: a model is searched
+    with the reward it was trained on."""
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -75,7 +75,7 @@ class AlphaZeroPlanner:
         self.model = model
         self.search = TreeSearch(problem, encoder, evaluator, SearchConfig(
             simulations=config.simulations, batch_size=config.batch_size, c1=config.c1, c2=config.c2,
-            max_depth=config.max_depth, training=False))
+            max_depth=config.max_depth, training=False), model.config.architecture.reward)
 
     def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:
         root = self.search.root(state)

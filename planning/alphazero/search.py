@@ -14,6 +14,13 @@ normalised to ``Q̃ ∈ [0, 1]`` over the node's visited actions and the node's 
 action takes the node's value estimate as its ``Q`` (first-play value). At ``N(s) = 0`` every ``U`` is 0 and
 eq. 7 ties; the tie goes to the highest prior.
 
+Rewards (:func:`step_reward`): ``gain`` — the ROI trace reduction ``ΔTr_ROI / σ²`` of the image (in units of
+the prior variance σ², so one fully resolved cell ≈ 1); its sum over a mission is the total reduction, which is
+what the paper's eq. 1 maximises once the budget is used up (``I/C`` with ``C = B``). ``ratio`` — the paper's
+eq. 5 per step, ``ΔTr_ROI / (c + c₀)`` (:meth:`PlanningProblem.reward`). The sum of per-step ratios is not the
+ratio of sums: it pays for many cheap images, and a network trained on it learned exactly that (docs/alphazero.md:
+higher return than greedy, worse final ROI uncertainty), so ``gain`` is the default.
+
 An edge is valid when the move is at most ``radius`` long and its flight cost (s) fits in the node's
 remaining budget (s): :meth:`PlanningProblem.valid_mask`. A node with no valid action is terminal (value 0).
 A node at ``max_depth`` is evaluated but never expanded, so later simulations end there too.
@@ -40,8 +47,16 @@ from mapping import predict_covariance
 from mapping.grid import FloatArray
 from planning.alphazero.features import FeatureEncoder, Snapshot, state_snapshots
 from planning.alphazero.inference import Evaluator
+from planning.alphazero.network import Reward
 from planning.config import check_fields, setting
 from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
+
+
+def step_reward(problem: PlanningProblem, kind: Reward, gain: float, cost_s: float) -> float:
+    """The reward of one image with ROI trace reduction ``gain`` and cost ``cost_s`` (see the module docstring)."""
+    if kind == "gain":
+        return gain / problem.config.gp.variance
+    return float(problem.reward(gain, cost_s))
 
 
 @dataclass(frozen=True)
@@ -199,11 +214,13 @@ class TreeSearch:
     """PUCT search over one problem with one network evaluator (pure: randomness comes in as ``rng``)."""
 
     def __init__(self, problem: PlanningProblem, encoder: FeatureEncoder, evaluator: Evaluator,
-                 config: SearchConfig) -> None:
+                 config: SearchConfig, reward: Reward = "gain") -> None:
         self.problem = problem
         self.encoder = encoder
         self.evaluator = evaluator
         self.config = config
+        self.reward: Reward = reward
+        """The network's reward (``Architecture.reward``): what its values are sums of."""
         self._positions = problem.lattice.positions
         self._mean: FloatArray = np.zeros(0)
         self._roi: BoolArray = np.zeros(0, dtype=bool)
@@ -240,7 +257,7 @@ class TreeSearch:
         model = self.problem.action_model(a)
         cov = predict_covariance(node.cov, model)
         gain = float(np.diagonal(node.cov)[self._roi].sum() - np.diagonal(cov)[self._roi].sum())
-        node.child_r[k] = float(self.problem.reward(gain, node.costs_s[k]))
+        node.child_r[k] = step_reward(self.problem, self.reward, gain, float(node.costs_s[k]))
         child = self._node(cov, self._positions[a], node.budget_s - float(node.costs_s[k]), node.depth + 1, node)
         node.children[k] = child
         return child

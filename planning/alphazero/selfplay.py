@@ -4,9 +4,10 @@ One episode: a new ground-truth field (spectral Gaussian random field), a GP pri
 scale are each scaled by a factor drawn uniformly from ``[1 − q, 1 + q]`` (q = ``prior_perturbation``), a start
 at a uniformly random lattice point with the full budget. Each step runs the training search (root noise,
 forced playouts), records ``(planes, valid mask, policy target π)`` (π: the pruned visits, eq. 6 with τ = 1),
-samples the action from the root visits ``N(s, a)^{1/τ}``, simulates the image through the sensor model, fuses it with the Kalman filter and charges
-the flight cost. The episode ends when nothing valid is left or after ``max_steps``. Value targets are the
-simulated returns ``V(s_t) = Σ_{k ≥ t} r_k`` (γ = 1).
+samples the action from the root visits ``N(s, a)^{1/τ}``, simulates the image through the sensor model, fuses
+it with the Kalman filter and charges the flight cost. The episode ends when nothing valid is left or after
+``max_steps``. Value targets are the simulated returns ``V(s_t) = Σ_{k ≥ t} r_k`` (γ = 1) of the network's
+reward (``Architecture.reward``).
 
 :func:`generate_episodes` takes and returns plain data only (numbers, strings, lists, dicts, numpy arrays), so
 any executor can run it: a local process pool (``companion train``) or a cluster engine. Each episode's
@@ -30,7 +31,7 @@ from planning.alphazero.features import FeatureEncoder
 from planning.alphazero.inference import Engine, make_evaluator
 from planning.alphazero.model import network_config
 from planning.alphazero.network import Architecture, PolicyValueNet
-from planning.alphazero.search import SearchConfig, TreeSearch
+from planning.alphazero.search import SearchConfig, TreeSearch, step_reward
 from planning.config import check_fields, from_mapping, setting, to_mapping
 from planning.problem import PlanningProblem, PlanningState, ProblemConfig
 
@@ -119,7 +120,7 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         roi = problem.roi(state.belief)
         gain = problem.gain(state.belief.cov, model, roi)
         cost = float(root.costs_s[slot])
-        rewards.append(float(problem.reward(gain, cost)))
+        rewards.append(step_reward(problem, search.reward, gain, cost))
         belief = update(state.belief, model, model.simulate(truth, rng))
         state = state.advanced(belief, problem.lattice.position(a), cost)
     returns = np.cumsum(np.asarray(rewards, dtype=np.float64)[::-1])[::-1].astype(np.float32)
@@ -184,7 +185,8 @@ def generate_episodes(payload: dict[str, Any]) -> list[dict[str, Any]]:
     net = PolicyValueNet(network_config(problem, architecture))
     net.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in payload["weights"].items()})
     encoder = FeatureEncoder(problem, architecture.encoding)
-    search = TreeSearch(problem, encoder, make_evaluator(net, encoder.shape, payload["engine"]), search_config)
+    search = TreeSearch(problem, encoder, make_evaluator(net, encoder.shape, payload["engine"]), search_config,
+                        architecture.reward)
     out = []
     truths = payload.get("truths") or [None] * len(payload["indices"])
     for index, truth in zip(payload["indices"], truths, strict=True):

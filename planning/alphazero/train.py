@@ -44,8 +44,9 @@ class TrainConfig:
 
     seed: int = 0
     """Seeds network initialisation, every episode and every shuffle."""
-    episodes: int = setting(48, ge=1)
-    """Self-play episodes per iteration."""
+    episodes: int = setting(144, ge=1)
+    """Self-play episodes per iteration. The schedules and the window count iterations, so this sets how much
+    data each exploration level sees (the paper: 280; 48 collapsed exploration before the value had learned)."""
     workers: int = setting(2, ge=1)
     """Processes playing episodes in parallel (results do not depend on it)."""
     engine: Literal["auto", "torch", "torchscript", "onnx"] = "auto"

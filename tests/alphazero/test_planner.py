@@ -65,3 +65,13 @@ def test_bad_settings_are_config_errors(tiny_model_file: Path, ablation: Plannin
         make_planner("alphazero", ablation, {"model": str(tiny_model_file), "simulations": 0})
     with pytest.raises(ConfigError, match=r"planner\.alphazero\.engine must be one of"):
         make_planner("alphazero", ablation, {"model": str(tiny_model_file), "engine": "tensorrt"})
+
+
+def test_the_planner_searches_with_the_reward_its_model_was_trained_on(ablation: PlanningProblem,
+                                                                      tmp_path: Path) -> None:
+    for reward in ("ratio", "gain"):
+        path = tmp_path / f"{reward}.pt"
+        save_model(new_model(ablation, Architecture(channels=8, blocks=1, pooled_channels=4, head_channels=4,
+                                                    reward=reward), seed=0), path)  # type: ignore[arg-type]
+        planner = make_planner("alphazero", ablation, {"model": str(path), "simulations": 2})
+        assert planner.search.reward == reward  # type: ignore[attr-defined]

@@ -18,6 +18,7 @@ from planning.alphazero.search import (
     normalised_q,
     pruned_visits,
     puct_scores,
+    step_reward,
 )
 from planning.problem import PlanningProblem, PlanningState
 
@@ -165,7 +166,10 @@ def test_only_the_covariance_evolves_and_rewards_are_roi_trace_reductions(ablati
             continue
         a = int(root.actions[k])
         gain = ablation.gain(state.belief.cov, ablation.action_model(a), roi)
-        assert root.child_r[k] == pytest.approx(float(ablation.reward(gain, root.costs_s[k])), rel=1e-9)
+        assert search.reward == "gain"
+        assert root.child_r[k] == pytest.approx(gain / ablation.config.gp.variance, rel=1e-9)
+        assert step_reward(ablation, "ratio", gain, float(root.costs_s[k])) == pytest.approx(
+            gain / (float(root.costs_s[k]) + ablation.config.reward_cost_offset_s))
         assert not child.cov.flags.writeable
     assert not state.belief.cov.flags.writeable
 
