@@ -346,6 +346,10 @@ def config_from_mapping(data: Mapping[str, Any] | None, check_files: bool = True
         config = dataclasses.replace(config, planner=dataclasses.replace(
             config.planner, name=resolve_auto(problem, config.planner.settings)))
     planner_name = config.planner.name
+    if check_files:
+        for key, value in (config.planner.settings or {}).items():
+            if (key == "model" or key.endswith(("_file", "_path"))) and isinstance(value, str) and value:
+                _check_file(f"planner.settings.{key}", value, "a model file" if key == "model" else "a file")
     try:
         planner_config(planner_name, config.planner.settings)
     except ConfigError as exc:

@@ -85,7 +85,7 @@ class PlannerHost:
                 raise PlannerError(f"planner {self.name}: worker process exited (code {self._worker.exitcode})")
             return None
         try:
-            return self._conn.recv()  # type: ignore[no-any-return]
+            return self._conn.recv()
         except (EOFError, OSError) as exc:
             raise PlannerError(f"planner {self.name}: worker gone ({exc})") from None
 

@@ -44,9 +44,10 @@ class Notifier:
         payload = "\n".join(assignments).encode()
         try:
             with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
-                sock.sendto(payload, self._address)
+                # Never block the loop: a reader that does not keep up loses notifications, not the vehicle.
+                sock.sendto(payload, socket.MSG_DONTWAIT, self._address)
         except OSError:
-            # systemd gone or the socket unreadable: the service keeps flying; the watchdog will say the rest.
+            # systemd gone, its queue full or the socket unreadable: the service keeps flying.
             return False
         return True
 

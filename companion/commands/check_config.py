@@ -8,13 +8,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from companion.config import CompanionConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="the YAML config file")
 
 
-def explain(config) -> list[str]:  # type: ignore[no-untyped-def]
+def explain(config: CompanionConfig) -> list[str]:
     """What the service will do with this config, in a few lines."""
     a, p = config.area, config.problem
     n = a.rows * a.cols

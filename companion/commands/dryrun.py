@@ -90,7 +90,8 @@ def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: in
 
 
 def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
-        timeout_s: float | None = None, during: Any = None, stop: Any = None) -> tuple[dict[str, Any], Any]:
+        timeout_s: float | None = None, during: Any = None, stop: Any = None,
+        notifier: Any = None) -> tuple[dict[str, Any], Any]:
     """Run the SITL, the companion and the operator until the mission is done; ``(summary, service)``.
 
     ``during(service, sim, operator)`` is called every loop pass (tests inject faults there); ``stop()`` ends
@@ -131,7 +132,7 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
                 bar.set_postfix(images=p["measurements"], roi=f"{p['roi_trace']:.1f}")
                 bar.refresh()
 
-        service = Service(config, source, on_progress=show,
+        service = Service(config, source, on_progress=show, notifier=notifier,
                           header_extra={"sitl": {"flavour": sitl_config.flavour, "seed": sitl_config.seed,
                                                  "speedup": sitl_config.speedup}})
         operator = Operator(endpoint)

@@ -116,3 +116,47 @@ def test_garbage_and_malformed_bytes_on_the_link_are_ignored(tmp_path) -> None:
     assert summary["state"] == "done", summary
     assert service.link.bad_packets > 50
     assert summary["measurements"] >= 5 and summary["upload_failures"] == 0
+
+
+class SlowGreedy:
+    """Greedy, but 0.8 s (wall) per plan: slower than the queued legs at speed-up 10."""
+
+    name = "slow_greedy"
+
+    from planning.baselines.simple import GreedyPlanner as _Greedy
+
+    Config = _Greedy.Config
+
+    def __init__(self, problem, config) -> None:
+        self._inner = self._Greedy(problem, config)
+
+    def plan(self, state, rng):
+        time.sleep(0.8)
+        return self._inner.plan(state, rng)
+
+
+def test_slow_planning_shows_up_as_hover_wait_and_the_budget_still_holds(tmp_path) -> None:
+    from companion.sdnotify import Notifier
+    from planning.planner import register_planner
+
+    register_planner("slow_greedy", f"{__name__}:SlowGreedy")
+    path = str(tmp_path / "notify")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(path)
+    server.setblocking(False)
+    notifier = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000"})
+    summary, service = mission(tmp_path, "px4", planner="slow_greedy", sensing="simulated", notifier=notifier,
+                               overrides={"planner": {"isolation": "thread"}})
+    assert summary["state"] == "done", summary
+    assert summary["hover_wait_s"] > 2.0  # the vehicle waited for plans, and the summary says so
+    assert sum(r["wait_s"] for r in records(service, "hover")) == pytest.approx(summary["hover_wait_s"], abs=1e-3)
+    assert summary["mission_time_s"] <= summary["budget_s"] + 1.0
+    assert min(summary["replan_ms_p50"], summary["replan_ms_p95"]) >= 800.0
+    notes = []
+    while True:
+        try:
+            notes.append(server.recv(512))
+        except BlockingIOError:
+            break
+    server.close()
+    assert any(n.startswith(b"READY=1") for n in notes) and notes.count(b"WATCHDOG=1") >= 3
