@@ -14,6 +14,7 @@ The planning problem (``problem``) takes every key of :class:`planning.problem.P
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -142,14 +143,23 @@ class PlannerConfig:
 
 
 def resolve_auto(problem: ProblemConfig, settings: Any) -> str:
-    """``auto``: ``alphazero`` when it is installed and its model loads for this problem, else ``greedy``."""
-    if "alphazero" in available_planners():
-        try:
-            make_planner("alphazero", PlanningProblem(problem), settings)
-            return "alphazero"
-        except Exception:  # noqa: BLE001 - any reason it cannot run (no model file, wrong geometry) means greedy
-            pass
-    return "greedy"
+    """``auto``: ``alphazero`` when it is installed and its model loads for this problem, else ``greedy``.
+
+    When no model file is there at all (``settings.model``, or the shipped ``models/default.pt`` next to the
+    ``planning.alphazero`` package) the answer is ``greedy`` without importing the learned planner (and torch).
+    """
+    spec = importlib.util.find_spec("planning.alphazero") if "alphazero" in available_planners() else None
+    if spec is None or not spec.submodule_search_locations:
+        return "greedy"
+    given = settings.get("model") if isinstance(settings, Mapping) else None
+    model = Path(given) if given else Path(list(spec.submodule_search_locations)[0]) / "models" / "default.pt"
+    if not model.is_file():
+        return "greedy"
+    try:
+        make_planner("alphazero", PlanningProblem(problem), settings)
+        return "alphazero"
+    except Exception:  # noqa: BLE001 - any reason it cannot run (wrong geometry, bad file) means greedy
+        return "greedy"
 
 
 @dataclass(frozen=True)
@@ -310,8 +320,14 @@ def _planner_key(exc: ConfigError, name: str) -> ConfigError:
     return exc
 
 
-def config_from_mapping(data: Mapping[str, Any] | None, check_files: bool = True) -> CompanionConfig:
-    """Validate a parsed config file. ``check_files``: also open the files it names and build the planner."""
+def config_from_mapping(data: Mapping[str, Any] | None, check_files: bool = True,
+                        build_planner: bool = True) -> CompanionConfig:
+    """Validate a parsed config file.
+
+    ``check_files``: also open the files it names. ``build_planner``: also resolve ``planner.name: auto``,
+    validate the planner's settings and build it (``check-config`` does; the service leaves that to its planner
+    worker, so the service process never imports what only the planner needs, e.g. torch).
+    """
     if not isinstance(data, Mapping):
         raise ConfigError("", f"the file must hold a mapping of sections (area, link, ...), got {data!r}")
     raw = dict(data)
@@ -342,18 +358,19 @@ def config_from_mapping(data: Mapping[str, Any] | None, check_files: bool = True
                                                      f"({area.min_altitude_m}..{area.max_altitude_m}), got {h}")
     config = from_mapping(CompanionConfig, {**{k: v for k, v in raw.items() if k not in ("area", "problem")},
                                             "area": area, "problem": problem})
-    if config.planner.name == "auto":
-        config = dataclasses.replace(config, planner=dataclasses.replace(
-            config.planner, name=resolve_auto(problem, config.planner.settings)))
-    planner_name = config.planner.name
     if check_files:
         for key, value in (config.planner.settings or {}).items():
             if (key == "model" or key.endswith(("_file", "_path"))) and isinstance(value, str) and value:
                 _check_file(f"planner.settings.{key}", value, "a model file" if key == "model" else "a file")
-    try:
-        planner_config(planner_name, config.planner.settings)
-    except ConfigError as exc:
-        raise _planner_key(exc, planner_name) from None
+    if build_planner:
+        if config.planner.name == "auto":
+            config = dataclasses.replace(config, planner=dataclasses.replace(
+                config.planner, name=resolve_auto(problem, config.planner.settings)))
+        try:
+            planner_config(config.planner.name, config.planner.settings)
+        except ConfigError as exc:
+            raise _planner_key(exc, config.planner.name) from None
+    planner_name = config.planner.name
     if check_files:
         _check_file("link.signing_key_file", config.link.signing_key_file, "a key file")
         _check_file("sensing.field", config.sensing.field, "a raster file")
@@ -362,6 +379,7 @@ def config_from_mapping(data: Mapping[str, Any] | None, check_files: bool = True
                 load_raster(config.sensing.field, grid)
             except ValueError as exc:
                 raise ConfigError("sensing.field", f"cannot be used: {exc}") from None
+    if check_files and build_planner:
         try:
             make_planner(planner_name, config.planning_problem, config.planner.settings)
         except ConfigError as exc:
@@ -371,8 +389,8 @@ def config_from_mapping(data: Mapping[str, Any] | None, check_files: bool = True
     return config
 
 
-def load_config(path: str | Path, check_files: bool = True) -> CompanionConfig:
-    """Read and validate a YAML config file."""
+def load_config(path: str | Path, check_files: bool = True, build_planner: bool = True) -> CompanionConfig:
+    """Read and validate a YAML config file (see :func:`config_from_mapping`)."""
     p = Path(path)
     try:
         text = p.read_text()
@@ -385,4 +403,4 @@ def load_config(path: str | Path, check_files: bool = True) -> CompanionConfig:
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError("", f"{p} is not valid YAML{where}: {problem}") from None
-    return config_from_mapping(data, check_files=check_files)
+    return config_from_mapping(data, check_files=check_files, build_planner=build_planner)

@@ -7,7 +7,10 @@ A worker process has neither problem and also keeps a crashing or leaking planne
 is one start-up (the worker imports the planner; the loop keeps running meanwhile) and pickling the state per
 plan (≈ 1 MB for a 15 × 15 map with its history: about a millisecond).
 
-Protocol on the pipe: the worker sends ``("ready", None)`` or ``("error", message)`` once, then answers each
+The worker builds the planner itself (``auto`` is resolved there, see :func:`companion.config.resolve_auto`), so
+the service process never imports what only the planner needs (torch for the learned planner).
+
+Protocol on the pipe: the worker sends ``("ready", planner name)`` or ``("error", message)`` once, then answers each
 ``(state, rng_seed)`` with ``("plan", (plan, planning_ms))`` or ``("error", message)``. ``planning_ms`` is the
 wall-clock time of ``planner.plan`` inside the worker.
 """
@@ -36,11 +39,15 @@ class PlannerError(RuntimeError):
 def _serve(conn: multiprocessing.connection.Connection, name: str, problem: ProblemConfig, settings: Any) -> None:
     """The worker's loop (runs in the worker process or thread)."""
     try:
+        if name == "auto":
+            from companion.config import resolve_auto
+
+            name = resolve_auto(problem, settings)
         planner = make_planner(name, PlanningProblem(problem), settings)
-    except Exception as exc:  # noqa: BLE001 - reported to the service, which refuses to start
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    except Exception as exc:  # noqa: BLE001 - reported to the service, which stops with the message
+        conn.send(("error", str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", None))
+    conn.send(("ready", name))
     while True:
         try:
             request = conn.recv()
@@ -97,6 +104,7 @@ class PlannerHost:
                 kind, detail = msg
                 if kind == "error":
                     raise PlannerError(f"planner {self.name}: {detail}")
+                self.name = str(detail)
                 self.ready = True
         return self.ready
 

@@ -99,10 +99,12 @@ class Service:
         self.clock_map = ClockMap()
         self.state = "connecting"
         self.stop_reason: str | None = None
+        self.fatal_error: str | None = None
+        """Set when the service cannot work at all (the planner cannot be built); :meth:`run` returns."""
         self._header_extra = header_extra or {}
 
         state_dir = Path(config.log.state_dir)
-        resumed = find_resumable(state_dir, config.as_mapping(), self.planner_name) if config.log.resume else None
+        resumed = find_resumable(state_dir, config.as_mapping(), config.planner.name) if config.log.resume else None
         if resumed is None:
             self._open_new_log()
         else:
@@ -152,7 +154,7 @@ class Service:
     def _open_new_log(self) -> None:
         c = self.config
         header: dict[str, Any] = {
-            "config": c.as_mapping(), "planner": self.planner_name,
+            "config": c.as_mapping(), "planner": c.planner.name,
             "grid": {"rows": c.area.rows, "cols": c.area.cols, "resolution_m": c.area.resolution_m},
             "gp": {"variance": c.problem.gp.variance, "lengthscale_m": c.problem.gp.lengthscale_m,
                    "mean": c.problem.gp.mean},
@@ -189,6 +191,9 @@ class Service:
                     on_step()
                 if until_done and self.state == "done":
                     break
+                if self.fatal_error is not None:
+                    self.stop_reason = self.fatal_error
+                    break
                 if stop is not None and stop():
                     self.stop_reason = "stopped"
                     break
@@ -209,9 +214,15 @@ class Service:
         """One pass: read what arrived, then timers, the state machine, transfers, the planner, captures."""
         msgs = self.link.poll(timeout_s)
         now = self.clock()
+        if not self._ready_sent:
+            # systemd's Type=notify: up and heart-beating; the autopilot may come later (STATUS says so).
+            self._ready_sent = True
+            self.notifier.ready(f"{self.state}: waiting for the autopilot on {self.config.link.connection}")
         for msg in msgs:
             self._handle(msg, now)
         self._timers(now)
+        if not self.planner.ready:
+            self._planner_ready()
         self._advance(now)
         self._poll_protocol(now)
         self._poll_planner()
@@ -346,9 +357,6 @@ class Service:
         self._event("state", previous=previous, state=state, reason=reason)
         self.announce(f"{state}: {reason}", "warning" if previous == "active" and state != "ending" else "notice")
         self.notifier.status(f"{state}: {reason}")
-        if not self._ready_sent and state == "syncing":
-            self._ready_sent = True
-            self.notifier.ready(f"{state}: {reason}")
 
     # ---------------------------------------------------------------------------------------------------------
     # protocol plumbing
@@ -698,11 +706,18 @@ class Service:
         self.planner.submit(state, (self.config.planner.seed, len(r.waypoints)))
 
     def _planner_ready(self) -> bool:
-        try:
-            return self.planner.poll_ready()
-        except PlannerError as exc:
-            self._planner_failed(str(exc))
+        if self.fatal_error is not None:
             return False
+        try:
+            ready = self.planner.poll_ready()
+        except PlannerError as exc:
+            self.fatal_error = str(exc)
+            self._event("planner_error", error=self.fatal_error)
+            return False
+        if ready and self.planner.name != self.planner_name:
+            self._event("planner", name=self.planner.name, configured=self.planner_name)
+            self.planner_name = self.planner.name
+        return ready
 
     def _planner_failed(self, why: str) -> None:
         r = self.record

@@ -111,7 +111,7 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
     bar = None
     try:
         config_map = {**config_map, "link": {**config_map.get("link", {}), "connection": endpoint}}
-        config = config_from_mapping(config_map)
+        config = config_from_mapping(config_map, build_planner=False)  # the planner worker builds it
         grid, camera = config.area.grid, config.problem.camera
         truth = np.asarray(sim.truth, dtype=np.float64)
         if config.sensing.source == "frames":
@@ -150,6 +150,8 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
                 during(service, sim, operator)
 
         summary = service.run(until_done=True, max_wall_s=limit, on_step=step, stop=stop)
+        if service.fatal_error is not None:
+            raise ValueError(service.fatal_error)
         if service.stop_reason is not None:
             summary["error"] = service.stop_reason
         return summary, service

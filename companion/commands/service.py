@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     from planning.config import ConfigError
 
     try:
-        config = load_config(args.config)
+        config = load_config(args.config, build_planner=False)  # the planner worker builds it
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 2
@@ -53,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, stop)
     print(f"companion: mission log {service.log_dir}", file=sys.stderr, flush=True)
     summary = service.run(until_done=args.until_done, stop=lambda: stopping["now"])
+    if service.fatal_error is not None:
+        print(f"companion run: {service.fatal_error}", file=sys.stderr)
+        return 2
     print(f"companion: {service.state}, {summary['measurements']} measurements, log {summary['log_dir']}",
           file=sys.stderr)
     return 0
