@@ -53,7 +53,10 @@ def check_complete_log(service: Service, summary: dict[str, Any]) -> None:
 
     tlog = mavutil.mavlink_connection(str(service.log_dir / "traffic.tlog"))
     ours = theirs = items_sent = 0
+    notes: list[str] = []
     while (m := tlog.recv_match()) is not None:
+        if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191:
+            notes.append(m.text)
         if m.get_type() == "HEARTBEAT":
             if m.get_srcComponent() == 191 and m.type == 18:
                 ours += 1
@@ -62,3 +65,4 @@ def check_complete_log(service: Service, summary: dict[str, Any]) -> None:
         elif m.get_type() == "MISSION_ITEM_INT" and m.get_srcComponent() == 191:
             items_sent += 1
     assert ours > 0 and theirs > 0 and items_sent > 0
+    assert any(n.startswith("IPP: active") for n in notes) and any(n.startswith("IPP: replanned") for n in notes)

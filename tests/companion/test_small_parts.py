@@ -98,3 +98,37 @@ def test_serial_connection_strings_are_split_for_pymavlink() -> None:
     assert _device_and_baud("/dev/ttyUSB0,57600") == ("/dev/ttyUSB0", 57600)
     assert _device_and_baud("udpin:0.0.0.0:14550") == ("udpin:0.0.0.0:14550", 115200)
     assert _device_and_baud("tcp:127.0.0.1:5760")[0] == "tcp:127.0.0.1:5760"
+
+
+def test_tcp_link_notices_the_peer_closing_and_reconnects() -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from companion.link import Link
+
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(2)
+    server.settimeout(2)
+    link = Link(f"tcp:127.0.0.1:{server.getsockname()[1]}", reconnect_interval_s=0.05)
+    try:
+        link.poll(0.0)
+        first, _ = server.accept()
+        first.close()  # the autopilot end goes away (e.g. a router restart)
+        for _ in range(100):
+            link.poll(0.02)
+            if link.opens == 2:
+                break
+        assert link.opens == 2 and "closed" in (link.last_error or "")
+        second, _ = server.accept()
+        encoder = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        second.sendall(encoder.heartbeat_encode(2, 3, 0, 0, 4).pack(encoder) + b"\x00garbage\xfd\x01")
+        got = []
+        for _ in range(50):
+            got += link.poll(0.02)
+            if got:
+                break
+        assert [m.get_type() for m in got] == ["HEARTBEAT"]
+        second.close()
+    finally:
+        link.close()
+        server.close()
