@@ -124,7 +124,7 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
             from tqdm import tqdm
 
             bar = tqdm(total=round(config.problem.budget_s), unit="s", desc=f"{sitl_config.flavour} mission",
-                       file=sys.stderr, leave=True)
+                       file=sys.stderr, leave=True, mininterval=0.5)
 
         def show(p: dict[str, Any]) -> None:
             if bar is not None:
