@@ -103,7 +103,6 @@ class MissionRunner:
         """Run the DO items from ``k`` on, then start the first NAV item (or complete the mission)."""
         items = self.store.items
         k = max(k, self.store.first_index)
-        self._watch = (self.store.version, tuple(items[k:k + _CHANGE_WINDOW]))
         while k < len(items):
             item = items[k]
             if item.is_nav:
@@ -112,6 +111,9 @@ class MissionRunner:
                 if k != self.current:
                     self.current = k
                     self.send_current()
+                # The change detector compares against the items from the command now flown, as ArduPilot does;
+                # a snapshot taken at a DO item before it would make every later upload look like a change.
+                self._watch = (self.store.version, tuple(items[k:k + _CHANGE_WINDOW]))
                 self._active_item = item
                 self._begin_nav(k, item, t_s)
                 return

@@ -39,6 +39,19 @@ def test_ardupilot_restarts_the_command_at_the_current_index(make_sitl) -> None:
     assert sim.state().mode == "AUTO"
 
 
+def test_ardupilot_keeps_flying_when_only_items_beyond_the_window_change(make_sitl) -> None:
+    # Items: 0 home, 1 takeoff, 2 A, 3 cam, 4 B, 5 cam, 6 C, 7 cam, 8 D, 9 cam, 10 RTL. Flying to B (4) after the
+    # capture at A, the detector compares items 4..7; a new D (item 8) is outside that window.
+    d, d2 = (10.0, 10.0, 8.0), (5.0, 15.0, 8.0)
+    sim, client, items = _start(make_sitl, "ardupilot", [A, B, C, d])
+    _wait_current(client, 4)
+    mark = len(client.log)
+    assert client.upload(survey("ardupilot", sim.config.home, [A, B, C, d2])) == M.MAV_MISSION_ACCEPTED
+    assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == 4, mark) is not None
+    restarted = [m for m in client.log[mark:] if m.get_type() == "STATUSTEXT" and "mission changed" in m.text]
+    assert restarted == []
+
+
 def test_ardupilot_shorter_mission_completes_and_hovers_until_set_current(make_sitl) -> None:
     sim, client, items = _start(make_sitl, "ardupilot", [A, B])
     _wait_current(client, 4)  # flying to B
