@@ -65,10 +65,13 @@ class Belief:
         return np.diagonal(self.cov)
 
 
-def _gain_factor(cov: FloatArray, model: MeasurementModel) -> tuple[FloatArray, FloatArray]:
-    """``(W [m, N], L [m, m])`` of the update above."""
+def gain_factor(u: FloatArray, model: MeasurementModel) -> tuple[FloatArray, FloatArray]:
+    """``(W [m, N], L [m, m])`` from the cross-covariance ``U = P Hᵀ [N, m]`` of the update above.
+
+    Public so that a caller holding ``P`` in another form (e.g. a low-rank ``P₀ − FᵀF`` during look-ahead) can
+    form its own ``U`` and share the rest.
+    """
     # LAPACK directly: at 15×15 the wrappers' argument checking costs more than the arithmetic.
-    u = cov[:, model.cells] @ model.h.T
     s = model.h @ u[model.cells]
     s.flat[:: s.shape[0] + 1] += model.noise_variance
     chol, info = _potrf(s, lower=1, clean=1, overwrite_a=1)
@@ -78,6 +81,11 @@ def _gain_factor(cov: FloatArray, model: MeasurementModel) -> tuple[FloatArray, 
     if info != 0:
         raise np.linalg.LinAlgError(f"kalman: triangular solve failed (trtrs info {info})")
     return w, chol
+
+
+def _gain_factor(cov: FloatArray, model: MeasurementModel) -> tuple[FloatArray, FloatArray]:
+    """``(W, L)`` for a dense covariance: only the footprint's columns of ``P`` are read."""
+    return gain_factor(cov[:, model.cells] @ model.h.T, model)
 
 
 def _downdate(cov: FloatArray, w: FloatArray) -> FloatArray:

@@ -20,14 +20,11 @@ allocated. The ROI trace reduction of a step is ``Σ_{i ∈ ROI} Σ_r W_ri²`` a
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 from mapping import MeasurementModel
 from mapping.grid import FloatArray
-
-_potrf = scipy.linalg.lapack.dpotrf
-_trtrs = scipy.linalg.lapack.dtrtrs
+from mapping.kalman import gain_factor
 
 
 class PredictedCovariance:
@@ -64,14 +61,7 @@ class PredictedCovariance:
         u = self.base[:, c] @ h.T
         if self.factor.shape[0]:
             u -= self.factor.T @ (self.factor[:, c] @ h.T)
-        s = h @ u[c]
-        s.flat[:: s.shape[0] + 1] += model.noise_variance
-        chol, info = _potrf(s, lower=1, clean=1, overwrite_a=1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"prediction: innovation covariance not positive definite (info {info})")
-        w, info = _trtrs(chol, u.T, lower=1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"prediction: triangular solve failed (info {info})")
+        w, _ = gain_factor(u, model)
         return w
 
     def gain(self, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> float:
