@@ -73,6 +73,11 @@ def in_channels(encoding: Encoding, levels: int) -> int:
     return 5 + levels + 5 * HISTORY_DEPTH
 
 
+def budget_channel(encoding: Encoding, levels: int) -> int:
+    """Index of the current budget plane ``b / B`` (constant over the plane) in an encoding's input."""
+    return 5 + 2 * levels if encoding == "spatial" else 1
+
+
 def state_snapshots(problem: PlanningProblem, state: PlanningState) -> list[Snapshot]:
     """``[current, previous, ...]`` of a planning state.
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from planning.alphazero.features import in_channels
+from planning.alphazero.features import budget_channel, in_channels
 from planning.alphazero.network import Architecture, NetworkConfig, PolicyValueNet
 from planning.config import from_mapping, to_mapping
 from planning.problem import PlanningProblem
@@ -86,7 +86,8 @@ class Model:
 def network_config(problem: PlanningProblem, architecture: Architecture) -> NetworkConfig:
     """``architecture`` bound to ``problem``'s input planes and actions."""
     levels = len(problem.config.altitudes_m)
-    return NetworkConfig(architecture, in_channels(architecture.encoding, levels), levels, problem.lattice.size)
+    return NetworkConfig(architecture, in_channels(architecture.encoding, levels), levels, problem.lattice.size,
+                         budget_channel(architecture.encoding, levels))
 
 
 def new_model(problem: PlanningProblem, architecture: Architecture, seed: int) -> Model:

@@ -10,7 +10,8 @@ Layout (``C`` = ``channels``, ``H × W`` = the encoding's plane size, ``L`` alti
            ``spatial``:    a 1×1 conv to L logits per cell → [B, L·N] (altitude-major, like the lattice)
            ``covariance``: global average + max pooling → linear → [B, A]
       → value head: pooling bias, three 3×3 conv–BN–SiLU blocks, global average + max pooling, linear,
-        softplus → v = value_scale · softplus(z) > 0, able to approach 0.
+        softplus → v = value_scale · softplus(z) > 0, able to approach 0; with ``value_per_budget`` times the
+        remaining budget fraction b/B (read from the budget input plane).
 
 Non-bottleneck-1D (Romera et al. 2017): ``y = ReLU(x + BN(conv1×3_d(ReLU(conv3×1_d(ReLU(BN(conv1×3(ReLU(
 conv3×1(x)))))))))``: a 3×3 receptive field per pair of factorised convolutions at a third fewer weights.
@@ -59,6 +60,10 @@ class Architecture:
     value_scale: float = setting(30.0, gt=0.0)
     """``v = value_scale · softplus(z)``: returns are of order 10–150 (``gain``) or 1–50 (``ratio``), the
     pre-activation of order 1."""
+    value_per_budget: bool = True
+    """``v = (b / B) · value_scale · softplus(z)``: the value is proportional to the remaining budget fraction
+    (read from the input's budget plane), the network learns the return *rate*. A sibling that costs more
+    then loses value in proportion, which the plain head had to learn and under-learned."""
     reward: Reward = "gain"
     """The per-step reward the search adds up and whose sum (the return) the value head predicts; see
     :func:`planning.alphazero.search.step_reward`. A property of the trained network: a model is searched
@@ -79,6 +84,8 @@ class NetworkConfig:
     """Altitude levels ``L`` of the lattice."""
     n_actions: int = setting(ge=1)
     """``A = L · N``; the ``covariance`` policy head is a linear layer onto exactly this many actions."""
+    budget_channel: int = setting(ge=0)
+    """Input plane holding the remaining budget fraction ``b / B`` (for ``value_per_budget``)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -178,6 +185,7 @@ class PolicyValueNet(nn.Module):
         h = arch.head_channels
         self.spatial = arch.encoding == "spatial"
         self.value_scale = arch.value_scale
+        self.budget_channel = config.budget_channel if arch.value_per_budget else -1
         self.policy_out: nn.Module
         if self.spatial:
             self.policy_out = nn.Conv2d(h, config.levels, 1)
@@ -192,8 +200,10 @@ class PolicyValueNet(nn.Module):
             logits = self.policy_out(p).flatten(1)  # [B, L, H, W] → [B, L·N]: a = level·N + row·cols + col
         else:
             logits = self.policy_out(_avg_max(p))
-        v = self.value_out(_avg_max(self.value_trunk(z))).squeeze(1)
-        return logits, self.value_scale * F.softplus(v)
+        v = self.value_scale * F.softplus(self.value_out(_avg_max(self.value_trunk(z))).squeeze(1))
+        if self.budget_channel >= 0:
+            v = v * x[:, self.budget_channel, 0, 0]
+        return logits, v
 
 
 def masked_log_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

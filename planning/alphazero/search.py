@@ -10,9 +10,12 @@ Selection at a node with visits ``N(s) = Σ_a N(s, a)``::
     PUCT(s, a) = Q̃(s, a) + P_a(s) · √N(s) / (1 + N(s, a)) · (c1 + log((N(s) + c2 + 1) / c2))
 
 ``Q(s, a) = r(s, a) + γ V(s')`` averaged over the simulations through ``a`` (γ = 1, paper §IV-A), min-max
-normalised to ``Q̃ ∈ [0, 1]`` over the node's visited actions and the node's own value estimate; an unvisited
-action takes the node's value estimate as its ``Q`` (first-play value). At ``N(s) = 0`` every ``U`` is 0 and
-eq. 7 ties; the tie goes to the highest prior.
+normalised to ``Q̃ ∈ [0, 1]`` over the node's visited actions. An unvisited action takes the node's mean value
+``V̄(s) = (v(s) + Σ_a W(s, a)) / (1 + N(s))`` (the network's estimate counted as one sample, then every return
+backed up through ``s``) as its ``Q``, normalised on the same scale and clipped to [0, 1] (first-play value).
+While fewer than two visited actions differ, every ``Q̃`` is 0.5: with one visited action the min-max range
+would be set by ``V̄`` itself, which trails that action's ``Q`` by construction and would rank it 1 and every
+other 0 forever. At ``N(s) = 0`` every ``U`` is 0 and eq. 7 ties; the tie goes to the highest prior.
 
 Rewards (:func:`step_reward`): ``gain`` — the ROI trace reduction ``ΔTr_ROI / σ²`` of the image (in units of
 the prior variance σ², so one fully resolved cell ≈ 1); its sum over a mission is the total reduction, which is
@@ -135,9 +138,14 @@ class Node:
             node = node.parent
         return (out + root.history)[:HISTORY_DEPTH + 1]
 
+    def mean_value(self) -> float:
+        """``V̄(s) = (v(s) + Σ_a W(s, a)) / (1 + N(s))``."""
+        v = self.value if self.value is not None else 0.0
+        return float((v + self.child_w.sum()) / (1.0 + self.child_n.sum()))
+
     def q_values(self) -> FloatArray:
-        """``[K]`` mean ``Q(s, a)``; unvisited actions take this node's value estimate."""
-        q = np.full(len(self.actions), self.value if self.value is not None else 0.0)
+        """``[K]`` mean ``Q(s, a)``; unvisited actions take :meth:`mean_value`."""
+        q = np.full(len(self.actions), self.mean_value())
         seen = self.child_n > 0
         q[seen] = self.child_w[seen] / self.child_n[seen]
         return q
@@ -162,14 +170,14 @@ class SearchResult:
 
 
 def normalised_q(node: Node) -> FloatArray:
-    """``Q̃ [K]``: min-max over the visited actions' ``Q`` and the node's value; 0.5 everywhere when flat."""
+    """``Q̃ [K]``: min-max over the visited actions' ``Q`` (unvisited: ``V̄(s)`` on the same scale, clipped to
+    [0, 1]); 0.5 everywhere while fewer than two visited actions differ."""
     q = node.q_values()
     seen = q[node.child_n > 0]
-    ref = node.value if node.value is not None else 0.0
-    lo, hi = min(float(seen.min()) if seen.size else ref, ref), max(float(seen.max()) if seen.size else ref, ref)
-    if hi - lo <= 1e-12:
+    if seen.size < 2 or float(seen.max() - seen.min()) <= 1e-12:
         return np.full_like(q, 0.5)
-    return (q - lo) / (hi - lo)
+    lo, hi = float(seen.min()), float(seen.max())
+    return np.clip((q - lo) / (hi - lo), 0.0, 1.0)
 
 
 def exploration_factor(total_visits: float, c1: float, c2: float) -> float:

@@ -111,3 +111,17 @@ def test_model_mismatch_messages(ablation: PlanningProblem, benchmark: PlanningP
     garbage.write_bytes(b"not a torch file")
     with pytest.raises(ModelMismatch, match="cannot read model file"):
         load_model(garbage)
+
+
+def test_value_is_proportional_to_the_remaining_budget_fraction(ablation: PlanningProblem) -> None:
+    model = new_model(ablation, TINY, seed=0)
+    encoder = FeatureEncoder(ablation, "spatial")
+    state = ablation.initial_state()
+    x = torch.from_numpy(np.stack([encoder.encode_state(state), encoder.encode_state(state.charged(90.0))]))
+    channel = model.config.budget_channel
+    np.testing.assert_allclose(x[:, channel].numpy(), [[[1.0]], [[0.4]]] * np.ones((2, 10, 10)), rtol=1e-6)
+    with torch.inference_mode():
+        _, v = model.net(x)
+        model.net.budget_channel = -1
+        _, rate = model.net(x)
+    torch.testing.assert_close(v, rate * torch.tensor([1.0, 0.4]), rtol=1e-5, atol=0)

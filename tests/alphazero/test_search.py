@@ -35,13 +35,18 @@ def _hand_node(prior: list[float], visits: list[float], q: list[float], value: f
 
 def test_puct_values_on_a_hand_built_tree() -> None:
     node = _hand_node([0.5, 0.3, 0.2], [2, 1, 0], [3.0, 5.0, 0.0], value=4.0)
-    # Q̃: min-max over the visited Q (3, 5) and the node's value 4; the unvisited action takes the value.
-    np.testing.assert_allclose(normalised_q(node), [0.0, 1.0, 0.5])
+    # V̄ = (4 + 2·3 + 1·5) / (1 + 3) = 3.75; Q̃: min-max over the visited Q (3, 5); unvisited takes V̄.
+    assert node.mean_value() == pytest.approx(3.75)
+    np.testing.assert_allclose(normalised_q(node), [0.0, 1.0, 0.375])
+    low = _hand_node([0.5, 0.3, 0.2], [2, 1, 0], [3.0, 5.0, 0.0], value=-40.0)  # V̄ below every Q: clipped
+    np.testing.assert_allclose(normalised_q(low), [0.0, 1.0, 0.0])
+    single = _hand_node([0.5, 0.3, 0.2], [5, 0, 0], [3.0, 0.0, 0.0], value=1.0)  # one visited: no range yet
+    np.testing.assert_allclose(normalised_q(single), [0.5, 0.5, 0.5])
     c1, c2 = 4.0, 10000.0
     factor = math.sqrt(3) * (c1 + math.log((3 + c2 + 1) / c2))
-    expected = [0.0 + 0.5 * factor / 3, 1.0 + 0.3 * factor / 2, 0.5 + 0.2 * factor / 1]
+    expected = [0.0 + 0.5 * factor / 3, 1.0 + 0.3 * factor / 2, 0.375 + 0.2 * factor / 1]
     np.testing.assert_allclose(puct_scores(node, c1, c2), expected, rtol=1e-12)
-    np.testing.assert_allclose(expected, [1.154816, 2.039334, 1.885779], rtol=1e-6)
+    np.testing.assert_allclose(expected, [1.154816, 2.039334, 1.760779], rtol=1e-6)
     # c2 matters when N is comparable to it.
     small_c2 = puct_scores(node, c1, 1.0)
     assert small_c2[0] == pytest.approx(0.5 * math.sqrt(3) * (c1 + math.log(5.0)) / 3)
@@ -115,7 +120,7 @@ def test_forced_playouts_only_in_training(ablation: PlanningProblem, tiny_model:
     assert mission._select(root, is_root=True) == 0
     assert training._select(root, is_root=True) == 1
     assert training._select(root, is_root=False) == 0  # forced playouts are a root-only rule
-    unvisited = _hand_node([0.9, 0.1], [10, 0], [1.0, 0.0], value=0.0)
+    unvisited = _hand_node([0.97, 0.03], [10, 0], [1.0, 0.0], value=0.0)  # n_forced(1) = 0.77 > 0 visits
     assert training._select(unvisited, is_root=True) == 0  # only actions that already have a visit
 
 
@@ -131,7 +136,7 @@ def _walk(node: Node) -> list[Node]:
 def test_every_edge_in_the_tree_is_a_valid_action(ablation: PlanningProblem, tiny_model: Model,
                                                  budget_s: float) -> None:
     state = PlanningState(ablation.prior_belief(), (20.0, 20.0, 8.0), budget_s)
-    search = _search(ablation, tiny_model, SearchConfig(simulations=60, batch_size=4, c1=1.0))
+    search = _search(ablation, tiny_model, SearchConfig(simulations=60, batch_size=4, c1=15.0))
     root = search.root(state)
     search.run(root, np.random.default_rng(0))
     nodes = _walk(root)
