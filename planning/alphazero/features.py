@@ -7,7 +7,7 @@ belief mean ``μ`` and the planning ROI (fixed from the root's belief for a whol
 evolves inside the tree), and the valid-action mask ``[A]``. ``L`` altitude levels, ``N = rows · cols`` cells,
 ``B`` the mission budget, ``σ²`` the configured prior variance, ``c(p, a)`` the cost of measuring at ``a`` next.
 
-``spatial`` — ``[6 + 2L + 4·2, rows, cols]`` (18 planes for two levels); any map size:
+``spatial`` — ``[7 + 2L + 4·2, rows, cols]`` (19 planes for two levels); any map size:
 
 ====================  ==============================================================================
 planes                content
@@ -21,7 +21,13 @@ L                     valid-action mask at each level
 1                     altitude normalised to the lattice's altitude range (constant plane)
 1                     budget ``b / B`` (constant plane)
 4 per history step    ROI-masked variance (current ROI), position, altitude, budget of that step
+1                     reach-weighted ROI variance ``P_ii / σ² · exp(−min_l c(p, a_{l,i}) / 2 c(radius))``
 ====================  ==============================================================================
+
+The last plane is beyond the paper's inputs: it is the product of two planes the network already has, given
+because a small CNN approximates products poorly and this one is what the value needs most, "how much
+uncertainty is how far from me" (without it the trained planner hopped in place once its surroundings were
+measured: docs/alphazero.md).
 
 ``covariance`` — the paper's planes, ``[5 + L + 5·2, N, N]`` (17 planes for two levels); one map size only:
 
@@ -69,7 +75,7 @@ class Snapshot:
 def in_channels(encoding: Encoding, levels: int) -> int:
     """Number of input planes of an encoding for ``levels`` altitude levels."""
     if encoding == "spatial":
-        return 6 + 2 * levels + 4 * HISTORY_DEPTH
+        return 7 + 2 * levels + 4 * HISTORY_DEPTH
     return 5 + levels + 5 * HISTORY_DEPTH
 
 
@@ -147,11 +153,13 @@ class FeatureEncoder:
                  valid: BoolArray, out: NDArray[np.float32]) -> None:
         L = self.levels
         flat = out.reshape(self.channels, -1)
-        flat[0] = np.where(roi, np.diagonal(now.cov), 0.0) / self._variance_scale
+        roi_variance = np.where(roi, np.diagonal(now.cov), 0.0) / self._variance_scale
+        flat[0] = roi_variance
         flat[1] = mean
         flat[2] = roi
-        cost = self.problem.cost_s(now.position_m, self.problem.lattice.positions) / self._cost_scale
-        flat[3:3 + L] = np.minimum(cost, _COST_CLIP).reshape(L, -1)
+        cost = (self.problem.cost_s(now.position_m, self.problem.lattice.positions) / self._cost_scale).reshape(L, -1)
+        flat[3:3 + L] = np.minimum(cost, _COST_CLIP)
+        flat[-1] = roi_variance * np.exp(-0.5 * cost.min(axis=0))
         flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)
         c = 3 + 2 * L
         for step, s in enumerate((now, *history)):

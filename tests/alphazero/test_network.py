@@ -27,7 +27,7 @@ def test_network_shapes_for_both_presets_and_encodings(preset: str, encoding: st
     n = problem.grid.n_cells
     expected_plane = (problem.grid.rows, problem.grid.cols) if encoding == "spatial" else (n, n)
     assert encoder.shape == (in_channels(encoding, 2), *expected_plane)  # type: ignore[arg-type]
-    assert encoder.shape[0] == (18 if encoding == "spatial" else 17)
+    assert encoder.shape[0] == (19 if encoding == "spatial" else 17)
     x = np.stack([encoder.encode_state(problem.initial_state())] * 3)
     with torch.inference_mode():
         logits, value = model.net(torch.from_numpy(x))

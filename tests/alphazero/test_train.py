@@ -110,7 +110,7 @@ def test_episodes_are_deterministic_and_independent_of_how_work_is_split(ablatio
             np.testing.assert_array_equal(a[key], b[key])
     assert not np.array_equal(together[0]["actions"], together[1]["actions"])
     e = together[0]
-    assert e["features"].shape == (4, 18, 10, 10) and e["policy"].shape == (4, 200)
+    assert e["features"].shape == (4, 19, 10, 10) and e["policy"].shape == (4, 200)
     np.testing.assert_allclose(e["policy"].sum(axis=1), 1.0, rtol=1e-5)
     assert np.all(e["policy"][~e["valid"]] == 0)
     assert np.all(np.diff(e["value"]) <= 1e-6) and e["value"][-1] > 0  # returns-to-go of positive rewards
