@@ -139,7 +139,7 @@ def frame_measurement(camera: CameraModel, grid: Grid, pose_m: Position, cells: 
         return None
     h_kept = weights[keep] / row_weight[keep, None]
     used = h_kept.any(axis=0)
-    h_kept = h_kept[:, used]
+    h_kept = np.ascontiguousarray(h_kept[:, used])  # C order, like the logged copy: replay is bit for bit
     kept_cells = model.cells[used]
     z = h_kept @ value[kept_cells]
     return Measurement(MeasurementModel(kept_cells, h_kept, model.noise_variance, model.altitude_m), z, pose_m)

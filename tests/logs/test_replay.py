@@ -29,15 +29,14 @@ def test_replay_reproduces_the_live_map_bit_for_bit(missions: list[Flown]) -> No
         assert rebuilt.warnings == []
 
 
-def test_replay_of_a_frames_mission_matches_the_live_map_to_1e_12(field_file: Path, tmp_path: Path) -> None:
-    """With camera frames the fused ``H`` comes from the pixels (its memory order may differ from the logged
-    copy, so BLAS may round the mean differently in the last bit): within 1e-12 relative is the contract."""
+def test_replay_of_a_frames_mission_matches_the_live_map_bit_for_bit(field_file: Path, tmp_path: Path) -> None:
+    """With camera frames the fused ``H`` comes from the pixels; it is built C-ordered like the logged copy, so
+    BLAS rounds the same way and the rebuilt map is the live one exactly."""
     flown = fly_mission(tmp_path, field_file, 3, sensing="frames")
     rebuilt = load(flown.directory)
-    scale = np.abs(flown.belief.mean).max()
-    assert np.abs(rebuilt.final.mean - flown.belief.mean).max() <= 1e-12 * scale
-    assert np.abs(rebuilt.final.cov - flown.belief.cov).max() <= 1e-12 * np.abs(flown.belief.cov).max()
-    assert rebuilt.checkpoint_difference <= 1e-12 and rebuilt.warnings == []
+    np.testing.assert_array_equal(rebuilt.final.mean, flown.belief.mean)
+    np.testing.assert_array_equal(rebuilt.final.cov, flown.belief.cov)
+    assert rebuilt.checkpoint_difference == 0.0 and rebuilt.warnings == []
 
 
 def test_replayed_summary_equals_the_live_summary(missions: list[Flown]) -> None:
