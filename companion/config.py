@@ -145,20 +145,29 @@ class PlannerConfig:
 def resolve_auto(problem: ProblemConfig, settings: Any) -> str:
     """``auto``: ``alphazero`` when it is installed and its model loads for this problem, else ``greedy``.
 
-    When no model file is there at all (``settings.model``, or the shipped ``models/default.pt`` next to the
-    ``planning.alphazero`` package) the answer is ``greedy`` without importing the learned planner (and torch).
+    When no model file is there at all (the shipped ``models/default.pt`` next to the ``planning.alphazero``
+    package) the answer is ``greedy`` without importing the learned planner (and torch); so it is when the
+    shipped model does not fit the map (e.g. another number of altitude levels). A model named in
+    ``settings.model`` must load and fit: otherwise this is a :class:`ConfigError` naming the file and why,
+    not a silent switch to another planner.
     """
+    given = settings.get("model") if isinstance(settings, Mapping) else None
     spec = importlib.util.find_spec("planning.alphazero") if "alphazero" in available_planners() else None
     if spec is None or not spec.submodule_search_locations:
+        if given:
+            raise ConfigError("planner.settings.model", f"names {given!r}, but the learned planner is not installed")
         return "greedy"
-    given = settings.get("model") if isinstance(settings, Mapping) else None
     model = Path(given) if given else Path(list(spec.submodule_search_locations)[0]) / "models" / "default.pt"
     if not model.is_file():
+        if given:
+            raise ConfigError("planner.settings.model", f"must be an existing model file, got {given!r}")
         return "greedy"
     try:
         make_planner("alphazero", PlanningProblem(problem), settings)
         return "alphazero"
-    except Exception:  # noqa: BLE001 - any reason it cannot run (wrong geometry, bad file) means greedy
+    except Exception as exc:  # noqa: BLE001 - the shipped model not fitting (wrong geometry, bad file) means greedy
+        if given:
+            raise ConfigError("planner.settings.model", str(exc)) from None
         return "greedy"
 
 

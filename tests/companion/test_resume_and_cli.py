@@ -179,3 +179,21 @@ def _undocumented(cls, data: dict, prefix: str) -> list[str]:
 def test_example_config_documents_every_key() -> None:
     example = yaml.safe_load((Path(__file__).resolve().parents[2] / "systemd" / "companion.example.yaml").read_text())
     assert _undocumented(CompanionConfig, example, "") == []
+
+
+def test_auto_with_a_named_model_that_does_not_fit_is_rejected_not_swapped(tmp_path) -> None:
+    """``auto`` falls back to greedy only when the *shipped* model does not fit; a model the user named must."""
+    from planning.alphazero.model import new_model, save_model
+    from planning.alphazero.network import Architecture
+    from planning.problem import PlanningProblem
+
+    model = tmp_path / "small-map.pt"
+    save_model(new_model(PlanningProblem.from_preset("ablation"),
+                         Architecture(encoding="covariance", channels=4, blocks=1, downsample=2), seed=0), model)
+    result = _check(tmp_path, {"area": AREA, "planner": {"name": "auto", "settings": {"model": str(model)}}})
+    assert result.returncode == 2, result.stdout + result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("config: planner.settings.model "), result.stderr
+    assert "10×10" in lines[0] and "covariance" in lines[0], result.stderr
+    shipped = _check(tmp_path, {"area": AREA, "planner": {"name": "auto"}})
+    assert shipped.returncode == 0 and "planner: alphazero" in shipped.stdout, shipped.stdout + shipped.stderr
