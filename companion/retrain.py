@@ -23,6 +23,7 @@ from matplotlib.figure import Figure
 from companion.missionlog import VERSION, LogError, MissionLog, read_log
 from companion.replay import mission_dirs, problem_of
 from mapping import GPParams
+from planning.alphazero.inference import onnx_available
 from planning.alphazero.logworlds import (
     FinetuneConfig,
     LoggedMission,
@@ -36,6 +37,7 @@ from planning.alphazero.logworlds import (
     verdict,
 )
 from planning.alphazero.model import Model, ModelGeometry, load_model, save_model
+from planning.alphazero.onnxmodel import write_sidecar
 from planning.alphazero.train import TrainConfig
 from planning.config import to_mapping
 from planning.evaluation import Comparison, EvaluationSettings
@@ -211,6 +213,8 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
         write, decision = decide(paired["not_worse"], force)
         if write:
             os.replace(candidate, target)
+            if onnx_available():
+                write_sidecar(tuned, target)  # the graph the onboard planner runs without torch
     finally:
         candidate.unlink(missing_ok=True)
     report = _report(missions, worlds, logged_prior, source, target if write else None, decision, recipe,

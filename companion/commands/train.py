@@ -206,7 +206,9 @@ def _train(args: argparse.Namespace, run_dir: _Run, preset_name: str, config: An
     import yaml
     from tqdm import tqdm
 
+    from planning.alphazero.inference import onnx_available
     from planning.alphazero.model import load_model, new_model, save_model
+    from planning.alphazero.onnxmodel import write_sidecar
     from planning.alphazero.selfplay import EpisodeTask, generate_episodes, task_payload
     from planning.alphazero.train import Samples, c1_at, delta_at, fit, search_config, window_at
     from planning.config import to_mapping
@@ -288,6 +290,8 @@ def _train(args: argparse.Namespace, run_dir: _Run, preset_name: str, config: An
                 "command": f"companion train --preset {preset_name} --iterations {args.iterations} --out {args.out}"})
             save_model(model, run_dir.checkpoint_path(i))
             save_model(model, run_dir.out / "model.pt")
+            if onnx_available():
+                write_sidecar(model, run_dir.out / "model.pt")  # model.onnx: what the onboard planner runs
             _write_metrics(run_dir, rows)
             r = rows[-1]
             print(f"iter {i}: loss {r['loss']:.3f} (value {r['loss_value']:.3f}, policy {r['loss_policy']:.3f}), "

@@ -54,7 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.grid import FloatArray
-from planning.alphazero.network import Encoding
+from planning.alphazero.spec import Encoding
 from planning.problem import HISTORY_DEPTH, BoolArray, PlanningProblem, PlanningState
 
 _COST_CLIP = 4.0

@@ -16,14 +16,17 @@ from __future__ import annotations
 
 import importlib.util
 import io
+import os
 import warnings
-from typing import Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
-from planning.alphazero.network import PolicyValueNet
+if TYPE_CHECKING:
+    import torch
+
+    from planning.alphazero.network import PolicyValueNet
 
 Engine = Literal["auto", "torch", "torchscript", "onnx"]
 Batch = NDArray[np.float32]
@@ -54,6 +57,8 @@ class TorchEvaluator:
     """Eager (or traced, ``script=True``) PyTorch on one thread."""
 
     def __init__(self, net: PolicyValueNet, example: Batch, script: bool = False) -> None:
+        import torch
+
         torch.set_num_threads(1)
         net.eval()
         self._module: torch.nn.Module | torch.jit.ScriptModule = net
@@ -62,31 +67,50 @@ class TorchEvaluator:
                 self._module = torch.jit.freeze(torch.jit.trace(net, torch.from_numpy(example)))
 
     def __call__(self, features: Batch) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        import torch
+
         with torch.inference_mode():
             logits, values = self._module(torch.from_numpy(features))
         return logits.numpy(), values.numpy()
 
 
-class OnnxEvaluator:
-    """The module exported to ONNX (dynamic batch) and run by ONNX Runtime on one thread."""
+def onnx_bytes(net: PolicyValueNet, example: Batch) -> bytes:
+    """``net`` exported to an ONNX graph (input ``x``; outputs ``logits``, ``value``) with a dynamic batch axis,
+    and for ``spatial`` networks dynamic map rows and columns too."""
+    import torch
 
-    def __init__(self, net: PolicyValueNet, example: Batch) -> None:
+    net.eval()
+    buffer = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        # The TorchScript-based exporter needs no extra packages (the newer one needs onnxscript).
+        warnings.simplefilter("ignore", DeprecationWarning)
+        # ``spatial`` networks are fully convolutional: the map size stays dynamic, as in torch.
+        spatial = net.config.architecture.encoding == "spatial"
+        axes = {"x": {0: "batch", 2: "rows", 3: "cols"}, "logits": {0: "batch", 1: "actions"},
+                "value": {0: "batch"}} if spatial else {"x": {0: "batch"}}
+        torch.onnx.export(net, (torch.from_numpy(example[:1]),), buffer, input_names=["x"],
+                          output_names=["logits", "value"], dynamic_axes=axes, dynamo=False)
+    return buffer.getvalue()
+
+
+class OnnxEvaluator:
+    """An ONNX graph run by ONNX Runtime on one thread: exported from ``net`` here, or ``graph`` given (the
+    bytes or the path of an exported ``.onnx`` file; then torch is never imported)."""
+
+    def __init__(self, net: PolicyValueNet | None, example: Batch | None = None,
+                 graph: bytes | str | os.PathLike[str] | None = None) -> None:
         import onnxruntime
 
-        net.eval()
-        buffer = io.BytesIO()
-        with torch.no_grad(), warnings.catch_warnings():
-            # The TorchScript-based exporter needs no extra packages (the newer one needs onnxscript).
-            warnings.simplefilter("ignore", DeprecationWarning)
-            torch.onnx.export(net, (torch.from_numpy(example[:1]),), buffer, input_names=["x"],
-                              output_names=["logits", "value"], dynamic_axes={"x": {0: "batch"}},
-                              dynamo=False)
+        if graph is None:
+            if net is None or example is None:
+                raise ValueError("OnnxEvaluator: give a network and an example input, or an exported graph")
+            graph = onnx_bytes(net, example)
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
         options.log_severity_level = 3
-        self._session = onnxruntime.InferenceSession(buffer.getvalue(), options,
-                                                     providers=["CPUExecutionProvider"])
+        source = graph if isinstance(graph, bytes) else os.fspath(graph)
+        self._session = onnxruntime.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
     def __call__(self, features: Batch) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         logits, values = self._session.run(None, {"x": features})

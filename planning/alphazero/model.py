@@ -20,32 +20,14 @@ import torch
 
 from planning.alphazero.features import budget_channel, in_channels
 from planning.alphazero.network import Architecture, NetworkConfig, PolicyValueNet
+from planning.alphazero.spec import DEFAULT_MODEL, ModelGeometry, ModelMismatch, check_fits
 from planning.config import from_mapping, to_mapping
 from planning.problem import PlanningProblem
 
+__all__ = ["DEFAULT_MODEL", "FORMAT", "Model", "ModelGeometry", "ModelMismatch", "load_model", "model_from_payload",
+           "model_payload", "network_config", "new_model", "save_model"]
+
 FORMAT = "ipp-alphazero-model/1"
-DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.pt"
-
-
-class ModelMismatch(ValueError):
-    """A model file that cannot serve this problem (or is not a model file); ``str()`` is one line."""
-
-
-@dataclass(frozen=True)
-class ModelGeometry:
-    """The problem a model was trained on."""
-
-    rows: int
-    cols: int
-    resolution_m: float
-    altitudes_m: tuple[float, ...]
-    radius_m: float
-    budget_s: float
-
-    @classmethod
-    def of(cls, problem: PlanningProblem) -> ModelGeometry:
-        c = problem.config
-        return cls(c.grid.rows, c.grid.cols, c.grid.resolution_m, tuple(c.altitudes_m), c.radius_m, c.budget_s)
 
 
 @dataclass(frozen=True)
@@ -61,26 +43,8 @@ class Model:
         return self.net.config
 
     def check_fits(self, problem: PlanningProblem, source: str = "model") -> None:
-        """Raise :class:`ModelMismatch` unless this network can plan on ``problem``.
-
-        ``spatial`` models run on any grid with the same number of altitude levels; ``covariance`` models only
-        on the grid size (and so the action count) they were trained on.
-        """
-        cfg, g = self.config, self.geometry
-        levels = len(problem.config.altitudes_m)
-        if cfg.levels != levels:
-            raise ModelMismatch(f"alphazero: {source} was trained for {cfg.levels} altitude level(s) "
-                                f"{list(g.altitudes_m)} m; this problem has {levels}: "
-                                f"{list(problem.config.altitudes_m)} m")
-        encoding = cfg.architecture.encoding
-        if cfg.in_channels != in_channels(encoding, levels):
-            raise ModelMismatch(f"alphazero: {source} expects {cfg.in_channels} input planes, but the "
-                                f"'{encoding}' encoding gives {in_channels(encoding, levels)}")
-        if encoding == "covariance" and cfg.n_actions != problem.lattice.size:
-            grid = problem.grid
-            raise ModelMismatch(f"alphazero: {source} uses the 'covariance' encoding for a {g.rows}×{g.cols} grid "
-                                f"({cfg.n_actions} actions); this map is {grid.rows}×{grid.cols} "
-                                f"({problem.lattice.size} actions): train one for it or use a 'spatial' model")
+        """Raise :class:`ModelMismatch` unless this network can plan on ``problem`` (:func:`spec.check_fits`)."""
+        check_fits(self.config, self.geometry, problem, source)
 
 
 def network_config(problem: PlanningProblem, architecture: Architecture) -> NetworkConfig:

@@ -26,69 +26,14 @@ so exported graphs stay mask-free.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
-
 import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812
 
-from planning.config import check_fields, setting
+from planning.alphazero.spec import Architecture, Encoding, NetworkConfig, Reward
 
-Encoding = Literal["spatial", "covariance"]
-Reward = Literal["gain", "ratio"]
-
-
-@dataclass(frozen=True)
-class Architecture:
-    """The choices a user makes about the network (the rest follows from the problem)."""
-
-    encoding: Encoding = "spatial"
-    """Input encoding (see :mod:`planning.alphazero.features`)."""
-    channels: int = setting(32, ge=4)
-    """Encoder width ``C``."""
-    blocks: int = setting(6, ge=1)
-    """Non-bottleneck-1D residual blocks in the encoder (the paper: 10; 6 measured as good and faster here)."""
-    pooling_every: int = setting(3, ge=0)
-    """A global-pooling-bias block after every this many residual blocks; 0 removes them all (ablation)."""
-    pooled_channels: int = setting(16, ge=1)
-    """Channels pooled by each global-pooling-bias block."""
-    head_channels: int = setting(16, ge=1)
-    """Width of the three conv blocks in each head."""
-    downsample: int = setting(0, ge=0)
-    """ERFNet downsampler blocks after the stem (``covariance``: 2 turn 225² planes into 57²)."""
-    value_scale: float = setting(30.0, gt=0.0)
-    """``v = value_scale · softplus(z)``: returns are of order 10–150 (``gain``) or 1–50 (``ratio``), the
-    pre-activation of order 1."""
-    value_per_budget: bool = True
-    """``v = (b / B) · value_scale · softplus(z)``: the value is proportional to the remaining budget fraction
-    (read from the input's budget plane), the network learns the return *rate*. A sibling that costs more
-    then loses value in proportion, which the plain head had to learn and under-learned."""
-    reward: Reward = "gain"
-    """The per-step reward the search adds up and whose sum (the return) the value head predicts; see
-    :func:`planning.alphazero.search.step_reward`. A property of the trained network: a model is searched
-    with the reward it was trained on."""
-
-    def __post_init__(self) -> None:
-        check_fields(self)
-
-
-@dataclass(frozen=True)
-class NetworkConfig:
-    """An architecture bound to a problem's input and action sizes; stored with every model file."""
-
-    architecture: Architecture
-    in_channels: int = setting(ge=1)
-    """Input planes ``C_in`` (fixed by the encoding and the number of altitude levels)."""
-    levels: int = setting(ge=1)
-    """Altitude levels ``L`` of the lattice."""
-    n_actions: int = setting(ge=1)
-    """``A = L · N``; the ``covariance`` policy head is a linear layer onto exactly this many actions."""
-    budget_channel: int = setting(ge=0)
-    """Input plane holding the remaining budget fraction ``b / B`` (for ``value_per_budget``)."""
-
-    def __post_init__(self) -> None:
-        check_fields(self)
+__all__ = ["Architecture", "Encoding", "NetworkConfig", "PolicyValueNet", "Reward", "count_macs", "masked_log_softmax",
+           "parameter_count"]
 
 
 class NonBottleneck1D(nn.Module):

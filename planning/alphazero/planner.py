@@ -10,19 +10,26 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from planning.alphazero.features import FeatureEncoder
-from planning.alphazero.inference import Engine, Evaluator, make_evaluator, resolve_engine
-from planning.alphazero.model import DEFAULT_MODEL, Model, load_model
+from planning.alphazero.inference import Engine, Evaluator, OnnxEvaluator, make_evaluator, resolve_engine
+from planning.alphazero.onnxmodel import ModelInfo, read_sidecar, sidecar_path
 from planning.alphazero.search import SearchConfig, TreeSearch, best_slot, principal_variation
+from planning.alphazero.spec import DEFAULT_MODEL
 from planning.config import check_fields, setting
 from planning.problem import Plan, PlanningProblem, PlanningState
+
+if TYPE_CHECKING:
+    from planning.alphazero.model import Model
 
 
 @functools.lru_cache(maxsize=8)
 def _cached_model(path: str, mtime_ns: int) -> Model:
+    from planning.alphazero.model import load_model
+
     del mtime_ns  # part of the cache key only: a rewritten file is read again
     return load_model(path)
 
@@ -30,6 +37,21 @@ def _cached_model(path: str, mtime_ns: int) -> Model:
 @functools.lru_cache(maxsize=8)
 def _cached_evaluator(path: str, mtime_ns: int, shape: tuple[int, int, int], engine: str) -> Evaluator:
     return make_evaluator(_cached_model(path, mtime_ns).net, shape, engine)  # type: ignore[arg-type]
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_graph(path: str, mtime_ns: int, graph_mtime_ns: int) -> tuple[ModelInfo, Evaluator] | None:
+    """The exported graph beside the model file, when it matches it (:mod:`planning.alphazero.onnxmodel`)."""
+    del mtime_ns, graph_mtime_ns  # cache key only
+    found = read_sidecar(path)
+    if found is None:
+        return None
+    info, graph = found
+    return info, OnnxEvaluator(None, graph=graph)
+
+
+def _mtime_ns(path: Path) -> int:
+    return path.stat().st_mtime_ns if path.is_file() else 0
 
 
 class AlphaZeroPlanner:
@@ -67,12 +89,16 @@ class AlphaZeroPlanner:
         self.problem = problem
         self.config = config = config or self.Config()
         path = Path(config.model) if config.model else DEFAULT_MODEL
-        mtime = path.stat().st_mtime_ns if path.is_file() else 0
-        model = _cached_model(str(path), mtime)
+        mtime = _mtime_ns(path)
+        engine = resolve_engine(config.engine)
+        exported = _cached_graph(str(path), mtime, _mtime_ns(sidecar_path(path))) if engine == "onnx" else None
+        model: Model | ModelInfo = exported[0] if exported else _cached_model(str(path), mtime)
         model.check_fits(problem, source=f"model file {path}")
         encoder = FeatureEncoder(problem, model.config.architecture.encoding)
-        evaluator = _cached_evaluator(str(path), mtime, encoder.shape, resolve_engine(config.engine))
+        evaluator = exported[1] if exported else _cached_evaluator(str(path), mtime, encoder.shape, engine)
         self.model = model
+        self.torch_free = exported is not None
+        """True when the network runs from the exported graph beside the model file, without torch."""
         self.search = TreeSearch(problem, encoder, evaluator, SearchConfig(
             simulations=config.simulations, batch_size=config.batch_size, c1=config.c1, c2=config.c2,
             max_depth=config.max_depth, training=False), model.config.architecture.reward)

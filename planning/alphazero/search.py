@@ -50,7 +50,7 @@ from mapping import predict_covariance
 from mapping.grid import FloatArray
 from planning.alphazero.features import FeatureEncoder, Snapshot, state_snapshots
 from planning.alphazero.inference import Evaluator
-from planning.alphazero.network import Reward
+from planning.alphazero.spec import Reward
 from planning.config import check_fields, setting
 from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
 

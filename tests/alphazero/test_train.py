@@ -15,6 +15,7 @@ import torch
 from mapping import Belief
 from planning.alphazero.features import FeatureEncoder
 from planning.alphazero.model import load_model, new_model
+from planning.alphazero.onnxmodel import read_sidecar
 from planning.alphazero.search import SearchConfig
 from planning.alphazero.selfplay import EpisodeConfig, EpisodeTask, generate_episodes, task_payload
 from planning.alphazero.train import (
@@ -141,7 +142,7 @@ def test_two_iteration_training_run_and_resume_in_a_subprocess(tmp_path: Path) -
     first = _companion("train", "--preset", "ablation", "--iterations", "2", "--out", str(out), "--config",
                        str(config), "--no-progress")
     assert first.returncode == 0, first.stderr
-    for name in ("run.yaml", "model.pt", "metrics.csv", "metrics.json", "curves.png",
+    for name in ("run.yaml", "model.pt", "model.onnx", "metrics.csv", "metrics.json", "curves.png",
                  "checkpoints/iter_0000.pt", "checkpoints/iter_0001.pt", "episodes/iter_0001.npz"):
         assert (out / name).is_file(), name
     with open(out / "metrics.csv", newline="") as f:
@@ -151,6 +152,8 @@ def test_two_iteration_training_run_and_resume_in_a_subprocess(tmp_path: Path) -
     assert all(float(r["loss"]) > 0 and int(r["episodes"]) == 3 for r in rows)
     model = load_model(out / "model.pt")
     assert model.provenance["iterations_done"] == 2
+    exported = read_sidecar(out / "model.pt")  # the graph matches the model file it was written with
+    assert exported is not None and exported[0].provenance["iterations_done"] == 2
     # A second start without --resume refuses to overwrite; --resume adds the third iteration only.
     again = _companion("train", "--preset", "ablation", "--iterations", "2", "--out", str(out))
     assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr

@@ -1,0 +1,2 @@
+evaluation:
+  planning_time_scale: 5
