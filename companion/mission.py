@@ -30,6 +30,7 @@ from typing import Any
 from companion.geo import MissionItem
 
 MAV_MISSION_ACCEPTED = 0
+MAV_MISSION_OPERATION_CANCELLED = 15
 MAV_MISSION_INVALID_SEQUENCE = 13
 MAV_MISSION_TYPE_MISSION = 0
 MAV_RESULT_ACCEPTED = 0
@@ -55,6 +56,8 @@ class TransferStats:
     started_s: float = 0.0
     finished_s: float = 0.0
     error: str | None = None
+    cancelled: bool = False
+    """Ended by this side (:meth:`_Transfer.cancel`), not by the vehicle or a timeout."""
 
     @property
     def retries(self) -> int:
@@ -93,6 +96,16 @@ class _Transfer:
         self.outcome = outcome
         self.stats.finished_s = now_s
         self.stats.error = error
+
+    def cancel(self, now_s: float, why: str) -> None:
+        """End a running transfer from this side: MISSION_ACK with MAV_MISSION_OPERATION_CANCELLED tells the
+        vehicle (the mission protocol lets either side cancel), and nothing more is sent for it."""
+        if self.outcome is not Outcome.RUNNING:
+            return
+        self.send(self.mav.mission_ack_encode(*self.target, MAV_MISSION_OPERATION_CANCELLED,
+                                              MAV_MISSION_TYPE_MISSION))
+        self.stats.cancelled = True
+        self._finish(Outcome.FAILED, now_s, f"cancelled: {why}")
 
     def _use_retry(self, now_s: float, what: str) -> bool:
         if self._tries_left <= 0:

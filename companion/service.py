@@ -642,6 +642,13 @@ class Service:
         return None
 
     def _go_passive(self, reason: str) -> None:
+        t, done = self._transfer, self._transfer_done
+        if isinstance(t, MissionUpload) and t.outcome is Outcome.RUNNING and done is not None:
+            # Not one more item after a takeover: the vehicle keeps the mission as far as it got (the next
+            # hand-over's download sees it, and the next upload completes it).
+            t.cancel(self.clock(), reason)
+            self._transfer = self._transfer_done = None
+            done(t)
         self._upload_wanted = False
         self._switch_mode_pending = False
         self._handover_checked = None
@@ -818,8 +825,10 @@ class Service:
                         duration_ms=(self.clock() - float(totals["started"])) * 1e3,
                         items=[it.as_dict() for it in up.items])
             if not ok:
-                r.upload_failures += 1
                 self.vehicle_items = None  # unknown now: the next upload sends everything
+                if t.stats.cancelled:
+                    return  # this side ended it (a takeover): not a failure, and nothing to retry
+                r.upload_failures += 1
                 self.announce(f"upload failed: {t.stats.error}", "warning")
                 self._upload_wanted = self.state == "active"
                 return

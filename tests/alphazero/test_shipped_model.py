@@ -55,3 +55,11 @@ def test_the_spatial_model_runs_on_another_map_size(grid: dict[str, int]) -> Non
     problem = PlanningProblem(replace(base, grid=Grid(grid["rows"], grid["cols"], base.grid.resolution_m)))
     plan = make_planner("alphazero", problem, {}).plan(problem.initial_state(), np.random.default_rng(0))
     assert len(plan.waypoints_m) >= 1
+
+
+def test_the_shipped_model_passes_the_planner_contract_on_both_presets() -> None:
+    from tests.planning.contract import check_mission_within_budget, check_planner_contract
+
+    for preset_name in ("benchmark", "ablation"):
+        check_planner_contract("alphazero", {}, preset=preset_name)
+    check_mission_within_budget("alphazero", {}, preset="benchmark")

@@ -29,10 +29,14 @@ def test_full_mission_reduces_roi_uncertainty_within_budget(tmp_path, flavour) -
 
 
 def test_pilot_takeover_makes_the_companion_passive_and_silent(tmp_path) -> None:
+    """The takeover comes while an upload is in flight (the race CI once hit): that upload is cancelled at once,
+    and after the takeover nothing is uploaded, planned or commanded."""
+    from companion.mission import MissionUpload
+
     taken: dict[str, float] = {}
 
     def during(service, sim, operator) -> None:
-        if not taken and service.record.measurements >= 3:
+        if not taken and service.record.measurements >= 3 and isinstance(service._transfer, MissionUpload):
             sim.faults.pilot_mode_change()
             taken["at"] = time.monotonic()
 
@@ -45,6 +49,10 @@ def test_pilot_takeover_makes_the_companion_passive_and_silent(tmp_path) -> None
     after = log[passive + 1:]
     assert not [r for r in after if r["kind"] in ("upload", "plan", "command")], "no commands after a takeover"
     assert "LOITER" in log[passive]["reason"]
+    # When the takeover is *seen* (next HEARTBEAT) before that upload ended, it was cancelled, not finished.
+    last_upload = [r for r in log[:passive] if r["kind"] == "upload"][-1]
+    assert last_upload["ok"] or last_upload["error"].startswith("cancelled: pilot took over"), last_upload
+    assert summary["upload_failures"] == 0  # cancelling is not failing
 
 
 def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:

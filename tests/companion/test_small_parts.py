@@ -132,3 +132,29 @@ def test_tcp_link_notices_the_peer_closing_and_reconnects() -> None:
     finally:
         link.close()
         server.close()
+
+
+def test_a_cancelled_upload_tells_the_vehicle_and_then_sends_nothing() -> None:
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from companion.geo import MissionItem
+    from companion.mission import MissionUpload, Outcome
+
+    sent: list = []
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+    item = MissionItem(16, 6, 0.0, 0.0, 0.0, 0.0, 473900000, 85400000, 14.0, 1)
+    upload = MissionUpload(mav, lambda m: sent.append(m) or True, (1, 1), [item, item, item], timeout_s=0.5)
+    upload.start(0.0)
+    assert [m.get_type() for m in sent] == ["MISSION_COUNT"]
+    upload.cancel(0.1, "pilot took over (mode LOITER)")
+    ack = sent[-1]
+    assert ack.get_type() == "MISSION_ACK" and ack.type == mavlink.MAV_MISSION_OPERATION_CANCELLED
+    assert (ack.target_system, ack.target_component) == (1, 1)
+    assert upload.outcome is Outcome.FAILED and upload.stats.cancelled
+    assert upload.stats.error == "cancelled: pilot took over (mode LOITER)"
+    count = len(sent)
+    upload.poll(5.0)  # timeouts no longer resend
+    request = mav.mission_request_int_encode(255, 191, 0, 0)
+    request._header.srcSystem, request._header.srcComponent = 1, 1
+    upload.handle(request, 5.1)  # nor do late requests get answers
+    assert len(sent) == count
