@@ -135,7 +135,7 @@ def main() -> None:
     replans: list[dict[str, object]] = []
     if shipped:
         grid = [{"model": model_path, "simulations": n, "batch_size": b, "engine": e} for n in (8, 16, 32)
-                for b in (1, 4) for e in ("torch", "onnx")]
+                for b in (1, 4) for e in ENGINES]
         if args.quick:
             grid = [g for g in grid if g["simulations"] == 16]
         replans = replanning_rows(problem, grid)
