@@ -2,8 +2,10 @@
 
 Endpoints use pymavlink's spelling, seen from the vehicle:
 
-- ``udpin:HOST:PORT``: listen on UDP; replies go to every peer that has sent something (port 0 picks a free
-  port). Clients connect with ``udpout:HOST:PORT``.
+- ``udpin:HOST:PORT``: listen on UDP; replies go to every peer that has sent something in the last
+  ``peer_timeout_s`` wall seconds (30 s: a MAVLink peer sends HEARTBEAT at 1 Hz, so a client that went away,
+  or restarted on another source port, stops being sent to; port 0 picks a free port). Clients connect with
+  ``udpout:HOST:PORT``.
 - ``udpout:HOST:PORT``: send to a listening client (what ArduPilot's SITL does towards a GCS on 14550); the
   client listens with ``udpin:HOST:PORT``.
 - ``tcpin:HOST:PORT``: TCP server (like ArduPilot SITL's 5760), any number of clients, each sees all traffic.
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import select
 import socket
+import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -52,9 +55,11 @@ def _parser(signing_key: bytes | None) -> mavlink.MAVLink:
 class Link:
     """One endpoint with any number of peers. Not thread-safe: the simulation thread owns it."""
 
-    def __init__(self, endpoint: str, signing_key: bytes | None = None) -> None:
+    def __init__(self, endpoint: str, signing_key: bytes | None = None, peer_timeout_s: float = 30.0) -> None:
         self.kind, host, port = parse_endpoint(endpoint)
         self._signing_key = signing_key
+        self.peer_timeout_s = peer_timeout_s
+        self._heard: dict[tuple[str, int], float] = {}  # udpin: peer → when it last sent (monotonic s)
         self._parsers: dict[object, mavlink.MAVLink] = {}
         self._udp_peers: list[tuple[str, int]] = []
         self._tcp_clients: list[socket.socket] = []
@@ -103,12 +108,27 @@ class Link:
                 except OSError:
                     self._close_client(client)
             return
+        if self.kind == "udpin":
+            self._prune_udp_peers()
         for peer in self._udp_peers:
             try:
                 self._sock.sendto(data, peer)
             except OSError:
                 # ICMP port unreachable from a client that went away; UDP keeps no state to repair.
                 pass
+
+    @property
+    def peers(self) -> list[object]:
+        """Who is sent to now: UDP addresses, or TCP client sockets."""
+        return list(self._udp_peers) if self.kind != "tcpin" else list(self._tcp_clients)
+
+    def _prune_udp_peers(self) -> None:
+        now = time.monotonic()
+        gone = [p for p in self._udp_peers if now - self._heard.get(p, now) > self.peer_timeout_s]
+        for peer in gone:
+            self._udp_peers.remove(peer)
+            self._heard.pop(peer, None)
+            self._parsers.pop(peer, None)
 
     def close(self) -> None:
         for client in list(self._tcp_clients):
@@ -147,8 +167,10 @@ class Link:
                 data, peer = self._sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, ConnectionRefusedError):
                 return
-            if self.kind == "udpin" and peer not in self._udp_peers:
-                self._udp_peers.append(peer)
+            if self.kind == "udpin":
+                self._heard[peer] = time.monotonic()
+                if peer not in self._udp_peers:
+                    self._udp_peers.append(peer)
             self._decode(peer, data, out)
 
     def _decode(self, peer: object, data: bytes, out: list[mavlink.MAVLink_message]) -> None:

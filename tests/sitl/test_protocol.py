@@ -291,3 +291,36 @@ def test_legacy_float_mission_items_are_accepted(make_sitl) -> None:
     assert msg is not None and msg.type == M.MAV_MISSION_ACCEPTED
     down = client.download()
     assert down[2].x == pytest.approx(items[2].x, abs=50) and down[3].x == 1  # DO_DIGICAM param5 stays 1
+
+
+def test_udp_peers_that_fall_silent_are_no_longer_sent_to() -> None:
+    """A client that went away (or restarted on another source port) stops getting traffic after
+    ``peer_timeout_s`` without a message from it; one that keeps sending stays."""
+    import time
+
+    from sitl.link import Link
+
+    link = Link("udpin:127.0.0.1:0", peer_timeout_s=0.4)
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    beat = gcs.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs)
+    alive, gone = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    try:
+        for s in (alive, gone):
+            s.settimeout(0.5)
+            s.sendto(beat, ("127.0.0.1", link.port))
+        heard = [m for _ in range(5) for m in link.poll(0.1)]
+        assert [m.get_type() for m in heard] == ["HEARTBEAT", "HEARTBEAT"]
+        assert sorted(p[1] for p in link.peers) == sorted(s.getsockname()[1] for s in (alive, gone))
+        deadline = time.monotonic() + 0.6
+        while time.monotonic() < deadline:  # only `alive` keeps talking
+            alive.sendto(beat, ("127.0.0.1", link.port))
+            link.poll(0.1)
+        link.send(beat)
+        assert alive.recv(1024) == beat
+        with pytest.raises(socket.timeout):
+            gone.recv(1024)
+        assert [p[1] for p in link.peers] == [alive.getsockname()[1]]
+    finally:
+        alive.close()
+        gone.close()
+        link.close()
