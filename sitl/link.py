@@ -59,9 +59,8 @@ class Link:
         self.kind, host, port = parse_endpoint(endpoint)
         self._signing_key = signing_key
         self.peer_timeout_s = peer_timeout_s
-        self._heard: dict[tuple[str, int], float] = {}  # udpin: peer → when it last sent (monotonic s)
         self._parsers: dict[object, mavlink.MAVLink] = {}
-        self._udp_peers: list[tuple[str, int]] = []
+        self._udp_peers: dict[tuple[str, int], float] = {}  # peer → when it last sent (monotonic s; udpout: inf)
         self._tcp_clients: list[socket.socket] = []
         if self.kind == "tcpin":
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -74,7 +73,7 @@ class Link:
                 self._sock.bind((host, port))
             else:
                 self._sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
-                self._udp_peers.append((socket.gethostbyname(host), port))
+                self._udp_peers[(socket.gethostbyname(host), port)] = float("inf")  # the client never expires
         self._sock.setblocking(False)
         self.host = host
         self.port = self._sock.getsockname()[1] if self.kind != "udpout" else port
@@ -124,10 +123,8 @@ class Link:
 
     def _prune_udp_peers(self) -> None:
         now = time.monotonic()
-        gone = [p for p in self._udp_peers if now - self._heard.get(p, now) > self.peer_timeout_s]
-        for peer in gone:
-            self._udp_peers.remove(peer)
-            self._heard.pop(peer, None)
+        for peer in [p for p, heard in self._udp_peers.items() if now - heard > self.peer_timeout_s]:
+            del self._udp_peers[peer]
             self._parsers.pop(peer, None)
 
     def close(self) -> None:
@@ -168,9 +165,7 @@ class Link:
             except (BlockingIOError, ConnectionRefusedError):
                 return
             if self.kind == "udpin":
-                self._heard[peer] = time.monotonic()
-                if peer not in self._udp_peers:
-                    self._udp_peers.append(peer)
+                self._udp_peers[peer] = time.monotonic()
             self._decode(peer, data, out)
 
     def _decode(self, peer: object, data: bytes, out: list[mavlink.MAVLink_message]) -> None:

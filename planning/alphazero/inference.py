@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import importlib.util
 import io
-import os
 import warnings
 from typing import TYPE_CHECKING, Literal, Protocol
 
@@ -94,23 +93,22 @@ def onnx_bytes(net: PolicyValueNet, example: Batch) -> bytes:
 
 
 class OnnxEvaluator:
-    """An ONNX graph run by ONNX Runtime on one thread: exported from ``net`` here, or ``graph`` given (the
-    bytes or the path of an exported ``.onnx`` file; then torch is never imported)."""
+    """An ONNX graph (:func:`onnx_bytes`, or an exported ``.onnx`` file's bytes) run by ONNX Runtime on one
+    thread; it needs no torch."""
 
-    def __init__(self, net: PolicyValueNet | None, example: Batch | None = None,
-                 graph: bytes | str | os.PathLike[str] | None = None) -> None:
+    def __init__(self, graph: bytes) -> None:
         import onnxruntime
 
-        if graph is None:
-            if net is None or example is None:
-                raise ValueError("OnnxEvaluator: give a network and an example input, or an exported graph")
-            graph = onnx_bytes(net, example)
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
         options.log_severity_level = 3
-        source = graph if isinstance(graph, bytes) else os.fspath(graph)
-        self._session = onnxruntime.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+        self._session = onnxruntime.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
+
+    @property
+    def metadata(self) -> dict[str, str]:
+        """The graph's custom metadata (``metadata_props``)."""
+        return dict(self._session.get_modelmeta().custom_metadata_map)
 
     def __call__(self, features: Batch) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         logits, values = self._session.run(None, {"x": features})
@@ -122,5 +120,5 @@ def make_evaluator(net: PolicyValueNet, input_shape: tuple[int, ...], engine: En
     example = np.zeros((1, *input_shape), dtype=np.float32)
     chosen = resolve_engine(engine)
     if chosen == "onnx":
-        return OnnxEvaluator(net, example)
+        return OnnxEvaluator(onnx_bytes(net, example))
     return TorchEvaluator(net, example, script=chosen == "torchscript")

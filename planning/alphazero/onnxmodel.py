@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from planning.alphazero.inference import OnnxEvaluator
 from planning.alphazero.spec import ModelGeometry, NetworkConfig, check_fits
 from planning.config import from_mapping, to_mapping
 
@@ -58,12 +59,11 @@ def write_sidecar(model: Model, model_path: str | os.PathLike[str]) -> Path:
     import numpy as np
     import onnx
 
-    from planning.alphazero.features import in_channels
     from planning.alphazero.inference import onnx_bytes
 
     cfg, g = model.config, model.geometry
     rows, cols = (g.rows, g.cols) if cfg.architecture.encoding == "spatial" else (g.rows * g.cols,) * 2
-    example = np.zeros((1, in_channels(cfg.architecture.encoding, cfg.levels), rows, cols), dtype=np.float32)
+    example = np.zeros((1, cfg.in_channels, rows, cols), dtype=np.float32)
     graph = onnx.load_from_string(onnx_bytes(model.net, example))
     meta = {"format": FORMAT, "network": to_mapping(cfg), "geometry": to_mapping(g),
             "provenance": {k: model.provenance[k] for k in PROVENANCE_KEYS if k in model.provenance},
@@ -77,25 +77,19 @@ def write_sidecar(model: Model, model_path: str | os.PathLike[str]) -> Path:
     return target
 
 
-def read_sidecar(model_path: str | os.PathLike[str]) -> tuple[ModelInfo, bytes] | None:
-    """The graph beside ``model_path`` and its model information, or ``None`` when there is none, it cannot be
-    read, or it was exported from another version of the ``.pt`` (see the module docstring)."""
+def read_sidecar(model_path: str | os.PathLike[str]) -> tuple[ModelInfo, OnnxEvaluator] | None:
+    """The model information and a ready evaluator of the graph beside ``model_path``, or ``None`` when there
+    is none, it cannot be read, or it was exported from another version of the ``.pt`` (module docstring)."""
     target = sidecar_path(model_path)
     if not target.is_file() or not Path(model_path).is_file():
         return None
     try:
-        import onnxruntime
-
-        graph = target.read_bytes()
-        options = onnxruntime.SessionOptions()
-        options.log_severity_level = 3
-        custom = onnxruntime.InferenceSession(graph, options, providers=["CPUExecutionProvider"]) \
-            .get_modelmeta().custom_metadata_map
-        meta = json.loads(custom[METADATA_KEY])
+        evaluator = OnnxEvaluator(target.read_bytes())
+        meta = json.loads(evaluator.metadata[METADATA_KEY])
         if meta.get("format") != FORMAT or meta.get("source_sha256") != file_sha256(model_path):
             return None
         info = ModelInfo(from_mapping(NetworkConfig, meta["network"], path="network"),
                          from_mapping(ModelGeometry, meta["geometry"], path="geometry"), dict(meta["provenance"]))
     except Exception:  # noqa: BLE001 - an unreadable or foreign graph is ignored: the .pt is the source of truth
         return None
-    return info, graph
+    return info, evaluator

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from planning.alphazero.features import FeatureEncoder
-from planning.alphazero.inference import Engine, Evaluator, OnnxEvaluator, make_evaluator, resolve_engine
+from planning.alphazero.inference import Engine, Evaluator, make_evaluator, resolve_engine
 from planning.alphazero.onnxmodel import ModelInfo, read_sidecar, sidecar_path
 from planning.alphazero.search import SearchConfig, TreeSearch, best_slot, principal_variation
 from planning.alphazero.spec import DEFAULT_MODEL
@@ -43,11 +43,7 @@ def _cached_evaluator(path: str, mtime_ns: int, shape: tuple[int, int, int], eng
 def _cached_graph(path: str, mtime_ns: int, graph_mtime_ns: int) -> tuple[ModelInfo, Evaluator] | None:
     """The exported graph beside the model file, when it matches it (:mod:`planning.alphazero.onnxmodel`)."""
     del mtime_ns, graph_mtime_ns  # cache key only
-    found = read_sidecar(path)
-    if found is None:
-        return None
-    info, graph = found
-    return info, OnnxEvaluator(None, graph=graph)
+    return read_sidecar(path)
 
 
 def _mtime_ns(path: Path) -> int:
