@@ -39,6 +39,9 @@ class Operator:
         self._command: CommandLong | None = None
         self._next_heartbeat_s = 0.0
         self._next_try_s = 0.0
+        self._unanswered = 0
+        self.max_unanswered = 10
+        """Unanswered tries of one command (each already resent 5 times) before the operator gives it up."""
         self.log: list[str] = []
 
     def step(self, timeout_s: float = 0.0) -> None:
@@ -57,13 +60,19 @@ class Operator:
             self._command.poll(now)
             if self._command.outcome is Outcome.RUNNING:
                 return
-            command, ok = self._command.command, self._command.outcome is Outcome.DONE
+            done = self._command
+            command, ok, answered = done.command, done.outcome is Outcome.DONE, done.result is not None
             self._command = None
-            self.log.append(f"command {command}: {'ok' if ok else 'refused'}")
-            if not ok and command == MAV_CMD_COMPONENT_ARM_DISARM:
-                self._plan.insert(0, (command, (1.0,)))  # not ready to arm yet: try again
+            self.log.append(f"command {command}: {'ok' if ok else 'refused' if answered else 'no answer'}")
+            # A person at a ground station presses again when the vehicle is not ready to arm yet, or when a
+            # command went unanswered on a lossy link (a lost COMMAND_LONG or a lost ACK; both are idempotent).
+            unanswered = not ok and not answered and self._unanswered < self.max_unanswered
+            if unanswered or (not ok and answered and command == MAV_CMD_COMPONENT_ARM_DISARM):
+                self._unanswered += int(unanswered)
+                self._plan.insert(0, (command, done.params))
                 self._next_try_s = now + 0.2
                 return
+            self._unanswered = 0
         if self._plan and self.target is not None and now >= self._next_try_s:
             command, params = self._plan.pop(0)
             self._command = CommandLong(self.link.mav, self.link.send, self.target, command, params, 0.5, 5)

@@ -504,10 +504,15 @@ class Service:
         self._handover_checked = v.mode
 
         def downloaded(items: list[MissionItem] | None) -> None:
+            if items is None:
+                # Lost on a lossy link, not an answer: check again on the next pass (only a mission that is
+                # not the companion's refuses the hand-over in this mode).
+                self._handover_checked = None
+                self._event("handover_check_failed", reason="mission download failed; downloading again")
+                return
             self.vehicle_items = items
             mine = self._my_mission()
-            if items is not None and mine is not None and mine.accepts(items, self.area, self.profile) \
-                    and self.vehicle.mode == h.mode:
+            if mine is not None and mine.accepts(items, self.area, self.profile) and self.vehicle.mode == h.mode:
                 self._activate(f"handed over in {h.mode}")
             else:
                 self._event("handover_refused", reason="the vehicle's mission is not the companion's")

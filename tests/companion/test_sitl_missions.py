@@ -79,6 +79,53 @@ def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
     assert summary["upload_retries"] > 0  # lost items were sent again
 
 
+def test_a_lost_handover_download_is_tried_again(tmp_path) -> None:
+    """CI once saw a 20 %-loss mission stay passive: the download that checks the vehicle's mission at the
+    hand-over was lost, and the hand-over was refused for good. A lost download is no answer; it is retried."""
+    from companion.mission import MissionDownload
+
+    phase = {"n": 0}
+
+    def during(service, sim, operator) -> None:
+        if phase["n"] == 0 and service.state == "passive" and service._flying() \
+                and isinstance(service._transfer, MissionDownload):
+            sim.faults.set_packet_loss(100.0)  # this download is lost for good
+            phase["n"] = 1
+        elif phase["n"] == 1 and service._transfer is None:
+            sim.faults.set_packet_loss(0.0)
+            phase["n"] = 2
+
+    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", timeout_s=40.0, during=during,
+                               overrides={"link": {"mission_timeout_s": 0.2, "mission_retries": 1,
+                                                   "heartbeat_timeout_s": 3.0}})
+    assert phase["n"] == 2
+    assert records(service, "handover_check_failed") and not records(service, "handover_refused")
+    assert summary["state"] == "done", summary
+    assert summary["measurements"] >= 2
+
+
+def test_the_operator_presses_again_when_a_command_goes_unanswered(tmp_path) -> None:
+    """The dry-run's ground station resends an unanswered mode change or arm (lost both ways on a lossy link)."""
+    from companion.operator import Operator, wait_for
+    from sitl import Sitl, SitlConfig
+
+    sim = Sitl(SitlConfig(flavour="px4", speedup=10.0, seed=1))
+    operator = Operator(sim.start())
+    try:
+        assert wait_for(lambda: operator.profile is not None, lambda: operator.step(0.01), 10.0)
+        sim.faults.set_packet_loss(100.0)
+        operator.take_over()  # POSCTL
+        assert wait_for(lambda: "command 176: no answer" in operator.log, lambda: operator.step(0.01), 10.0)
+        sim.faults.set_packet_loss(0.0)
+        assert wait_for(lambda: not operator.busy, lambda: operator.step(0.01), 15.0)
+        state = sim.state()
+    finally:
+        operator.close()
+        sim.stop()
+    assert operator.log[0] == "command 176: no answer" and operator.log[-1] == "command 176: ok", operator.log
+    assert state.mode == "POSCTL", state.mode
+
+
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_rejected_upload_and_lost_final_ack_are_recovered(tmp_path, flavour) -> None:
     summary, service = mission(tmp_path, flavour, faults=("reject-upload=1", "lose-final-ack=2"),
