@@ -197,7 +197,8 @@ class HandoverConfig:
     """When the companion may start commanding the vehicle (it is passive until then)."""
 
     trigger: Literal["auto_mission", "user_command", "either"] = "either"
-    """``auto_mission``: armed, airborne and in ``mode`` flying the companion's mission (checked by download);
+    """``auto_mission``: armed in ``mode`` (starting it on the ground, or airborne) with the companion's mission
+    (checked by download);
     ``user_command``: MAV_CMD_USER_1 (param1 = 1) from the GCS while armed and airborne; ``either``."""
     mode: str = "AUTO"
     """The mode the vehicle is handed over in; leaving it is a pilot takeover."""

@@ -8,6 +8,10 @@ connection, as a GCS (system 255, component 190), it arms and switches to AUTO â
   NAV_TAKEOFF climbs);
 - PX4: AUTO.MISSION, arm (arming in AUTO.MISSION starts the mission).
 
+Like a person it watches the vehicle's HEARTBEAT rather than trusting its own clicks: until the vehicle is armed
+in AUTO it does the next step that is missing. So a command lost on a lossy link is sent again, and a vehicle
+that disarmed itself on the ground (DISARM_DELAY / COM_DISARM_PRFLT) while a mode change was lost is armed again.
+
 It can also take control back (``take_over``: LOITER / POSCTL, the pilot's switch) or hand over by
 ``MAV_CMD_USER_1``.
 """
@@ -43,14 +47,25 @@ class Operator:
         self.max_unanswered = 10
         """Unanswered tries of one command (each already resent 5 times) before the operator gives it up."""
         self.log: list[str] = []
+        self.armed: bool | None = None
+        self.mode: str | None = None
+        """The vehicle's state from its last HEARTBEAT."""
+        self._heartbeat_s = 0.0
+        self._settled_s = 0.0
+        self._starting = False
 
     def step(self, timeout_s: float = 0.0) -> None:
         now = time.monotonic()
         for msg in self.link.poll(timeout_s):
-            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1 and self.profile is None:
-                self.profile = profile_for(int(msg.autopilot))
-                if self.profile is not None:
-                    self.target = (msg.get_srcSystem(), 1)
+            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                if self.profile is None:
+                    self.profile = profile_for(int(msg.autopilot))
+                    if self.profile is not None:
+                        self.target = (msg.get_srcSystem(), 1)
+                if self.profile is not None and msg.get_srcSystem() == (self.target or (0,))[0]:
+                    self.armed = bool(msg.base_mode & 128)
+                    self.mode = self.profile.mode_name(int(msg.custom_mode))
+                    self._heartbeat_s = now
             if self._command is not None:
                 self._command.handle(msg, now)
         if now >= self._next_heartbeat_s:
@@ -73,6 +88,9 @@ class Operator:
                 self._next_try_s = now + 0.2
                 return
             self._unanswered = 0
+            self._settled_s = now  # decide the next step on a HEARTBEAT sent after this command
+        if self._starting and not self._plan and self._command is None and self._heartbeat_s > self._settled_s:
+            self._plan_start()
         if self._plan and self.target is not None and now >= self._next_try_s:
             command, params = self._plan.pop(0)
             self._command = CommandLong(self.link.mav, self.link.send, self.target, command, params, 0.5, 5)
@@ -80,21 +98,34 @@ class Operator:
 
     @property
     def busy(self) -> bool:
-        return bool(self._plan) or self._command is not None
+        return bool(self._plan) or self._command is not None or self._starting
 
     def _mode(self, mode: str) -> tuple[int, tuple[float, ...]]:
         assert self.profile is not None
         return (MAV_CMD_DO_SET_MODE, self.profile.mode_params(mode))
 
     def start_mission(self) -> None:
-        """Arm and switch to AUTO, the flavour's way."""
+        """Arm and switch to AUTO, the flavour's way, until the vehicle's HEARTBEAT says it is armed in AUTO."""
         if self.profile is None:
             raise RuntimeError("operator: no autopilot heard yet")
+        self._starting = True
+
+    @property
+    def starting(self) -> bool:
+        """``start_mission`` is not done yet."""
+        return self._starting
+
+    def _plan_start(self) -> None:
+        assert self.profile is not None
         arm = (MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
-        if self.profile.name == "ardupilot":
-            self._plan += [self._mode("GUIDED"), arm, self._mode("AUTO")]
+        if self.armed and self.mode == "AUTO":
+            self._starting = False
+            self.log.append("mission started")
+        elif self.profile.name == "ardupilot":
+            self._plan.append(self._mode("AUTO") if self.armed else
+                              arm if self.mode == "GUIDED" else self._mode("GUIDED"))
         else:
-            self._plan += [self._mode("AUTO"), arm]
+            self._plan.append(arm if self.mode == "AUTO" else self._mode("AUTO"))
 
     def take_over(self) -> None:
         """The pilot's mode switch: LOITER (ArduPilot) / POSCTL (PX4)."""

@@ -11,9 +11,10 @@ States (each change is logged and announced to the GCS as STATUSTEXT)::
 
 - **passive**: nothing is commanded; the companion sends its heartbeat, TIMESYNC and rate requests only. Before
   take-off it may upload the first mission (``handover.preflight_upload``) for the operator to start.
-- **hand-over** (``handover.trigger``): armed, airborne, in ``handover.mode`` and flying the companion's mission
-  (checked by downloading it); or ``MAV_CMD_USER_1`` (param1 = 1) from the GCS while armed and airborne, after
-  which the companion uploads its mission and asks for ``handover.mode`` itself.
+- **hand-over** (``handover.trigger``): armed in ``handover.mode`` (on the ground as the mission starts, or
+  airborne) with the companion's mission (checked by downloading it); or ``MAV_CMD_USER_1`` (param1 = 1) from
+  the GCS while armed and airborne, after which the companion uploads its mission and asks for ``handover.mode``
+  itself.
 - **active**: each camera event → measurement → Kalman update; the planner runs in a worker thread from the last
   queued waypoint (where the vehicle will be when the plan is ready), with the remaining budget
   ``B − reserve − (elapsed on the autopilot's clock + flight time of the queued legs)``, while the vehicle flies
@@ -393,12 +394,18 @@ class Service:
             self._command[0].start(now)
 
     def _request_rates(self) -> None:
+        def until_answered(c: CommandLong) -> None:
+            # Unanswered after every resend (a lossy link): ask again, or the position stream may never start
+            # and the companion never leaves syncing (a refusal is an answer, and is not repeated).
+            if c.result is None:
+                self._queue_command(c.command, c.params, until_answered)
+
         for msg_id, hz in _RATES_HZ.items():
             rate = self.config.link.position_rate_hz if hz is None else hz
-            self._queue_command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate))
+            self._queue_command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate), until_answered)
         for msg_id in self.profile.camera_messages:  # events: 0 = at the autopilot's default (on capture)
-            self._queue_command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 0.0))
-        self._queue_command(MAV_CMD_REQUEST_MESSAGE, (float(_MSG_HOME_POSITION),))
+            self._queue_command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 0.0), until_answered)
+        self._queue_command(MAV_CMD_REQUEST_MESSAGE, (float(_MSG_HOME_POSITION),), until_answered)
 
     def _download(self, done: Callable[[list[MissionItem] | None], None]) -> None:
         d = MissionDownload(self.link.mav, self.link.send, self.target, self.config.link.mission_timeout_s,
@@ -482,7 +489,11 @@ class Service:
         v, h, r = self.vehicle, self.config.handover, self.record
         if self._transfer is not None or self.planner.busy:
             return
-        if not self._flying():
+        # Armed in the hand-over mode, the vehicle is starting the mission (ArduPilot AUTO climbs through the
+        # NAV_TAKEOFF, PX4 arms in AUTO.MISSION): check it now, not once airborne, so a download slowed by a lossy
+        # link does not make the first waypoints fly, and their images go unused, while the companion is passive.
+        starting = v.armed and v.mode == h.mode and h.trigger != "user_command" and bool(r.waypoints)
+        if not self._flying() and not starting:
             self._handover_checked = None
             self._user_handover = False
             if h.preflight_upload and not v.armed and v.home is not None and r.budget_start_s is None \
@@ -492,7 +503,7 @@ class Service:
                 elif r.uploaded_waypoints < len(r.waypoints) or self._upload_wanted:
                     self._upload()
             return
-        if self._user_handover:
+        if self._user_handover and self._flying():
             self._user_handover = False
             self._take_over_by_command()
             return
@@ -535,8 +546,8 @@ class Service:
 
     def _preflight(self) -> None:
         start = self._start_position()
-        if start is None:
-            return
+        if start is None or self.planner.busy or not self._planner_ready():
+            return  # (the worker may still be starting: plan, and log it, once it is ready)
         r = self.record
         r.start_m = start
         r.takeoff_m = start if self.config.mission.takeoff else None

@@ -24,6 +24,7 @@ def test_full_mission_reduces_roi_uncertainty_within_budget(tmp_path, flavour) -
     assert summary["hover_wait_s"] <= 0.2 * summary["mission_time_s"]
     states = [r["state"] for r in records(service, "state")]
     assert states == ["syncing", "passive", "active", "ending", "done"]
+    assert len(records(service, "preflight")) == 1  # logged once, not on every pass while the worker starts
     assert "end action confirmed" in records(service, "end")[-1]["reason"]
     check_complete_log(service, summary)
 
@@ -71,7 +72,10 @@ def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
 
 
 def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
-    summary, service = mission(tmp_path, "ardupilot", faults=("loss=20",), sensing="simulated", timeout_s=120.0)
+    # 80 s, not 40: at 20 % loss each way an upload takes 5-40 simulated seconds, so hover eats 20-65 % of the
+    # budget and a 40 s mission made 1-6 images (measured over 30 seeds); 80 s made 3-11 (docs/companion.md).
+    summary, service = mission(tmp_path, "ardupilot", faults=("loss=20",), sensing="simulated", budget_s=80.0,
+                               timeout_s=120.0)
     assert summary["state"] == "done", summary
     assert summary["measurements"] >= 2
     assert summary["final_roi_trace"] < summary["initial_roi_trace"]
@@ -124,6 +128,51 @@ def test_the_operator_presses_again_when_a_command_goes_unanswered(tmp_path) -> 
         sim.stop()
     assert operator.log[0] == "command 176: no answer" and operator.log[-1] == "command 176: ok", operator.log
     assert state.mode == "POSCTL", state.mode
+
+
+def test_the_operator_rearms_a_vehicle_that_disarmed_while_its_auto_was_lost(tmp_path) -> None:
+    """The other way CI's 20 %-loss mission could stay passive: GUIDED and arm went through, every try of AUTO was
+    lost, and ArduPilot disarmed itself on the ground (10 s idle). The operator starts again from what the
+    vehicle's HEARTBEAT says, as a person would."""
+    timeline: dict[str, float] = {}
+
+    def during(service, sim, operator) -> None:
+        c = operator._command
+        if "lost" not in timeline and c is not None and c.command == 176 and c.params[1] == 3.0:  # AUTO
+            sim.faults.set_packet_loss(100.0)
+            timeline["lost"] = time.monotonic()
+        elif "lost" in timeline and "back" not in timeline and not sim.state().armed:
+            sim.faults.set_packet_loss(0.0)  # it disarmed itself meanwhile
+            timeline["back"] = time.monotonic()
+
+    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", timeout_s=60.0, during=during)
+    assert "back" in timeline
+    assert summary["state"] == "done", summary
+    assert summary["measurements"] >= 2
+
+
+def test_an_unanswered_rate_request_is_sent_again(tmp_path, monkeypatch) -> None:
+    """ArduPilot streams nothing on a fresh companion port: if every try of the GLOBAL_POSITION_INT rate request
+    is lost, the position never comes and the companion would wait in syncing for good (seen at 20 % loss)."""
+    from companion.link import Link
+
+    lost = {"n": 0}
+    send = Link.send
+
+    def lossy(self, msg) -> bool:  # the companion's first two tries of that one request are lost on the way
+        if self.component_id == 191 and msg.get_type() == "COMMAND_LONG" and msg.command == 511 \
+                and msg.param1 == 33.0 and lost["n"] < 2:
+            lost["n"] += 1
+            return True
+        return send(self, msg)
+
+    monkeypatch.setattr(Link, "send", lossy)
+    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", timeout_s=40.0,
+                               overrides={"link": {"command_timeout_s": 0.1, "command_retries": 1}})
+    assert lost["n"] == 2
+    tries = [r for r in records(service, "command") if r["command"] == 511 and r["params"][0] == 33.0]
+    assert [r["ok"] for r in tries] == [False, True], tries
+    assert summary["state"] == "done", summary
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
