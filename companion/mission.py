@@ -235,13 +235,18 @@ class MissionUpload(_Transfer):
     def handle(self, msg: Any, now_s: float) -> None:
         if self.outcome is not Outcome.RUNNING:
             return
+        kind = msg.get_type()
         if self._verify is not None:
-            self._verify.handle(msg, now_s)
-            self._check_verify(now_s)
-            return
+            if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and self._from_target(msg) \
+                    and self._range[0] <= int(msg.seq) <= self._range[1]:
+                # The vehicle is still receiving (the last item was lost, not the final ACK): serve it.
+                self._verify = None
+            else:
+                self._verify.handle(msg, now_s)
+                self._check_verify(now_s)
+                return
         if not self._from_target(msg):
             return
-        kind = msg.get_type()
         if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
             seq = int(msg.seq)
             lo, hi = self._range

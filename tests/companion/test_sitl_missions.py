@@ -80,7 +80,10 @@ def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
     assert summary["measurements"] >= 2
     assert summary["final_roi_trace"] < summary["initial_roi_trace"]
     assert summary["mission_time_s"] <= summary["budget_s"] + 1.0  # late uploads cost hover, never the budget
-    assert summary["upload_retries"] > 0  # lost items were sent again
+    # Lost items were sent again: on a timeout here (upload_retries), or when the vehicle asked again.
+    ups = records(service, "upload")
+    in_ranges = [sum(u["count"] if p is None else p[1] - p[0] + 1 for p in u["partial"]) for u in ups]
+    assert summary["upload_retries"] > 0 or any(u["items_sent"] > n for u, n in zip(ups, in_ranges, strict=True))
 
 
 def test_a_lost_handover_download_is_tried_again(tmp_path) -> None:

@@ -158,3 +158,33 @@ def test_a_cancelled_upload_tells_the_vehicle_and_then_sends_nothing() -> None:
     request._header.srcSystem, request._header.srcComponent = 1, 1
     upload.handle(request, 5.1)  # nor do late requests get answers
     assert len(sent) == count
+
+
+def test_a_re_request_during_the_ack_check_is_served_not_ignored() -> None:
+    """No final ACK in time → the upload checks by download; but when the *last item* was what got lost, the
+    vehicle is still receiving and asks for it again. That request is served (and the check dropped), where
+    before the vehicle's request was ignored and the check's MISSION_REQUEST_LIST ran into a live upload."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from companion.geo import MissionItem
+    from companion.mission import MissionUpload, Outcome
+
+    sent: list = []
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+    item = MissionItem(16, 6, 0.0, 0.0, 0.0, 0.0, 473900000, 85400000, 14.0, 1)
+    upload = MissionUpload(mav, lambda m: sent.append(m) or True, (1, 1), [item, item], timeout_s=0.5)
+
+    def from_vehicle(msg):
+        msg._header.srcSystem, msg._header.srcComponent = 1, 1
+        return msg
+
+    upload.start(0.0)
+    for seq in (0, 1):
+        upload.handle(from_vehicle(mav.mission_request_int_encode(255, 191, seq, 0)), 0.1 + seq / 10)
+    assert [m.get_type() for m in sent] == ["MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM_INT"]
+    upload.poll(0.8)  # no ACK: the check by download starts
+    assert sent[-1].get_type() == "MISSION_REQUEST_LIST"
+    upload.handle(from_vehicle(mav.mission_request_int_encode(255, 191, 1, 0)), 0.9)  # it never got item 1
+    assert sent[-1].get_type() == "MISSION_ITEM_INT" and sent[-1].seq == 1
+    upload.handle(from_vehicle(mav.mission_ack_encode(255, 191, mavlink.MAV_MISSION_ACCEPTED, 0)), 1.0)
+    assert upload.outcome is Outcome.DONE and not upload.stats.verified_by_download
