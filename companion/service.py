@@ -144,6 +144,8 @@ class Service:
         self._user_handover = False
         self._switch_mode_pending = False
         self._upload_wanted = False
+        self._at_end_item = False
+        """The vehicle was last seen (armed, in the hand-over mode) at its mission's end-action item."""
         self._plan_for = 0
         self._pending_captures: list[tuple[Capture, float]] = []
         self._end_sent_s: float | None = None
@@ -481,6 +483,14 @@ class Service:
         return CompanionMission(tuple(r.waypoints), self.config.mission.end_action, r.takeoff_m,
                                 self.config.mission.hold_s)
 
+    def _uploaded_mission(self) -> CompanionMission | None:
+        """The companion's mission as far as the vehicle holds it."""
+        r = self.record
+        if r.uploaded_waypoints == 0:
+            return None
+        return CompanionMission(tuple(r.waypoints[:r.uploaded_waypoints]), self.config.mission.end_action,
+                                r.takeoff_m, self.config.mission.hold_s)
+
     def _flying(self) -> bool:
         return self.vehicle.armed and self.vehicle.airborne(self.config.handover.airborne_altitude_m)
 
@@ -597,8 +607,19 @@ class Service:
         v, r = self.vehicle, self.record
         why = self._takeover_reason()
         if why is not None:
+            if self._at_end_item and (not v.armed or v.mode == self.config.mission.end_action):
+                # Not a takeover: the hold ran out before the next upload landed (a slow, lossy link) and the
+                # vehicle flew its mission's end action by itself. The mission is over; say so and finish.
+                self._begin_end(f"the vehicle began the end action by itself (hold of "
+                                f"{self.config.mission.hold_s:g} s over before the next upload landed)")
+                if not v.armed:
+                    self._finish("the vehicle landed after its own end action")
+                return
             self._go_passive(why)
             return
+        on_board = self._uploaded_mission()
+        self._at_end_item = on_board is not None and v.mission_current is not None and \
+            v.mission_current >= on_board.end_seq(self.profile)
         mission = self._my_mission()
         if r.budget_start_s is None and mission is not None:
             if mission.takeoff_m is None or (v.mission_current is not None

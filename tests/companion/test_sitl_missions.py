@@ -179,6 +179,39 @@ def test_an_unanswered_rate_request_is_sent_again(tmp_path, monkeypatch) -> None
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(tmp_path, monkeypatch,
+                                                                             flavour) -> None:
+    """Uploads that do not land for longer than the hold (a slow, lossy link; seen as a rare 20 %-loss failure):
+    the vehicle flies its mission's end action by itself, lands and disarms. That is the mission's end, not a
+    pilot takeover: the companion finishes it (state done, log closed) instead of waiting passive for good."""
+    from companion.link import Link
+
+    blocked: dict[str, float] = {}
+    send = Link.send
+
+    def lossy(self, msg) -> bool:  # 12 wall s = 120 simulated s without a single upload message getting through
+        if self.component_id == 191 and "at" in blocked and time.monotonic() - blocked["at"] < 12.0 \
+                and msg.get_type() in ("MISSION_ITEM_INT", "MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"):
+            return True
+        return send(self, msg)
+
+    def during(service, sim, operator) -> None:
+        if "at" not in blocked and service.state == "active" and service.record.measurements >= 3:
+            blocked["at"] = time.monotonic()
+
+    monkeypatch.setattr(Link, "send", lossy)
+    summary, service = mission(tmp_path, flavour, sensing="simulated", budget_s=200.0, during=during)
+    assert summary["state"] == "done", summary
+    assert summary["upload_failures"] >= 1
+    ending = [r for r in records(service, "state") if r["state"] == "ending"]
+    assert "the vehicle began the end action by itself" in ending[0]["reason"]
+    # ArduPilot flies a mission's RTL item in AUTO (seen when it lands); PX4 switches to AUTO.RTL for it.
+    assert records(service, "end")[-1]["reason"] == {"ardupilot": "the vehicle landed after its own end action",
+                                                     "px4": "end action confirmed by the mode change"}[flavour]
+    assert not [r for r in records(service, "state") if r["state"] == "passive" and r["previous"] == "active"]
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_rejected_upload_and_lost_final_ack_are_recovered(tmp_path, flavour) -> None:
     summary, service = mission(tmp_path, flavour, faults=("reject-upload=1", "lose-final-ack=2"),
                                sensing="simulated")
