@@ -32,6 +32,7 @@ from companion.geo import MissionItem
 MAV_MISSION_ACCEPTED = 0
 MAV_MISSION_OPERATION_CANCELLED = 15
 MAV_MISSION_INVALID_SEQUENCE = 13
+MAV_MISSION_DENIED = 14
 MAV_MISSION_TYPE_MISSION = 0
 MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_IN_PROGRESS = 5
@@ -173,6 +174,55 @@ class MissionDownload(_Transfer):
             self._request_item(now_s)
 
 
+class MissionRangeRead(_Transfer):
+    """Read items ``first..last`` with MISSION_REQUEST_INT alone, no MISSION_REQUEST_LIST first.
+
+    ArduPilot answers such a request whenever it is not receiving an upload, and answers MISSION_ACK DENIED while
+    it is (``MissionItemProtocol::handle_mission_request_int``): so this reads back what a partial write left, and
+    tells "still receiving" (``denied``) from "done" without a download of the whole mission.
+    """
+
+    def __init__(self, mav: Any, send: Send, target: tuple[int, int], first: int, last: int,
+                 timeout_s: float = 1.5, retries: int = 5) -> None:
+        super().__init__(mav, send, target, timeout_s, retries)
+        self.first, self.last = first, last
+        self.items: list[MissionItem] = []
+        self.denied = False
+
+    def start(self, now_s: float) -> None:
+        self.stats.started_s = now_s
+        self._request(now_s)
+
+    def _request(self, now_s: float) -> None:
+        seq = self.first + len(self.items)
+        self.send(self.mav.mission_request_int_encode(*self.target, seq, MAV_MISSION_TYPE_MISSION))
+        self._arm_timer(now_s)
+
+    def handle(self, msg: Any, now_s: float) -> None:
+        if self.outcome is not Outcome.RUNNING or not self._from_target(msg):
+            return
+        kind = msg.get_type()
+        if kind in ("MISSION_ITEM_INT", "MISSION_ITEM") and int(msg.seq) == self.first + len(self.items):
+            self.items.append(_item_from_msg(msg))
+            self._tries_left = self.retries
+            if self.first + len(self.items) > self.last:
+                self._finish(Outcome.DONE, now_s)
+            else:
+                self._request(now_s)
+        elif kind == "MISSION_ACK" and int(msg.type) == MAV_MISSION_DENIED:
+            self.denied = True
+            self._finish(Outcome.FAILED, now_s, "the vehicle is still receiving")
+        elif kind == "MISSION_ACK" and int(msg.type) != MAV_MISSION_ACCEPTED:
+            self._finish(Outcome.FAILED, now_s, f"read refused (MISSION_ACK type {int(msg.type)})")
+
+    def poll(self, now_s: float) -> None:
+        if self.outcome is not Outcome.RUNNING or now_s < self._deadline_s:
+            return
+        if self._use_retry(now_s, "range read"):
+            self.stats.resends += 1
+            self._request(now_s)
+
+
 @dataclass
 class _UploadPhase:
     requested: set[int] = field(default_factory=set)
@@ -192,15 +242,18 @@ class MissionUpload(_Transfer):
 
     def __init__(self, mav: Any, send: Send, target: tuple[int, int], items: list[MissionItem],
                  partial: tuple[int, int] | None = None, current: int | None = None, timeout_s: float = 1.5,
-                 retries: int = 5, compare: Callable[[list[MissionItem]], bool] | None = None) -> None:
+                 retries: int = 5, compare: Callable[[list[MissionItem]], bool] | None = None,
+                 range_check: bool = True) -> None:
         super().__init__(mav, send, target, timeout_s, retries)
         self.items = items
+        self.range_check = range_check
+        """A lost final ACK of a partial write is checked by reading the range back, not the whole mission."""
         self.partial = partial
         self.current = current
         self._compare = compare if compare is not None else (
             lambda got: len(got) == len(items) and all(a.same_as(b) for a, b in zip(got, items, strict=True)))
         self._phase = _UploadPhase()
-        self._verify: MissionDownload | None = None
+        self._verify: MissionDownload | MissionRangeRead | None = None
 
     @property
     def _range(self) -> tuple[int, int]:
@@ -281,8 +334,21 @@ class MissionUpload(_Transfer):
         assert self._verify is not None
         if self._verify.outcome is Outcome.RUNNING:
             return
-        got = self._verify.items if self._verify.outcome is Outcome.DONE else None
+        check = self._verify
         self._verify = None
+        if isinstance(check, MissionRangeRead):
+            if check.denied and self._phase.last_sent is not None:
+                self._send_item(self._phase.last_sent, now_s)  # still receiving: the last item was lost
+                return
+            lo, hi = self._range
+            if check.outcome is Outcome.DONE and all(a.same_as(b) for a, b in
+                                                     zip(check.items, self.items[lo:hi + 1], strict=True)):
+                self.stats.verified_by_download = True
+                self._finish(Outcome.DONE, now_s)
+            else:
+                self._restart(now_s, "upload not confirmed and the items read back differ")
+            return
+        got = check.items if check.outcome is Outcome.DONE else None
         if got is not None and self._compare(got):
             self.stats.verified_by_download = True
             self._finish(Outcome.DONE, now_s)
@@ -302,8 +368,13 @@ class MissionUpload(_Transfer):
             self._restart(now_s, "upload refused by the vehicle")
             return
         if self._phase.all_sent:
-            # Every item went out but no ACK came: it may have been lost. Ask the vehicle what it has.
-            self._verify = MissionDownload(self.mav, self.send, self.target, self.timeout_s, self.retries)
+            # Every item went out but no ACK came: it may have been lost. Ask the vehicle what it has: the range
+            # written, for a partial write (ArduPilot; see MissionRangeRead), else the whole mission.
+            if self.range_check and self.partial is not None:
+                self._verify = MissionRangeRead(self.mav, self.send, self.target, *self.partial, self.timeout_s,
+                                                self.retries)
+            else:
+                self._verify = MissionDownload(self.mav, self.send, self.target, self.timeout_s, self.retries)
             self._verify.start(now_s)
             return
         if not self._use_retry(now_s, "upload"):

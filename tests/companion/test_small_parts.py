@@ -188,3 +188,49 @@ def test_a_re_request_during_the_ack_check_is_served_not_ignored() -> None:
     assert sent[-1].get_type() == "MISSION_ITEM_INT" and sent[-1].seq == 1
     upload.handle(from_vehicle(mav.mission_ack_encode(255, 191, mavlink.MAV_MISSION_ACCEPTED, 0)), 1.0)
     assert upload.outcome is Outcome.DONE and not upload.stats.verified_by_download
+
+
+@pytest.mark.parametrize("answer", ["same", "differs", "denied"])
+def test_a_lost_final_ack_of_a_partial_write_is_checked_by_reading_the_range_back(answer) -> None:
+    """ArduPilot serves MISSION_REQUEST_INT without a list when it is not receiving, and DENIES it while it is:
+    so a partial write whose final ACK is lost is checked by reading its range back, not the whole mission."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from companion.geo import MissionItem
+    from companion.mission import MissionUpload, Outcome
+
+    sent: list = []
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+    items = [MissionItem(16, 6, 0.0, 0.0, 0.0, 0.0, 473900000 + i, 85400000, 14.0, 1) for i in range(4)]
+    upload = MissionUpload(mav, lambda m: sent.append(m) or True, (1, 1), items, partial=(2, 3), timeout_s=0.5)
+
+    def from_vehicle(msg):
+        msg._header.srcSystem, msg._header.srcComponent = 1, 1
+        return msg
+
+    def item_msg(seq: int, it: MissionItem):
+        return from_vehicle(mav.mission_item_int_encode(255, 191, seq, it.frame, it.command, 0, it.autocontinue,
+                                                        it.param1, it.param2, it.param3, it.param4, it.x, it.y,
+                                                        it.z, 0))
+
+    upload.start(0.0)
+    assert sent[-1].get_type() == "MISSION_WRITE_PARTIAL_LIST"
+    for seq in (2, 3):
+        upload.handle(from_vehicle(mav.mission_request_int_encode(255, 191, seq, 0)), 0.1 * seq)
+    upload.poll(1.0)  # no final ACK
+    assert sent[-1].get_type() == "MISSION_REQUEST_INT" and sent[-1].seq == 2  # the range, no REQUEST_LIST
+    if answer == "denied":
+        upload.handle(from_vehicle(mav.mission_ack_encode(255, 191, mavlink.MAV_MISSION_DENIED, 0)), 1.1)
+        assert sent[-1].get_type() == "MISSION_ITEM_INT" and sent[-1].seq == 3  # still receiving: item 3 again
+        upload.handle(from_vehicle(mav.mission_ack_encode(255, 191, mavlink.MAV_MISSION_ACCEPTED, 0)), 1.2)
+        assert upload.outcome is Outcome.DONE and not upload.stats.verified_by_download
+        return
+    upload.handle(item_msg(2, items[2]), 1.1)
+    assert sent[-1].get_type() == "MISSION_REQUEST_INT" and sent[-1].seq == 3
+    upload.handle(item_msg(3, items[3] if answer == "same" else items[0]), 1.2)
+    if answer == "same":
+        assert upload.outcome is Outcome.DONE and upload.stats.verified_by_download
+        assert not [m for m in sent if m.get_type() == "MISSION_REQUEST_LIST"]
+    else:
+        assert upload.outcome is Outcome.RUNNING and upload.stats.restarts == 1
+        assert sent[-1].get_type() == "MISSION_WRITE_PARTIAL_LIST"  # written again
