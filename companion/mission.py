@@ -242,12 +242,9 @@ class MissionUpload(_Transfer):
 
     def __init__(self, mav: Any, send: Send, target: tuple[int, int], items: list[MissionItem],
                  partial: tuple[int, int] | None = None, current: int | None = None, timeout_s: float = 1.5,
-                 retries: int = 5, compare: Callable[[list[MissionItem]], bool] | None = None,
-                 range_check: bool = True) -> None:
+                 retries: int = 5, compare: Callable[[list[MissionItem]], bool] | None = None) -> None:
         super().__init__(mav, send, target, timeout_s, retries)
         self.items = items
-        self.range_check = range_check
-        """A lost final ACK of a partial write is checked by reading the range back, not the whole mission."""
         self.partial = partial
         self.current = current
         self._compare = compare if compare is not None else (
@@ -370,7 +367,7 @@ class MissionUpload(_Transfer):
         if self._phase.all_sent:
             # Every item went out but no ACK came: it may have been lost. Ask the vehicle what it has: the range
             # written, for a partial write (ArduPilot; see MissionRangeRead), else the whole mission.
-            if self.range_check and self.partial is not None:
+            if self.partial is not None:
                 self._verify = MissionRangeRead(self.mav, self.send, self.target, *self.partial, self.timeout_s,
                                                 self.retries)
             else:

@@ -110,11 +110,6 @@ class Operator:
             raise RuntimeError("operator: no autopilot heard yet")
         self._starting = True
 
-    @property
-    def starting(self) -> bool:
-        """``start_mission`` is not done yet."""
-        return self._starting
-
     def _plan_start(self) -> None:
         assert self.profile is not None
         arm = (MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))

@@ -476,20 +476,15 @@ class Service:
 
         self._download(synced)
 
-    def _my_mission(self) -> CompanionMission | None:
+    def _my_mission(self, waypoints: int | None = None) -> CompanionMission | None:
+        """The companion's mission: all its waypoints, or the first ``waypoints`` (as far as the vehicle holds
+        it, with ``record.uploaded_waypoints``)."""
         r = self.record
-        if not r.waypoints:
+        kept = r.waypoints if waypoints is None else r.waypoints[:waypoints]
+        if not kept:
             return None
-        return CompanionMission(tuple(r.waypoints), self.config.mission.end_action, r.takeoff_m,
+        return CompanionMission(tuple(kept), self.config.mission.end_action, r.takeoff_m,
                                 self.config.mission.hold_s)
-
-    def _uploaded_mission(self) -> CompanionMission | None:
-        """The companion's mission as far as the vehicle holds it."""
-        r = self.record
-        if r.uploaded_waypoints == 0:
-            return None
-        return CompanionMission(tuple(r.waypoints[:r.uploaded_waypoints]), self.config.mission.end_action,
-                                r.takeoff_m, self.config.mission.hold_s)
 
     def _flying(self) -> bool:
         return self.vehicle.armed and self.vehicle.airborne(self.config.handover.airborne_altitude_m)
@@ -617,7 +612,7 @@ class Service:
                 return
             self._go_passive(why)
             return
-        on_board = self._uploaded_mission()
+        on_board = self._my_mission(self.record.uploaded_waypoints)
         self._at_end_item = on_board is not None and v.mission_current is not None and \
             v.mission_current >= on_board.end_seq(self.profile)
         mission = self._my_mission()
