@@ -186,6 +186,15 @@ class MissionConfig:
     vehicle's whole endurance)."""
     takeoff: bool = True
     """Start a mission uploaded on the ground with NAV_TAKEOFF (needed to start AUTO on the ground)."""
+    set_speed: bool = True
+    """Put a DO_CHANGE_SPEED to ``problem.flight.max_speed_m_s`` before the first waypoint, so the vehicle flies
+    at the speed the planner costs legs with (ArduCopter's WP_SPD defaults to 10 m/s, PX4's MPC_XY_CRUISE to
+    5 m/s). Off: the vehicle flies at its own speed, and ``problem.flight`` must describe it."""
+    acceptance_radius_m: float = setting(1.0, ge=0.0, le=10.0)
+    """Each waypoint's acceptance radius (NAV_WAYPOINT param2): the camera fires once the vehicle is this close.
+    PX4 uses it (its default NAV_ACC_RAD of 2 m makes the images land metres short of where they were planned,
+    and the legs shorter than costed); ArduCopter ignores it and uses its own WP_RADIUS_M. 0: the autopilot's
+    default (metres)."""
     max_pose_error_m: float = setting(5.0, gt=0.0)
     """A capture further than this from its waypoint (e.g. a GPS glitch) is logged and not fused, metres."""
     end_timeout_s: float = setting(5.0, gt=0.0)

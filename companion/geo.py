@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,9 +29,41 @@ MAV_CMD_NAV_LOITER_TIME = 19
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_DIGICAM_CONTROL = 203
+MAV_SPEED_TYPE_GROUNDSPEED = 1
 
 _INSIDE_EPS_M = 1e-3
+
+
+_POSITIONAL_COMMANDS = frozenset({16, 17, 18, 19, 21, 22, 31, 82, 84, 85})
+"""NAV commands whose ``x``/``y``/``z`` are a position (WAYPOINT, LOITER_UNLIM/TURNS/TIME, LAND, TAKEOFF,
+LOITER_TO_ALT, SPLINE_WAYPOINT, VTOL_TAKEOFF/LAND); in every other command they are params 5-7."""
+_ALTITUDE_REFERENCE = {0: "amsl", 5: "amsl", 3: "home", 6: "home", 10: "terrain", 11: "terrain"}
+"""Frames by what their altitude is measured from: the ``_INT`` frame and its float twin are the same
+(ArduPilot stores GLOBAL_RELATIVE_ALT_INT and returns GLOBAL_RELATIVE_ALT)."""
+_BEHAVIOUR_PARAMS: dict[int, tuple[int, ...]] = {
+    16: (1, 2, 4),   # NAV_WAYPOINT: hold, acceptance radius, yaw (param3, the fixed-wing pass radius, PX4 zeroes)
+    22: (4,),        # NAV_TAKEOFF: yaw (PX4 zeroes params 1-3; they are for planes)
+    19: (1,),        # NAV_LOITER_TIME: time (ArduPilot turns param3 xtrack 0 into 1; planes only)
+    17: (),          # NAV_LOITER_UNLIM: radius and yaw are for planes
+    21: (4,),        # NAV_LAND: yaw
+    20: (),          # NAV_RETURN_TO_LAUNCH: no parameters
+    178: (1, 2, 3),  # DO_CHANGE_SPEED: speed type, speed, throttle
+}
+"""The params (1-4) a copter's behaviour depends on, per command; commands not listed compare all four."""
+
+
+def _params_equal(a: float, b: float) -> bool:
+    if math.isnan(a) or math.isnan(b):
+        return math.isnan(a) and math.isnan(b)
+    return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-4)
+
+
+def _f32_spacing_dege7(value_dege7: int) -> float:
+    """The float32 spacing at a latitude or longitude, in degE7: the resolution of a float position. A whole
+    spacing, not half: ArduPilot rounds twice (int32 degE7 to float32, then × 1e-7f)."""
+    return float(np.spacing(np.float32(abs(value_dege7) / 1e7))) * 1e7
 
 
 @dataclass(frozen=True)
@@ -45,26 +77,52 @@ class MissionItem:
     param3: float = 0.0
     param4: float = 0.0
     x: int = 0
-    """Latitude in degE7 (global frames) or param5 as an integer."""
+    """Latitude in degE7 (positional commands) or param5 as an integer."""
     y: int = 0
-    """Longitude in degE7 (global frames) or param6 as an integer."""
+    """Longitude in degE7 (positional commands) or param6 as an integer."""
     z: float = 0.0
-    """Altitude in metres (global frames) or param7."""
+    """Altitude in metres (positional commands) or param7."""
     autocontinue: int = 1
+    float_position: bool = field(default=False, compare=False)
+    """Read from a legacy float ``MISSION_ITEM``: ``x``/``y`` carry float32 rounding (≈ 0.4-1.5 m)."""
+
+    @property
+    def positional(self) -> bool:
+        return self.command in _POSITIONAL_COMMANDS
 
     def as_dict(self) -> dict[str, float | int]:
         return {f: getattr(self, f) for f in ("command", "frame", "param1", "param2", "param3", "param4",
                                               "x", "y", "z", "autocontinue")}
 
     def same_as(self, other: MissionItem, tolerance_m: float = 0.05) -> bool:
-        """Equal up to the rounding an autopilot may apply (float32 params, altitude within ``tolerance_m``)."""
-        if (self.command, self.frame, self.x, self.y, self.autocontinue) != (
-                other.command, other.frame, other.x, other.y, other.autocontinue):
+        """Whether a copter flies the two items the same: what identifies an item across an autopilot's round
+        trip (upload, then download), not byte equality.
+
+        Compared: the command; for positional commands the position to the protocol's resolution (1 degE7, or
+        float32 when either side came as a legacy float item), the altitude within ``tolerance_m`` in the same
+        reference (frames 3 and 6 are both "above home"); the params the command's behaviour depends on; for
+        other commands params 5-7 (``x``, ``y``, ``z``) too, and never the frame (ArduPilot returns DO items sent
+        in MAV_FRAME_MISSION in frame 0). Autopilot normalisations this absorbs, each seen on the real firmware
+        (tests/fixtures/real_missions/): ArduPilot 6 → 3 and 2 → 0 frames, NAV_LOITER_TIME param3 0 → 1; PX4
+        NAV_TAKEOFF params 1-3 and NAV_WAYPOINT param3 → 0, float32 positions in legacy downloads.
+        """
+        if self.command != other.command or self.autocontinue != other.autocontinue:
             return False
-        params = zip((self.param1, self.param2, self.param3, self.param4),
-                     (other.param1, other.param2, other.param3, other.param4), strict=True)
-        if any(not math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-4) for a, b in params):
+        wanted = _BEHAVIOUR_PARAMS.get(self.command, (1, 2, 3, 4))
+        mine = (self.param1, self.param2, self.param3, self.param4)
+        theirs = (other.param1, other.param2, other.param3, other.param4)
+        if any(not _params_equal(mine[i - 1], theirs[i - 1]) for i in wanted):
             return False
+        if not self.positional:
+            return (self.x, self.y) == (other.x, other.y) and _params_equal(self.z, other.z)
+        reference = _ALTITUDE_REFERENCE.get(self.frame, f"frame {self.frame}")
+        if reference != _ALTITUDE_REFERENCE.get(other.frame, f"frame {other.frame}"):
+            return False
+        loose = self.float_position or other.float_position
+        for a, b in ((self.x, other.x), (self.y, other.y)):
+            tolerance = max(1.0, _f32_spacing_dege7(a) + 1.0) if loose else 0.0
+            if abs(a - b) > tolerance:
+                return False
         return abs(self.z - other.z) <= tolerance_m
 
 
@@ -172,6 +230,12 @@ class MissionArea:
 def camera_item() -> MissionItem:
     """``DO_DIGICAM_CONTROL`` with shoot = 1: the camera fires when the preceding waypoint is reached."""
     return MissionItem(MAV_CMD_DO_DIGICAM_CONTROL, MAV_FRAME_MISSION, x=1)
+
+
+def speed_item(speed_m_s: float) -> MissionItem:
+    """``DO_CHANGE_SPEED`` to a ground speed; throttle (param3) -1 = unchanged."""
+    return MissionItem(MAV_CMD_DO_CHANGE_SPEED, MAV_FRAME_MISSION, param1=MAV_SPEED_TYPE_GROUNDSPEED,
+                       param2=speed_m_s, param3=-1.0)
 
 
 def takeoff_item(area: MissionArea, position_m: Position) -> MissionItem:

@@ -41,6 +41,8 @@ MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
 _COMMAND_MESSAGES = frozenset({75, 76})  # COMMAND_INT, COMMAND_LONG
 _READ_CHUNK = 4096
+_DATAGRAM_BYTES = 1400
+"""A burst over UDP goes in datagrams no larger than this (no IP fragmentation on an Ethernet or Wi-Fi hop)."""
 _MAX_READS = 256
 
 
@@ -209,6 +211,38 @@ class Link:
             return False
         try:
             self._conn.mav.send(msg)
+        except Exception as exc:  # noqa: BLE001 - a broken port: reopen later
+            self._drop(f"{type(exc).__name__}: {exc}")
+            return False
+        return True
+
+    def send_many(self, msgs: list[Any]) -> bool:
+        """Send encoded messages in as few writes as the transport takes (one for a stream or serial port,
+        datagrams of at most ``_DATAGRAM_BYTES`` for UDP), so that they reach the vehicle together; ``False``
+        when the link is down."""
+        conn = self._conn
+        if conn is None:
+            return False
+        chunks: list[bytearray] = [bytearray()]
+        limit = _DATAGRAM_BYTES if self.connection.startswith("udp") else None
+
+        class _Collect:
+            @staticmethod
+            def write(buf: bytes) -> None:
+                if limit is not None and chunks[-1] and len(chunks[-1]) + len(buf) > limit:
+                    chunks.append(bytearray())
+                chunks[-1] += buf
+
+        real = conn.mav.file
+        conn.mav.file = _Collect()
+        try:
+            for msg in msgs:
+                conn.mav.send(msg)
+        finally:
+            conn.mav.file = real
+        try:
+            for chunk in chunks:
+                conn.write(bytes(chunk))
         except Exception as exc:  # noqa: BLE001 - a broken port: reopen later
             self._drop(f"{type(exc).__name__}: {exc}")
             return False

@@ -13,6 +13,13 @@ Upload (``MISSION_COUNT`` or ``MISSION_WRITE_PARTIAL_LIST`` first): the vehicle 
 - ``INVALID_SEQUENCE`` → recoverable (ArduPilot sends it for an item out of order): keep answering requests;
 - any other error → the vehicle rejected the transfer: start it again (counts as a retry).
 
+Burst (``burst=True``, ArduPilot): right after the opening message every item goes out in order, unrequested;
+the vehicle takes items that arrive in the sequence it expects, so the whole transfer lands within one pass of
+its receive loop, and ArduCopter's mission change detector (which restarts the current waypoint after *every*
+write seen in AUTO, even an identical one: measured on the real firmware) fires once per upload instead of once
+per item. The vehicle's requests for items already in flight are not answered again within ``timeout_s / 2``;
+a request after that (an item was lost) is served, and the transfer goes on item by item as usual.
+
 When the final ACK does not come, the upload may still have worked (the ACK was lost): the machine downloads
 the mission and compares; equal means done (``verified_by_download``), different means upload again.
 
@@ -23,6 +30,7 @@ Download: ``MISSION_REQUEST_LIST`` → ``MISSION_COUNT`` → ``MISSION_REQUEST_I
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -66,12 +74,16 @@ class TransferStats:
 
 
 def _item_from_msg(msg: Any) -> MissionItem:
-    if msg.get_type() == "MISSION_ITEM":  # legacy float form
-        return MissionItem(int(msg.command), int(msg.frame), float(msg.param1), float(msg.param2),
-                           float(msg.param3), float(msg.param4), round(msg.x * 1e7), round(msg.y * 1e7),
-                           float(msg.z), int(msg.autocontinue))
-    return MissionItem(int(msg.command), int(msg.frame), float(msg.param1), float(msg.param2), float(msg.param3),
-                       float(msg.param4), int(msg.x), int(msg.y), float(msg.z), int(msg.autocontinue))
+    """A MISSION_ITEM_INT, or a legacy float MISSION_ITEM (PX4 answers a MISSION_REQUEST with one): its lat/lon
+    are float32 degrees for positional commands, else params 5-6 as floats."""
+    params = (float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4))
+    if msg.get_type() == "MISSION_ITEM":
+        probe = MissionItem(int(msg.command))
+        scale = 1e7 if probe.positional else 1.0
+        return MissionItem(int(msg.command), int(msg.frame), *params, round(msg.x * scale), round(msg.y * scale),
+                           float(msg.z), int(msg.autocontinue), float_position=probe.positional)
+    return MissionItem(int(msg.command), int(msg.frame), *params, int(msg.x), int(msg.y), float(msg.z),
+                       int(msg.autocontinue))
 
 
 class _Transfer:
@@ -242,11 +254,15 @@ class MissionUpload(_Transfer):
 
     def __init__(self, mav: Any, send: Send, target: tuple[int, int], items: list[MissionItem],
                  partial: tuple[int, int] | None = None, current: int | None = None, timeout_s: float = 1.5,
-                 retries: int = 5, compare: Callable[[list[MissionItem]], bool] | None = None) -> None:
+                 retries: int = 5, compare: Callable[[list[MissionItem]], bool] | None = None,
+                 burst: bool = False, send_many: Callable[[list[Any]], bool] | None = None) -> None:
         super().__init__(mav, send, target, timeout_s, retries)
         self.items = items
         self.partial = partial
         self.current = current
+        self.burst = burst
+        self._send_many = send_many
+        self._sent_s: dict[int, float] = {}
         self._compare = compare if compare is not None else (
             lambda got: len(got) == len(items) and all(a.same_as(b) for a, b in zip(got, items, strict=True)))
         self._phase = _UploadPhase()
@@ -270,17 +286,30 @@ class MissionUpload(_Transfer):
             self.send(self.mav.mission_write_partial_list_encode(*self.target, self.partial[0], self.partial[1],
                                                                  MAV_MISSION_TYPE_MISSION))
         self._arm_timer(now_s)
+        if self.burst:
+            msgs = [self._item_msg(seq, now_s) for seq in range(self._range[0], self._range[1] + 1)]
+            if self._send_many is not None:
+                self._send_many(msgs)
+            else:
+                for msg in msgs:
+                    self.send(msg)
 
     def _send_item(self, seq: int, now_s: float) -> None:
+        self.send(self._item_msg(seq, now_s))
+
+    def _item_msg(self, seq: int, now_s: float) -> Any:
+        """Item ``seq`` as a MISSION_ITEM_INT, counted as sent."""
         it = self.items[seq]
-        self.send(self.mav.mission_item_int_encode(
+        msg = self.mav.mission_item_int_encode(
             *self.target, seq, it.frame, it.command, 1 if seq == self.current else 0, it.autocontinue,
-            it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, MAV_MISSION_TYPE_MISSION))
+            it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, MAV_MISSION_TYPE_MISSION)
         self.stats.items_sent += 1
+        self._sent_s[seq] = now_s
         self._phase.last_sent = seq
         self._phase.requested.add(seq)
         self._phase.all_sent = self._phase.requested >= set(range(self._range[0], self._range[1] + 1))
         self._arm_timer(now_s)
+        return msg
 
     def handle(self, msg: Any, now_s: float) -> None:
         if self.outcome is not Outcome.RUNNING:
@@ -303,6 +332,9 @@ class MissionUpload(_Transfer):
             if lo <= seq <= hi:
                 self._tries_left = self.retries
                 self._phase.refused_s = None
+                if self.burst and now_s - self._sent_s.get(seq, -math.inf) < self.timeout_s / 2:
+                    self._arm_timer(now_s)  # asked for while it is on its way: not twice
+                    return
                 self._send_item(seq, now_s)
         elif kind == "MISSION_ACK":
             result = int(msg.type)

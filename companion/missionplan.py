@@ -1,12 +1,13 @@
 """The companion's mission and how it lands on the vehicle: item layout, and what a replan must upload.
 
-A companion mission is, in flight order: an optional ``NAV_TAKEOFF`` (missions started on the ground), then for
-each measurement position a ``NAV_WAYPOINT`` followed by a camera item, then a hold (``NAV_LOITER_TIME`` of
-``hold_s`` at the last waypoint), then the end action. On ArduPilot a home placeholder comes first (item 0 is
-home there). Sequence numbers on the vehicle::
+A companion mission is, in flight order: an optional ``NAV_TAKEOFF`` (missions started on the ground), an
+optional ``DO_CHANGE_SPEED`` to the planner's cruise speed (so that the vehicle flies the legs at the speed they
+were costed at, not at its own WP_SPD / MPC_XY_CRUISE), then for each measurement position a ``NAV_WAYPOINT``
+followed by a camera item, then a hold (``NAV_LOITER_TIME`` of ``hold_s`` at the last waypoint), then the end
+action. On ArduPilot a home placeholder comes first (item 0 is home there). Sequence numbers on the vehicle::
 
-    seq(waypoint k) = first_seq + takeoff + 2k,   seq(camera k) = seq(waypoint k) + 1,
-    seq(hold) = first_seq + takeoff + 2n,   seq(end) = seq(hold) + 1   (first_seq = 1 on ArduPilot, 0 on PX4)
+    seq(waypoint k) = first_seq + takeoff + speed + 2k,   seq(camera k) = seq(waypoint k) + 1,
+    seq(hold) = seq(waypoint n),   seq(end) = seq(hold) + 1   (first_seq = 1 on ArduPilot, 0 on PX4)
 
 The hold is what makes a late plan harmless: a vehicle that reaches its last queued waypoint before the next one
 is uploaded waits there (the hover wait) instead of starting the end action, which on PX4 would also leave the
@@ -27,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from companion.geo import (
+    MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_DO_DIGICAM_CONTROL,
     MAV_CMD_NAV_LOITER_TIME,
     MAV_CMD_NAV_TAKEOFF,
@@ -36,12 +38,13 @@ from companion.geo import (
     camera_item,
     end_item,
     hold_item,
+    speed_item,
     takeoff_item,
 )
 from companion.profiles import AutopilotProfile
 from planning.problem import Position
 
-_BODY_COMMANDS = (MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_WAYPOINT, MAV_CMD_DO_DIGICAM_CONTROL)
+_BODY_COMMANDS = (MAV_CMD_NAV_TAKEOFF, MAV_CMD_DO_CHANGE_SPEED, MAV_CMD_NAV_WAYPOINT, MAV_CMD_DO_DIGICAM_CONTROL)
 
 
 @dataclass(frozen=True)
@@ -54,13 +57,17 @@ class CompanionMission:
     """Climb here first with NAV_TAKEOFF (only for missions uploaded on the ground)."""
     hold_s: float = 0.0
     """Loiter this long at the last waypoint before the end action (0: no hold item)."""
+    speed_m_s: float | None = None
+    """Cruise speed set by a DO_CHANGE_SPEED before the first waypoint (``None``: the vehicle's own)."""
+    acceptance_m: float = 0.0
+    """Each NAV_WAYPOINT's acceptance radius (param2; 0: the autopilot's default, PX4 NAV_ACC_RAD = 2 m)."""
 
     def extended(self, positions_m: tuple[Position, ...]) -> CompanionMission:
         return CompanionMission(self.waypoints_m + tuple(positions_m), self.end_action, self.takeoff_m,
-                                self.hold_s)
+                                self.hold_s, self.speed_m_s, self.acceptance_m)
 
     def _offset(self, profile: AutopilotProfile) -> int:
-        return profile.first_seq + (1 if self.takeoff_m is not None else 0)
+        return profile.first_seq + (1 if self.takeoff_m is not None else 0) + (1 if self.speed_m_s else 0)
 
     def seq_of_waypoint(self, k: int, profile: AutopilotProfile) -> int:
         """Vehicle sequence number of waypoint ``k``'s NAV_WAYPOINT."""
@@ -86,8 +93,10 @@ class CompanionMission:
             out.append(area.waypoint_item((0.0, 0.0, 0.0)))
         if self.takeoff_m is not None:
             out.append(takeoff_item(area, self.takeoff_m))
+        if self.speed_m_s:
+            out.append(speed_item(self.speed_m_s))
         for p in self.waypoints_m:
-            out += [area.waypoint_item(p), camera_item()]
+            out += [area.waypoint_item(p, acceptance_m=self.acceptance_m), camera_item()]
         if self.hold_s > 0 and self.waypoints_m:
             out.append(hold_item(area, self.waypoints_m[-1], self.hold_s))
         last = self.waypoints_m[-1] if self.waypoints_m else (self.takeoff_m or (0.0, 0.0, area.min_altitude_m))
@@ -158,12 +167,15 @@ def plan_upload(profile: AutopilotProfile, old: list[MissionItem] | None, new: l
                 vehicle_current: int | None) -> UploadPlan | None:
     """The cheapest safe way from ``old`` (what the vehicle has; ``None`` if unknown) to ``new``.
 
-    PX4, or an unknown or shorter old mission: one whole (MISSION_COUNT) upload. ArduPilot otherwise: partial
-    writes when they cost fewer messages than the whole mission (see :func:`_messages`). A partial write may end
-    at most one item past the current end (ArduPilot's ``end_index ≤ count`` rule), so a mission that grows by
-    ``g`` items first gets ``g`` one-item writes that append copies of its last item (the end action: the live
-    mission always ends with it), then one write of the changed range. ``vehicle_current`` is the vehicle's
-    current sequence number (MISSION_CURRENT), ``None`` if unknown. Returns ``None`` when nothing has to change.
+    PX4, or an unknown or shorter old mission: one whole (MISSION_COUNT) upload. ArduPilot, which sends its
+    uploads as bursts (``profile.burst_upload``): one transfer, since every transfer written in AUTO restarts the
+    current waypoint once: a partial write of the changed range when the length is unchanged, else the whole
+    mission. Without bursts: partial writes when they cost fewer messages than the whole mission (see
+    :func:`_messages`). A partial write may end at most one item past the current end (ArduPilot's
+    ``end_index ≤ count`` rule), so a mission that grows by ``g`` items first gets ``g`` one-item writes that
+    append copies of its last item (the end action: the live mission always ends with it), then one write of the
+    changed range. ``vehicle_current`` is the vehicle's current sequence number (MISSION_CURRENT), ``None`` if
+    unknown. Returns ``None`` when nothing has to change.
     """
     skip = profile.first_seq if profile.home_is_item0 else 0
     if old is not None and len(old) == len(new) and all(
@@ -180,12 +192,18 @@ def plan_upload(profile: AutopilotProfile, old: list[MissionItem] | None, new: l
     whole = UploadPlan((UploadStep(tuple(new), None),), set_current, first)
     if profile.atomic_upload or old is None or len(old) <= skip or len(new) < len(old):
         return whole
+    last = len(new) - 1
+    if profile.burst_upload:
+        if len(new) != len(old):
+            return whole
+        while last > first and old[last].same_as(new[last]):
+            last -= 1
+        return UploadPlan((UploadStep(tuple(new), (first, last)),), set_current, first)
     steps = []
     live = list(old)
     while len(live) < len(new):
         live.append(live[-1])
         steps.append(UploadStep(tuple(live), (len(live) - 1, len(live) - 1)))
-    last = len(new) - 1
     while last > first and live[last].same_as(new[last]):
         last -= 1
     if first <= last:

@@ -4,8 +4,9 @@ The service itself never arms or takes off. In ``companion --sitl`` (and in the 
 person with QGroundControl would do once the companion has uploaded its first mission: over its own MAVLink
 connection, as a GCS (system 255, component 190), it arms and switches to AUTO —
 
-- ArduPilot: GUIDED, arm (retried while the autopilot says "Need Position Estimate"), AUTO (the mission's
-  NAV_TAKEOFF climbs);
+- ArduPilot: GUIDED, arm (retried while the autopilot says "Need Position Estimate"), AUTO, then
+  ``MAV_CMD_MISSION_START`` as QGroundControl does: armed in AUTO on the ground without RC throttle, the real
+  ArduCopter sits at its NAV_TAKEOFF ("Mission: 1 Takeoff") until that command;
 - PX4: AUTO.MISSION, arm (arming in AUTO.MISSION starts the mission).
 
 Like a person it watches the vehicle's HEARTBEAT rather than trusting its own clicks: until the vehicle is armed
@@ -30,6 +31,7 @@ MAV_AUTOPILOT_INVALID = 8
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_USER_1 = 31010
+MAV_CMD_MISSION_START = 300
 
 
 class Operator:
@@ -53,6 +55,8 @@ class Operator:
         self._heartbeat_s = 0.0
         self._settled_s = 0.0
         self._starting = False
+        self._mission_started = False
+        """ArduPilot: MISSION_START was accepted since the last start_mission()."""
 
     def step(self, timeout_s: float = 0.0) -> None:
         now = time.monotonic()
@@ -79,6 +83,8 @@ class Operator:
             command, ok, answered = done.command, done.outcome is Outcome.DONE, done.result is not None
             self._command = None
             self.log.append(f"command {command}: {'ok' if ok else 'refused' if answered else 'no answer'}")
+            if command == MAV_CMD_MISSION_START and ok:
+                self._mission_started = True
             # A person at a ground station presses again when the vehicle is not ready to arm yet, or when a
             # command went unanswered on a lossy link (a lost COMMAND_LONG or a lost ACK; both are idempotent).
             unanswered = not ok and not answered and self._unanswered < self.max_unanswered
@@ -109,14 +115,18 @@ class Operator:
         if self.profile is None:
             raise RuntimeError("operator: no autopilot heard yet")
         self._starting = True
+        self._mission_started = False
 
     def _plan_start(self) -> None:
         assert self.profile is not None
         arm = (MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
-        if self.armed and self.mode == "AUTO":
+        ardupilot = self.profile.name == "ardupilot"
+        if self.armed and self.mode == "AUTO" and (self._mission_started or not ardupilot):
             self._starting = False
             self.log.append("mission started")
-        elif self.profile.name == "ardupilot":
+        elif ardupilot and self.armed and self.mode == "AUTO":
+            self._plan.append((MAV_CMD_MISSION_START, (0.0, 0.0)))
+        elif ardupilot:
             self._plan.append(self._mode("AUTO") if self.armed else
                               arm if self.mode == "GUIDED" else self._mode("GUIDED"))
         else:
@@ -127,6 +137,12 @@ class Operator:
         if self.profile is None:
             raise RuntimeError("operator: no autopilot heard yet")
         self._plan.append(self._mode("LOITER" if self.profile.name == "ardupilot" else "POSCTL"))
+
+    def land(self) -> None:
+        """Bring the vehicle home: RTL (ArduPilot RTL, PX4 AUTO.RTL)."""
+        if self.profile is None:
+            raise RuntimeError("operator: no autopilot heard yet")
+        self._plan.append(self._mode("RTL"))
 
     def resume_auto(self) -> None:
         self._plan.append(self._mode("AUTO"))

@@ -12,9 +12,11 @@ A profile is chosen from the autopilot's HEARTBEAT (``autopilot`` = 3 ArduPilot,
   into the live mission item by item and keeps the current index, so when the current item must change the
   profile follows the upload with ``DO_SET_MISSION_CURRENT``; PX4 switches the whole mission in atomically after
   the last item and retargets to the item flagged ``current``, so the flag goes into the upload itself;
-- how far ahead waypoints must be queued: ArduCopter's mission change detector restarts the current command
-  (braking to re-fly the leg) when any of the current item and the three after it change; with two waypoints
-  queued beyond the current one an appended waypoint lands four items past it, outside that window;
+- how uploads meet ArduCopter's mission change detector: after every write it sees while flying a waypoint in
+  AUTO, the real ArduCopter V4.8.0-dev restarts the current command and sends CRITICAL "Auto mission changed,
+  restarted command", whatever was written (an identical rewrite of the last item does it too; measured, see
+  docs/real-autopilot.md), once per pass of its receive loop. So ArduPilot uploads are bursts in one transfer
+  (``burst_upload``): one restart per upload. ``min_queue_depth`` 2 keeps the restarted leg a long one;
 - the camera messages to expect: ``CAMERA_FEEDBACK`` (ArduPilot), ``CAMERA_TRIGGER`` + ``CAMERA_IMAGE_CAPTURED``
   (PX4). The companion accepts all three from either; the profile only says which rates to request.
 
@@ -60,6 +62,9 @@ class AutopilotProfile:
     """Message ids of the camera events this autopilot emits."""
     min_queue_depth: int
     """Waypoints to keep queued beyond the one being flown to, so that appending does not disturb it."""
+    burst_upload: bool = False
+    """Send every item of an upload at once after the opening message (see :class:`companion.mission.
+    MissionUpload`), in one transfer: ArduCopter restarts its current waypoint once per write it sees in AUTO."""
 
     @property
     def first_seq(self) -> int:
@@ -99,7 +104,7 @@ class AutopilotProfile:
 
 
 ARDUPILOT = AutopilotProfile("ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA, home_is_item0=True, atomic_upload=False,
-                             camera_messages=(MSG_CAMERA_FEEDBACK,), min_queue_depth=2)
+                             camera_messages=(MSG_CAMERA_FEEDBACK,), min_queue_depth=2, burst_upload=True)
 PX4 = AutopilotProfile("px4", MAV_AUTOPILOT_PX4, home_is_item0=False, atomic_upload=True,
                        camera_messages=(MSG_CAMERA_TRIGGER, MSG_CAMERA_IMAGE_CAPTURED), min_queue_depth=1)
 PROFILES = {p.name: p for p in (ARDUPILOT, PX4)}

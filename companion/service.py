@@ -54,7 +54,7 @@ from companion.profiles import AutopilotProfile
 from companion.safety import flight_gate, preflight_gate
 from companion.sdnotify import Notifier
 from companion.sensing import SensingSource
-from companion.state import MissionRecord, belief_digest, find_resumable, new_mission_dir
+from companion.state import MISSION_RESTART_TEXT, MissionRecord, belief_digest, find_resumable, new_mission_dir
 from companion.timesync import ClockMap
 from companion.vehicle import Capture, VehicleState
 from mapping import Belief, evaluate_map, predict_covariance, roi_trace, update
@@ -278,7 +278,10 @@ class Service:
         elif kind == "COMMAND_LONG":
             self._command_long(msg)
         elif kind == "STATUSTEXT" and self.vehicle.is_autopilot(msg):
-            self._event("autopilot_statustext", severity=int(msg.severity), text=_text(msg.text))
+            text = _text(msg.text)
+            self._event("autopilot_statustext", severity=int(msg.severity), text=text)
+            if text.startswith(MISSION_RESTART_TEXT) and self.record.budget_start_s is not None:
+                self.record.mission_restarts += 1
         if self._transfer is not None:
             self._transfer.handle(msg, now)
         if self._command is not None:
@@ -483,8 +486,9 @@ class Service:
         kept = r.waypoints if waypoints is None else r.waypoints[:waypoints]
         if not kept:
             return None
-        return CompanionMission(tuple(kept), self.config.mission.end_action, r.takeoff_m,
-                                self.config.mission.hold_s)
+        m = self.config.mission
+        speed = self.config.problem.flight.max_speed_m_s if m.set_speed else None
+        return CompanionMission(tuple(kept), m.end_action, r.takeoff_m, m.hold_s, speed, m.acceptance_radius_m)
 
     def _flying(self) -> bool:
         return self.vehicle.armed and self.vehicle.airborne(self.config.handover.airborne_altitude_m)
@@ -734,10 +738,11 @@ class Service:
         origin = r.waypoints[-1] if r.waypoints else r.start_m
         if origin is None or self.planner.busy or not self._planner_ready():
             return
-        # Legs take longer than the model when the vehicle restarts a command, yaws or fights wind: charge the
-        # overhead measured on the legs flown so far to each leg still ahead (the queued ones and the new one).
+        # Legs take longer than the model when the vehicle restarts a command, yaws, fights wind or is jerk-limited,
+        # shorter when it blends through waypoints: charge the overhead measured on the legs flown so far to each
+        # leg still ahead (the queued ones and the new one).
         legs_ahead = len(r.waypoints) - self._flying_to() + 1
-        spent = self.elapsed_s() + self._queue_flight_s() + max(0.0, r.leg_overhead_s) * legs_ahead
+        spent = self.elapsed_s() + self._queue_flight_s() + self._leg_correction_s() * legs_ahead
         remaining = self.config.problem.budget_s - self.config.mission.reserve_s - spent
         state = PlanningState(self._planning_belief(), origin, remaining, spent, tuple(self._history))
         self._history.appendleft((state.belief, origin))
@@ -831,7 +836,8 @@ class Service:
             transfer = MissionUpload(self.link.mav, self.link.send, self.target, list(step.items), step.partial,
                                      up.set_current if profile.atomic_upload and last else None,
                                      self.config.link.mission_timeout_s, self.config.link.mission_retries,
-                                     compare=lambda got: same(got, step.items))
+                                     compare=lambda got: same(got, step.items), burst=profile.burst_upload,
+                                     send_many=self.link.send_many)
             self._start_transfer(transfer, lambda t: done(i, t))
 
         def done(i: int, t: MissionUpload) -> None:
@@ -929,21 +935,30 @@ class Service:
                     lat_deg=capture.lat_deg, lon_deg=capture.lon_deg, relative_alt_m=capture.relative_alt_m,
                     cells=m.model.cells, h=m.model.h, z=m.z, noise_variance=m.model.noise_variance,
                     altitude_m=m.model.altitude_m, elapsed_s=self.elapsed_s(), roi_trace=self.roi_trace(r.belief),
-                    leg_overhead_s=r.leg_overhead_s, legs_timed=r.legs_timed)
+                    leg_overhead_s=r.leg_overhead_s, leg_residual_s=r.leg_residual_s, legs_timed=r.legs_timed)
         if r.measurements % self.config.log.checkpoint_every == 0:
             self._checkpoint()
         if self.on_progress is not None:
             self.on_progress(self.progress())
         return True
 
+    def _leg_correction_s(self) -> float:
+        """What each leg ahead is charged beyond the flight model: the mean overhead measured so far, never so
+        negative that a leg of one cell would cost nothing."""
+        floor = -0.5 * float(self.problem.flight.cost_s(self.config.area.resolution_m))
+        return max(floor, self.record.leg_overhead_s)
+
     def _time_leg(self, k: int, capture_time_s: float) -> None:
-        """Waypoint ``k`` was reached at ``capture_time_s``: update the measured per-leg overhead."""
+        """Waypoint ``k`` was reached at ``capture_time_s``: update the measured per-leg overhead (against the
+        flight model) and the residual (against what the budget was charged for the leg: model + correction)."""
         r = self.record
         if self._last_capture_s is not None and k >= 1 and r.next_waypoint == k:
             predicted = float(self.problem.flight.cost_s(math.dist(r.waypoints[k - 1], r.waypoints[k])))
             overhead = capture_time_s - self._last_capture_s - predicted
+            residual = overhead - (self._leg_correction_s() if r.legs_timed else 0.0)
             r.legs_timed += 1
             r.leg_overhead_s += (overhead - r.leg_overhead_s) / r.legs_timed
+            r.leg_residual_s += (residual - r.leg_residual_s) / r.legs_timed
         r.next_waypoint = k + 1
         self._last_capture_s = capture_time_s
 
@@ -1036,6 +1051,10 @@ class Service:
             "upload_retries": r.upload_retries,
             "upload_failures": r.upload_failures,
             "skipped_captures": r.skipped_captures,
+            "mission_restarts": r.mission_restarts,
+            "leg_overhead_s": round(r.leg_overhead_s, 3),
+            "leg_residual_s": round(r.leg_residual_s, 3),
+            "legs_timed": r.legs_timed,
             "state": self.state,
             "log_dir": str(self.log_dir),
         }

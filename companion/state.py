@@ -51,6 +51,9 @@ class MissionRecord:
     hover_wait_s: float = 0.0
     leg_overhead_s: float = 0.0
     """Mean of (measured − modelled) time of the legs flown between consecutive waypoints, seconds."""
+    leg_residual_s: float = 0.0
+    """Mean of (measured − charged) time of those legs, where a leg was charged the flight model plus the mean
+    overhead measured before it: how far the budget's leg costs were off the vehicle, seconds."""
     legs_timed: int = 0
     replan_ms: list[float] = field(default_factory=list)
     uploads: int = 0
@@ -59,10 +62,18 @@ class MissionRecord:
     items_sent: int = 0
     skipped_captures: int = 0
     gate_refusals: int = 0
+    mission_restarts: int = 0
+    """ArduCopter's "Auto mission changed, restarted command" STATUSTEXTs (its current waypoint restarted because
+    the mission was written in AUTO) since the budget clock started."""
 
     @classmethod
     def fresh(cls, prior: Belief) -> MissionRecord:
         return cls(prior)
+
+
+MISSION_RESTART_TEXT = "Auto mission changed"
+"""How ArduCopter's STATUSTEXT begins when a write in AUTO made it restart (or fail to restart) its current
+command (``ModeAuto::run``)."""
 
 
 def belief_digest(belief: Belief) -> str:
@@ -95,6 +106,7 @@ def restore(log: MissionLog) -> MissionRecord:
         elif kind == "measurement":
             r.measurements += 1
             r.leg_overhead_s = float(rec.get("leg_overhead_s", r.leg_overhead_s))
+            r.leg_residual_s = float(rec.get("leg_residual_s", r.leg_residual_s))
             r.legs_timed = int(rec.get("legs_timed", r.legs_timed))
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)
         elif kind == "waypoint_missed":
@@ -103,6 +115,9 @@ def restore(log: MissionLog) -> MissionRecord:
             r.skipped_captures += 1
         elif kind == "gate_refused":
             r.gate_refusals += 1
+        elif kind == "autopilot_statustext" and r.budget_start_s is not None \
+                and str(rec.get("text", "")).startswith(MISSION_RESTART_TEXT):
+            r.mission_restarts += 1
         elif kind == "budget_start":
             r.budget_start_s = float(rec["budget_start_s"])
         elif kind == "upload":

@@ -58,13 +58,17 @@ planner:
   settings: null                  # the planner's own keys, e.g. {simulations: 16} for alphazero; null = its defaults
   seed: 0                         # planner random seed
   isolation: process              # process (default: planning never slows the MAVLink loop) or thread
-  queue_depth: 1                  # waypoints queued beyond the one being flown to (ArduPilot needs and gets >= 2)
+  queue_depth: 1                  # waypoints queued beyond the one being flown to (ArduPilot needs and gets >= 3)
 
 mission:
   end_action: RTL                 # RTL, LAND or LOITER: the last item of every mission and the command at budget end
   hold_s: 10.0                    # loiter this long at the last queued waypoint before the end action (0: no hold)
   reserve_s: 0.0                  # seconds of budget_s kept back from planning
   takeoff: true                   # missions uploaded on the ground start with NAV_TAKEOFF (needed to start AUTO there)
+  set_speed: true                 # DO_CHANGE_SPEED to problem.flight.max_speed_m_s before the first waypoint, so the
+                                  # vehicle flies at the speed the planner costs (off: problem.flight must match it)
+  acceptance_radius_m: 0.5        # each waypoint's acceptance radius (PX4 uses it, default NAV_ACC_RAD 2 m; ArduCopter
+                                  # ignores it); the camera fires this close to the planned position
   max_pose_error_m: 5.0           # an image taken further than this from its waypoint (GPS glitch) is not fused
   end_timeout_s: 5.0              # repeat the end action if neither COMMAND_ACK nor the mode change confirms it
 

@@ -32,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner", default="auto",
                         help="planner name (default auto: alphazero when installed, else greedy)")
     parser.add_argument("--preset", default="benchmark", help="planning problem preset (benchmark, ablation)")
-    parser.add_argument("--speedup", type=float, default=10.0, help="simulation speed-up (default 10)")
+    parser.add_argument("--speedup", type=float, default=None,
+                        help="simulation speed-up (default 10; with --connect, the vehicle's own, default 1)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the ground truth, noise and planner")
     parser.add_argument("--field", help="ground-truth raster (.npy, .png, .tif) instead of a random field")
     parser.add_argument("--sensing", choices=("frames", "simulated"), default="frames",
@@ -44,6 +45,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=None,
                         help="give up after this many wall seconds (default: 3 × budget / speedup + 60)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--connect", metavar="URL",
+                        help="fly against a vehicle you run (ArduPilot sim_vehicle.py, PX4 SITL) at this pymavlink "
+                             "connection string instead of the built-in SITL; measurements are simulated from a "
+                             "ground truth (--field or a random field of --seed); --speedup is the vehicle's")
+    parser.add_argument("--operator", metavar="URL",
+                        help="with --connect: the built-in operator starts the mission over this second "
+                             "connection (ArduPilot: its second serial port, PX4: its GCS link); without it, "
+                             "start the mission from your own ground station")
 
 
 def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: int, field: str | None,
@@ -163,6 +172,96 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
         sim.stop()
 
 
+def vehicle_home(connection: str, timeout_s: float = 60.0) -> tuple[float, float]:
+    """The home (lat, lon) of the vehicle at ``connection``: its HOME_POSITION, asked for until it comes."""
+    from companion.link import Link
+    from companion.profiles import profile_for
+
+    link = Link(connection, component_id=191)
+    target: tuple[int, int] | None = None
+    next_ask = 0.0
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            for msg in link.poll(0.1):
+                kind = msg.get_type()
+                if kind == "HEARTBEAT" and target is None and msg.get_srcComponent() == 1 \
+                        and profile_for(int(msg.autopilot)) is not None:
+                    target = (msg.get_srcSystem(), 1)
+                    link.set_system_id(target[0])
+                elif kind == "HOME_POSITION" and target is not None and msg.get_srcSystem() == target[0] \
+                        and (msg.latitude, msg.longitude) != (0, 0):
+                    return msg.latitude / 1e7, msg.longitude / 1e7
+            if target is not None and time.monotonic() >= next_ask:
+                next_ask = time.monotonic() + 1.0
+                link.heartbeat()
+                link.send(link.mav.command_long_encode(*target, 512, 0, 242, 0, 0, 0, 0, 0, 0))
+    finally:
+        link.close()
+    heard = "no autopilot HEARTBEAT" if target is None else "no HOME_POSITION (no GPS fix yet?)"
+    raise ValueError(f"--connect {connection}: {heard} in {timeout_s:g} s")
+
+
+def build_external(connection: str, preset_name: str, planner: str, speedup: float, seed: int, field: str | None,
+                   log_dir: Path, home: tuple[float, float]) -> dict[str, Any]:
+    """The companion's config (as a mapping) for a dry run against an external vehicle whose home is ``home``:
+    the preset's map placed so that home is its start position, simulated sensing."""
+    from mapping import GeoFrame
+    from planning.problem import preset
+
+    problem = preset(preset_name)
+    origin = GeoFrame(*home).to_geodetic(-problem.start_m[0], -problem.start_m[1])
+    _, config = build("ardupilot", preset_name, planner, speedup, seed, field, "simulated", log_dir)
+    config["area"] = {**config["area"], "origin_lat_deg": origin[0], "origin_lon_deg": origin[1]}
+    config["link"] = {**config["link"], "connection": connection}
+    config["sensing"] = {**config["sensing"], "field_seed": seed}
+    return config
+
+
+def fly_external(config_map: dict[str, Any], operator_url: str | None, *, progress: bool = False,
+                 timeout_s: float | None = None, speedup: float = 1.0) -> tuple[dict[str, Any], Any]:
+    """Fly ``config_map`` against the vehicle it names; the built-in operator on ``operator_url`` (or a person at
+    a ground station) starts the mission. ``(summary, service)``."""
+    from companion.config import config_from_mapping
+    from companion.operator import Operator
+    from companion.sensing import SimulatedSource
+    from companion.service import Service
+
+    config = config_from_mapping(config_map, build_planner=False)
+    s = config.sensing
+    source = SimulatedSource.from_settings(config.area.grid, config.problem.camera, s.field, s.field_seed,
+                                           s.noise_seed)
+    service = Service(config, source, header_extra={"sitl": {"external": config.link.connection,
+                                                             "speedup": speedup}})
+    operator = Operator(operator_url) if operator_url is not None else None
+    if operator is None:
+        print("companion --sitl: start the mission from your ground station once the companion has uploaded it "
+              "(ArduPilot: GUIDED, arm, AUTO, MISSION_START; PX4: AUTO.MISSION, arm)", file=sys.stderr)
+    started = False
+
+    def step() -> None:
+        nonlocal started
+        if operator is None:
+            return
+        operator.step()
+        if not started and service.state == "passive" and service.record.uploaded_waypoints > 0 \
+                and operator.profile is not None:
+            operator.start_mission()
+            started = True
+
+    limit = timeout_s if timeout_s is not None else 3 * config.problem.budget_s / speedup + 120
+    try:
+        summary = service.run(until_done=True, max_wall_s=limit, on_step=step)
+    finally:
+        if operator is not None:
+            operator.close()
+    if service.fatal_error is not None:
+        raise ValueError(service.fatal_error)
+    if service.stop_reason is not None:
+        summary["error"] = service.stop_reason
+    return summary, service
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}" if math.isfinite(v) else str(v)
@@ -173,11 +272,22 @@ def run(args: argparse.Namespace) -> int:
     from planning.config import ConfigError
 
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="companion-sitl-"))
+    args.speedup_given = args.speedup is not None
+    if args.speedup is None:
+        args.speedup = 10.0
     try:
-        sitl_config, config_map = build(args.flavour, args.preset, args.planner, args.speedup, args.seed,
-                                        args.field, args.sensing, log_dir, args.fault)
         t0 = time.monotonic()
-        summary, _ = fly(sitl_config, config_map, progress=not args.quiet, timeout_s=args.timeout)
+        if args.connect is not None:
+            speedup = args.speedup if args.speedup_given else 1.0
+            config_map = build_external(args.connect, args.preset, args.planner, speedup, args.seed, args.field,
+                                        log_dir, vehicle_home(args.connect))
+            summary, _ = fly_external(config_map, args.operator, timeout_s=args.timeout, speedup=speedup)
+        else:
+            if args.operator is not None:
+                raise ValueError("--operator goes with --connect (the built-in SITL has its own operator)")
+            sitl_config, config_map = build(args.flavour, args.preset, args.planner, args.speedup, args.seed,
+                                            args.field, args.sensing, log_dir, args.fault)
+            summary, _ = fly(sitl_config, config_map, progress=not args.quiet, timeout_s=args.timeout)
     except (ConfigError, ValueError) as exc:
         print(f"companion --sitl: {exc}", file=sys.stderr)
         return 2

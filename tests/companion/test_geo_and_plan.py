@@ -1,5 +1,6 @@
 """Mission area geometry, mission item layout per autopilot, and what a replan uploads."""
 
+import dataclasses
 import math
 
 import pytest
@@ -81,27 +82,46 @@ def _apply(old: list, up) -> list:
     return live
 
 
+ARDUPILOT_ITEM_BY_ITEM = dataclasses.replace(ARDUPILOT, burst_upload=False)
+
+
 @pytest.mark.parametrize("hold_s", [0.0, 10.0])
-def test_replan_on_ardupilot_writes_only_the_changed_tail(hold_s) -> None:
+def test_replan_without_bursts_writes_only_the_changed_tail(hold_s) -> None:
+    profile = ARDUPILOT_ITEM_BY_ITEM
     old = CompanionMission(((2.0, 2.0, 14.0), (6.0, 4.0, 8.0)), hold_s=hold_s)
     new = old.extended(((9.0, 9.0, 8.0),))
-    o, n = old.items(AREA, ARDUPILOT), new.items(AREA, ARDUPILOT)
-    up = plan_upload(ARDUPILOT, o, n, vehicle_current=old.seq_of_waypoint(1, ARDUPILOT))
+    o, n = old.items(AREA, profile), new.items(AREA, profile)
+    up = plan_upload(profile, o, n, vehicle_current=old.seq_of_waypoint(1, profile))
     assert up is not None and up.set_current is None
     assert all(step.partial is not None for step in up.steps)
     assert up.first_changed == old.tail_seq(ARDUPILOT)
     assert [i.command for i in _apply(o, up)] == [i.command for i in n]
     assert all(a.same_as(b) for a, b in zip(_apply(o, up)[1:], n[1:], strict=True))
     assert up.items_sent == 2 + (3 if hold_s else 2)  # two appends, then waypoint + camera (+ hold)
-    late = plan_upload(ARDUPILOT, o, n, vehicle_current=old.tail_seq(ARDUPILOT))
-    assert late is not None and late.set_current == new.seq_of_waypoint(2, ARDUPILOT)
-    assert plan_upload(ARDUPILOT, n, n, vehicle_current=3) is None
-    unknown = plan_upload(ARDUPILOT, None, n, vehicle_current=None)
+    late = plan_upload(profile, o, n, vehicle_current=old.tail_seq(profile))
+    assert late is not None and late.set_current == new.seq_of_waypoint(2, profile)
+    assert plan_upload(profile, n, n, vehicle_current=3) is None
+    unknown = plan_upload(profile, None, n, vehicle_current=None)
     assert unknown is not None and [s.partial for s in unknown.steps] == [None]
     # Same length, one waypoint moved: a single partial write of just that item.
     moved = CompanionMission(((2.0, 2.0, 14.0), (7.0, 4.0, 8.0)), hold_s=hold_s)
-    part = plan_upload(ARDUPILOT, o, moved.items(AREA, ARDUPILOT), vehicle_current=1)
+    part = plan_upload(profile, o, moved.items(AREA, profile), vehicle_current=1)
     assert part is not None and [s.partial for s in part.steps] == [(3, 5 if hold_s else 3)]  # the hold moves too
+
+
+@pytest.mark.parametrize("hold_s", [0.0, 10.0])
+def test_replan_on_ardupilot_is_one_transfer(hold_s) -> None:
+    """ArduCopter restarts its current waypoint once per write it sees in AUTO: one burst transfer per upload."""
+    old = CompanionMission(((2.0, 2.0, 14.0), (6.0, 4.0, 8.0)), hold_s=hold_s, speed_m_s=2.0)
+    new = old.extended(((9.0, 9.0, 8.0),))
+    o, n = old.items(AREA, ARDUPILOT), new.items(AREA, ARDUPILOT)
+    up = plan_upload(ARDUPILOT, o, n, vehicle_current=old.seq_of_waypoint(1, ARDUPILOT))
+    assert up is not None and [s.partial for s in up.steps] == [None] and up.set_current is None
+    assert up.first_changed == old.tail_seq(ARDUPILOT)
+    moved = CompanionMission(((2.0, 2.0, 14.0), (7.0, 4.0, 8.0)), hold_s=hold_s, speed_m_s=2.0)
+    part = plan_upload(ARDUPILOT, o, moved.items(AREA, ARDUPILOT), vehicle_current=1)
+    wp1 = old.seq_of_waypoint(1, ARDUPILOT)
+    assert part is not None and [s.partial for s in part.steps] == [(wp1, wp1 + 2 if hold_s else wp1)]
 
 
 def test_replan_on_px4_is_atomic_with_the_current_flag() -> None:

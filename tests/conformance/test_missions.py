@@ -1,0 +1,52 @@
+"""The same scenarios on every vehicle: the built-in stand-in and the real ArduCopter and PX4 SITLs.
+
+Each test runs ``companion run --config C --until-done`` as its own process against the vehicle, with the example
+config's defaults (planner ``auto``), and a ground-station operator on the vehicle's second port that starts the
+mission as QGroundControl does (see :mod:`companion.fieldtest`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from companion.fieldtest import FieldTest
+from tests.conformance.conftest import Vehicle
+
+
+def _timeout_s(vehicle: Vehicle) -> float:
+    return 150.0 * 3 / vehicle.speedup + 120.0
+
+
+def test_a_whole_mission_is_flown_replanned_in_flight_and_ends_with_rtl(vehicle: Vehicle, tmp_path: Path) -> None:
+    test = FieldTest(vehicle.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=0)
+    result = test.fly(timeout_s=_timeout_s(vehicle))
+    s = result.summary
+    assert not result.timed_out and result.returncode == 0, (result.operator_log, result.stderr[-2000:])
+    assert s["state"] == "done" and s["flavour"] == vehicle.flavour
+    assert s["measurements"] >= 20
+    assert s["final_roi_trace"] <= 0.15 * s["initial_roi_trace"]
+    assert s["upload_failures"] == 0
+    assert s["hover_wait_s"] <= 0.05 * s["mission_time_s"]
+    log = result.log
+    # In-flight re-upload: the waypoints flown include ones that were uploaded after the budget clock started.
+    start = log.of_kind("budget_start")[0]["budget_start_s"]
+    first_in_flight = next(r for r in log.of_kind("upload") if r["ok"] and r["autopilot_time_s"] > start)
+    measured = {r["index"] for r in log.of_kind("measurement")}
+    assert max(measured) >= first_in_flight["waypoints"] - 1
+    assert len([r for r in log.of_kind("upload") if r["ok"] and r["autopilot_time_s"] > start]) >= 10
+    # RTL at budget end, and --until-done exited only once the vehicle was down and disarmed.
+    assert log.of_kind("end_action")[0]["action"] == "RTL"
+    assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    if vehicle.flavour == "ardupilot":
+        # One "Auto mission changed, restarted command" per in-flight upload at most (ArduCopter restarts its
+        # waypoint once per write it sees in AUTO; the uploads are single bursts).
+        assert s["mission_restarts"] <= s["uploads"]
+
+
+def test_a_pilot_takeover_makes_the_companion_passive_and_silent(vehicle: Vehicle, tmp_path: Path) -> None:
+    test = FieldTest(vehicle.connection, vehicle.operator, tmp_path / "takeover", vehicle.home, seed=1)
+    result = test.fly(timeout_s=_timeout_s(vehicle), take_over_after_images=3)
+    assert result.took_over, (result.operator_log, result.stderr[-2000:])
+    states = [(r["previous"], r["state"], r["reason"]) for r in result.log.of_kind("state")]
+    assert any(p == "active" and s == "passive" and "pilot took over" in why for p, s, why in states), states
+    assert result.sent_after_takeover() == []
