@@ -43,7 +43,8 @@ _ALTITUDE_REFERENCE = {0: "amsl", 5: "amsl", 3: "home", 6: "home", 10: "terrain"
 """Frames by what their altitude is measured from: the ``_INT`` frame and its float twin are the same
 (ArduPilot stores GLOBAL_RELATIVE_ALT_INT and returns GLOBAL_RELATIVE_ALT)."""
 _BEHAVIOUR_PARAMS: dict[int, tuple[int, ...]] = {
-    16: (1, 2, 4),   # NAV_WAYPOINT: hold, acceptance radius, yaw (param3, the fixed-wing pass radius, PX4 zeroes)
+    16: (1, 2, 4),   # NAV_WAYPOINT: hold, acceptance radius (0 = not kept, as ArduCopter returns it), yaw
+                     # (param3, the fixed-wing pass radius, PX4 zeroes)
     22: (4,),        # NAV_TAKEOFF: yaw (PX4 zeroes params 1-3; they are for planes)
     19: (1,),        # NAV_LOITER_TIME: time (ArduPilot turns param3 xtrack 0 into 1; planes only)
     17: (),          # NAV_LOITER_UNLIM: radius and yaw are for planes
@@ -103,7 +104,8 @@ class MissionItem:
         reference (frames 3 and 6 are both "above home"); the params the command's behaviour depends on; for
         other commands params 5-7 (``x``, ``y``, ``z``) too, and never the frame (ArduPilot returns DO items sent
         in MAV_FRAME_MISSION in frame 0). Autopilot normalisations this absorbs, each seen on the real firmware
-        (tests/fixtures/real_missions/): ArduPilot 6 → 3 and 2 → 0 frames, NAV_LOITER_TIME param3 0 → 1; PX4
+        (tests/fixtures/real_missions/): ArduPilot 6 → 3 and 2 → 0 frames, NAV_LOITER_TIME param3 0 → 1,
+        NAV_WAYPOINT acceptance radius dropped (any → 0: Copter does not store it); PX4
         NAV_TAKEOFF params 1-3 and NAV_WAYPOINT param3 → 0, float32 positions in legacy downloads.
         """
         if self.command != other.command or self.autocontinue != other.autocontinue:
@@ -111,8 +113,10 @@ class MissionItem:
         wanted = _BEHAVIOUR_PARAMS.get(self.command, (1, 2, 3, 4))
         mine = (self.param1, self.param2, self.param3, self.param4)
         theirs = (other.param1, other.param2, other.param3, other.param4)
-        if any(not _params_equal(mine[i - 1], theirs[i - 1]) for i in wanted):
-            return False
+        for i in wanted:
+            a, b = mine[i - 1], theirs[i - 1]
+            if not _params_equal(a, b) and not (self.command == 16 and i == 2 and 0.0 in (a, b)):
+                return False
         if not self.positional:
             return (self.x, self.y) == (other.x, other.y) and _params_equal(self.z, other.z)
         reference = _ALTITUDE_REFERENCE.get(self.frame, f"frame {self.frame}")

@@ -122,6 +122,19 @@ class CompanionMission:
         return bool(tail) and tail[-1].command == end and all(t.command in (end, MAV_CMD_NAV_LOITER_TIME)
                                                               for t in tail)
 
+    def first_difference(self, downloaded: list[MissionItem], area: MissionArea, profile: AutopilotProfile
+                         ) -> dict[str, object] | None:
+        """Where a downloaded mission first differs from this one (for the log of a refused hand-over)."""
+        mine = self.items(area, profile)
+        skip = 1 if profile.home_is_item0 else 0
+        for seq in range(skip, max(len(mine), len(downloaded))):
+            a = mine[seq] if seq < len(mine) else None
+            b = downloaded[seq] if seq < len(downloaded) else None
+            if a is None or b is None or not a.same_as(b):
+                return {"seq": seq, "companion": None if a is None else a.as_dict(),
+                        "vehicle": None if b is None else b.as_dict()}
+        return None
+
     def matches(self, downloaded: list[MissionItem], area: MissionArea, profile: AutopilotProfile) -> bool:
         """Whether a mission downloaded from the vehicle is this one (ArduPilot's item 0 is not compared)."""
         mine = self.items(area, profile)

@@ -153,6 +153,11 @@ class Service:
         self._last_refusal: tuple[str, str] | None = None
         self._last_capture_s: float | None = None
         self._history: deque[tuple[Belief, Position]] = deque(maxlen=2)
+        self._stay_done = False
+        """``run(until_landed=True)``: after the end action, wait in done for the landing instead of the next
+        flight."""
+        self._landed = False
+        """The vehicle was seen down and disarmed after this mission was done."""
 
     def _open_new_log(self) -> None:
         c = self.config
@@ -167,6 +172,7 @@ class Service:
             header["truth"] = encode_array(np.asarray(self.sensing.truth))
         self.log = MissionLogWriter(new_mission_dir(Path(c.log.state_dir)), header, fsync=c.log.fsync)
         self.record = MissionRecord.fresh(self.problem.prior_belief())
+        self._landed = False
         self._history = deque(maxlen=2)
 
     def _attach_tlog(self) -> None:
@@ -181,18 +187,22 @@ class Service:
     # ---------------------------------------------------------------------------------------------------------
     # running
     def run(self, until_done: bool = True, max_wall_s: float | None = None,
-            stop: Callable[[], bool] | None = None, on_step: Callable[[], None] | None = None) -> dict[str, Any]:
-        """Run the loop and return the summary; ``until_done``: return once the mission is done.
+            stop: Callable[[], bool] | None = None, on_step: Callable[[], None] | None = None,
+            until_landed: bool = False) -> dict[str, Any]:
+        """Run the loop and return the summary; ``until_done``: return once the mission is done, and with
+        ``until_landed`` only once the vehicle is also down and disarmed after its end action (RTL, LAND; a
+        LOITER end action never lands, so done is enough there).
 
         ``on_step`` is called after every pass (the dry run steps its operator there).
         """
         start = time.monotonic()
+        self._stay_done = until_done and until_landed and self.config.mission.end_action != "LOITER"
         try:
             while True:
                 self.step(0.005)
                 if on_step is not None:
                     on_step()
-                if until_done and self.state == "done":
+                if until_done and self.state == "done" and (not self._stay_done or self._landed):
                     break
                 if self.fatal_error is not None:
                     self.stop_reason = self.fatal_error
@@ -441,6 +451,11 @@ class Service:
         elif self.state == "ending":
             self._ending(now)
         elif self.state == "done" and not v.armed and not v.airborne(self.config.handover.airborne_altitude_m):
+            if not self._landed:
+                self._landed = True
+                self._event("landed", mode=v.mode)
+            if self._stay_done:
+                return
             self.log.close()
             self._open_new_log()
             self._attach_tlog()
@@ -535,7 +550,9 @@ class Service:
             if mine is not None and mine.accepts(items, self.area, self.profile) and self.vehicle.mode == h.mode:
                 self._activate(f"handed over in {h.mode}")
             else:
-                self._event("handover_refused", reason="the vehicle's mission is not the companion's")
+                diff = None if mine is None else mine.first_difference(items, self.area, self.profile)
+                self._event("handover_refused", reason="the vehicle's mission is not the companion's",
+                            first_difference=diff)
 
         self._download(downloaded)
 
@@ -739,10 +756,9 @@ class Service:
         if origin is None or self.planner.busy or not self._planner_ready():
             return
         # Legs take longer than the model when the vehicle restarts a command, yaws, fights wind or is jerk-limited,
-        # shorter when it blends through waypoints: charge the overhead measured on the legs flown so far to each
+        # shorter when it blends through waypoints: charge the correction learnt on the legs flown so far to each
         # leg still ahead (the queued ones and the new one).
-        legs_ahead = len(r.waypoints) - self._flying_to() + 1
-        spent = self.elapsed_s() + self._queue_flight_s() + self._leg_correction_s() * legs_ahead
+        spent = self.elapsed_s() + self._queue_flight_s() + self._queued_charge_s()
         remaining = self.config.problem.budget_s - self.config.mission.reserve_s - spent
         state = PlanningState(self._planning_belief(), origin, remaining, spent, tuple(self._history))
         self._history.appendleft((state.belief, origin))
@@ -942,20 +958,40 @@ class Service:
             self.on_progress(self.progress())
         return True
 
-    def _leg_correction_s(self) -> float:
-        """What each leg ahead is charged beyond the flight model: the mean overhead measured so far, never so
-        negative that a leg of one cell would cost nothing."""
-        floor = -0.5 * float(self.problem.flight.cost_s(self.config.area.resolution_m))
-        return max(floor, self.record.leg_overhead_s)
+    def _leg_charge_s(self, distance_m: float) -> float:
+        """What a leg of ``distance_m`` is charged beyond the flight model: the correction learnt from the legs
+        flown (:mod:`companion.legtime`), never so negative that the leg would cost less than half its model."""
+        model = float(self.problem.flight.cost_s(distance_m))
+        return max(-0.5 * model, self.record.leg_model.correction_s(distance_m))
+
+    def _queued_charge_s(self) -> float:
+        """The correction for the legs still ahead: into each queued waypoint, and the one being planned (at the
+        mean length of the legs flown so far, or of the queued ones)."""
+        r = self.record
+        k = self._flying_to()
+        ends = r.waypoints[k:]
+        starts = ([r.waypoints[k - 1]] if k >= 1 else []) + r.waypoints[k:-1]
+        lengths = [math.dist(a, b) for a, b in zip(starts, ends[len(ends) - len(starts):], strict=True)]
+        flown = r.leg_distance_sum_m / r.legs_timed if r.legs_timed else None
+        typical = flown if flown is not None else (sum(lengths) / len(lengths) if lengths else 0.0)
+        return sum(self._leg_charge_s(d) for d in lengths) + self._leg_charge_s(typical)
 
     def _time_leg(self, k: int, capture_time_s: float) -> None:
         """Waypoint ``k`` was reached at ``capture_time_s``: update the measured per-leg overhead (against the
-        flight model) and the residual (against what the budget was charged for the leg: model + correction)."""
+        flight model), the residual (against what the budget was charged for the leg: model + correction), and
+        the correction itself."""
         r = self.record
         if self._last_capture_s is not None and k >= 1 and r.next_waypoint == k:
-            predicted = float(self.problem.flight.cost_s(math.dist(r.waypoints[k - 1], r.waypoints[k])))
-            overhead = capture_time_s - self._last_capture_s - predicted
-            residual = overhead - (self._leg_correction_s() if r.legs_timed else 0.0)
+            distance = math.dist(r.waypoints[k - 1], r.waypoints[k])
+            predicted = float(self.problem.flight.cost_s(distance))
+            flown = capture_time_s - self._last_capture_s
+            overhead = flown - predicted
+            charged = self._leg_charge_s(distance)
+            residual = overhead - charged
+            r.leg_model.add(distance, overhead)
+            r.leg_distance_sum_m += distance
+            self._event("leg", index=k, distance_m=distance, flown_s=flown, model_s=predicted, charged_s=charged,
+                        residual_s=residual)
             r.legs_timed += 1
             r.leg_overhead_s += (overhead - r.leg_overhead_s) / r.legs_timed
             r.leg_residual_s += (residual - r.leg_residual_s) / r.legs_timed

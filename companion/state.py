@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.legtime import LegTimeModel
 from companion.missionlog import LOG_NAME, LogError, MissionLog, read_log
 from mapping import Belief
 from planning.problem import Position
@@ -52,9 +53,12 @@ class MissionRecord:
     leg_overhead_s: float = 0.0
     """Mean of (measured − modelled) time of the legs flown between consecutive waypoints, seconds."""
     leg_residual_s: float = 0.0
-    """Mean of (measured − charged) time of those legs, where a leg was charged the flight model plus the mean
-    overhead measured before it: how far the budget's leg costs were off the vehicle, seconds."""
+    """Mean of (measured − charged) time of those legs, where a leg was charged the flight model plus the
+    correction learnt from the legs before it (:mod:`companion.legtime`): how far the budget's leg costs were off
+    the vehicle, seconds."""
     legs_timed: int = 0
+    leg_model: LegTimeModel = field(default_factory=LegTimeModel)
+    leg_distance_sum_m: float = 0.0
     replan_ms: list[float] = field(default_factory=list)
     uploads: int = 0
     upload_retries: int = 0
@@ -109,6 +113,9 @@ def restore(log: MissionLog) -> MissionRecord:
             r.leg_residual_s = float(rec.get("leg_residual_s", r.leg_residual_s))
             r.legs_timed = int(rec.get("legs_timed", r.legs_timed))
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)
+        elif kind == "leg":
+            r.leg_model.add(float(rec["distance_m"]), float(rec["flown_s"]) - float(rec["model_s"]))
+            r.leg_distance_sum_m += float(rec["distance_m"])
         elif kind == "waypoint_missed":
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)
         elif kind == "capture_skipped":

@@ -89,8 +89,11 @@ class Autopilot:
         self.mission = MissionRunner(self, self.store)
         self.captures: list[Capture] = []
         self.silenced: set[int] = set()
+        self._own_commands: list[list[float]] = []
+        """PX4's commands to component 0: [command, sends left, next send time]."""
         self.server = MissionServer(flavour, self.store, mav, self.send, faults, self.home_item, self.statustext,
-                                    self.mission.on_replaced, self.mission.may_clear, self.mission.on_cleared)
+                                    self.mission.on_replaced, self.mission.may_clear, self.mission.on_cleared,
+                                    lambda: self.mission.current)
 
     # -- output ----------------------------------------------------------------------------------------------
     def send(self, msg: mavlink.MAVLink_message) -> None:
@@ -121,6 +124,8 @@ class Autopilot:
             self.set_mode(self.flavour.mode(self.flavour.pilot_mode), t_s)
         self._advance_motion(t_s)
         self.mission.watch(t_s)
+        self.mission.tick()
+        self._send_own_commands(t_s)
         if self.gps_fix and not self._gps_announced:
             self._gps_announced = True
             self.statustext(M.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS" if self.flavour.name == "ardupilot"
@@ -160,7 +165,24 @@ class Autopilot:
             self._taking_off = True
         self._landing = target[2] <= _GROUND_M and start[2] > _GROUND_M
 
+    def command_to_components(self, command: int, t_s: float) -> None:
+        """PX4 tells its other components (component 0 = all) what it does: 4 times unless acknowledged."""
+        if self.flavour.name == "px4":
+            self._own_commands.append([float(command), 4.0, t_s])
+
+    def acknowledged(self, command: int) -> None:
+        self._own_commands = [c for c in self._own_commands if int(c[0]) != command]
+
+    def _send_own_commands(self, t_s: float) -> None:
+        for c in self._own_commands:
+            if t_s >= c[2]:
+                self.send(self.mav.command_long_encode(self.mav.srcSystem, 0, int(c[0]), 0, 0, 0, 0, 0, 0, 0, 0))
+                c[1] -= 1
+                c[2] = t_s + 0.5
+        self._own_commands = [c for c in self._own_commands if c[1] > 0]
+
     def _touchdown(self, t_s: float) -> None:
+        self.command_to_components(0, t_s)
         self.landed = True
         self._landing = False
         self._idle_since_s = t_s
@@ -199,7 +221,7 @@ class Autopilot:
         if self.armed:
             return OK
         if not self.gps_fix and not force:
-            self.statustext(M.MAV_SEVERITY_CRITICAL, "PreArm: Need Position Estimate"
+            self.statustext(M.MAV_SEVERITY_CRITICAL, "Arm: Need Position Estimate"
                             if self.flavour.name == "ardupilot" else "Preflight Fail: No valid global position")
             return self._refuse()
         if not self.mode.armable and not force:
@@ -251,6 +273,8 @@ class Autopilot:
             self.mission.enter(t_s)
         elif behaviour is Behaviour.RTL:
             self.fly([] if self.landed else self.rtl_route(t_s), None, t_s)
+            self.command_to_components(M.MAV_CMD_NAV_RETURN_TO_LAUNCH, t_s)
+            self.command_to_components(M.MAV_CMD_DO_TRIGGER_CONTROL, t_s)
         elif behaviour is Behaviour.LAND:
             self.fly([] if self.landed else self.land_route(t_s), None, t_s)
         elif behaviour is Behaviour.TAKEOFF:

@@ -69,6 +69,9 @@ class Dispatcher:
 
     def _handle(self, msg: mavlink.MAVLink_message, t_s: float) -> None:
         kind = msg.get_type()
+        if kind == "COMMAND_ACK":
+            self.ap.acknowledged(int(msg.command))  # an answer to a command PX4 sent its components
+            return
         if kind == "HEARTBEAT" or not _addressed_to_us(msg):
             return
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
@@ -130,9 +133,9 @@ class Dispatcher:
             if result != OK:
                 return result
             if ap.store.first_index < first < len(ap.store):
+                ap.mission.waiting_for_start = False
                 return ap.mission.set_current(first, t_s)
-            if not ap.mission.active:
-                ap.mission.enter(t_s)
+            ap.mission.start(t_s)
             return OK
         if c == M.MAV_CMD_DO_SET_MISSION_CURRENT:
             return ap.mission.set_current(_int(p[0], -1), t_s)

@@ -11,6 +11,13 @@ previous item is ignored). MISSION_WRITE_PARTIAL_LIST (ArduPilot) rewrites items
 Download: MISSION_REQUEST_LIST → MISSION_COUNT, then one item per request (INT or legacy, as asked).
 On ArduPilot item 0 is the home position: downloads return home there and uploads ignore it.
 
+Items are stored the way each firmware stores them, so downloads differ from uploads as the real ones do
+(recorded on the real firmware: tests/fixtures/real_missions/): ArduPilot returns ``_INT`` frames as their float
+twins (6 → 3, 5 → 0, 11 → 10), non-positional commands in frame 0, NAV_LOITER_TIME's param3 (xtrack) 0 as 1 and
+a waypoint's acceptance and pass radii (params 2-3) as 0; PX4 zeroes NAV_TAKEOFF's params 1-3 and
+NAV_WAYPOINT's param3, answers a legacy MISSION_REQUEST for a positional item in frame 3 (float32 degrees), and
+flags its own current item in ``current`` on download.
+
 Only mission type 0 (the mission) is stored: fence and rally downloads report 0 items, uploads are refused with
 MAV_MISSION_UNSUPPORTED.
 """
@@ -19,7 +26,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -31,6 +38,11 @@ log = logging.getLogger("sitl")
 MAX_ITEMS = 700
 """Largest mission accepted (MAV_MISSION_NO_SPACE above)."""
 
+_POSITIONAL_COMMANDS = frozenset({16, 17, 18, 19, 21, 22, 31, 82, 84, 85})
+"""NAV commands whose x/y/z are a position; in the others they are params 5-7."""
+_FLOAT_TWIN = {mavlink.MAV_FRAME_GLOBAL_INT: mavlink.MAV_FRAME_GLOBAL,
+               mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+               mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT}
 _GLOBAL_FRAMES = frozenset({
     mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
     mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
@@ -61,24 +73,49 @@ class MissionItem:
     def is_global(self) -> bool:
         return self.frame in _GLOBAL_FRAMES
 
+    @property
+    def is_positional(self) -> bool:
+        return self.command in _POSITIONAL_COMMANDS
+
     @classmethod
     def from_message(cls, msg: mavlink.MAVLink_message) -> MissionItem:
         """From MISSION_ITEM_INT, or from the legacy float MISSION_ITEM (degrees scaled to degE7)."""
         x, y = msg.x, msg.y
         if msg.get_type() == "MISSION_ITEM":
-            scale = 1e7 if msg.frame in _GLOBAL_FRAMES else 1.0
+            scale = 1e7 if msg.command in _POSITIONAL_COMMANDS and msg.frame in _GLOBAL_FRAMES else 1.0
             x, y = round(x * scale), round(y * scale)
         return cls(msg.frame, msg.command, msg.current, msg.autocontinue, msg.param1, msg.param2, msg.param3,
                    msg.param4, int(x), int(y), float(msg.z))
 
-    def to_message(self, mav: mavlink.MAVLink, seq: int, target: tuple[int, int], as_int: bool
-                   ) -> mavlink.MAVLink_message:
+    def stored(self, flavour: str) -> MissionItem:
+        """The item as ``flavour`` keeps it (see the module docstring); ``current`` is not stored."""
+        frame, p = self.frame, [self.param1, self.param2, self.param3, self.param4]
+        if flavour == "ardupilot":
+            frame = _FLOAT_TWIN.get(frame, frame) if self.is_positional else mavlink.MAV_FRAME_GLOBAL
+            if self.command == mavlink.MAV_CMD_NAV_LOITER_TIME and p[2] == 0:
+                p[2] = 1.0
+            if self.command == mavlink.MAV_CMD_NAV_WAYPOINT:
+                p[1] = p[2] = 0.0  # Copter keeps neither the acceptance nor the pass radius
+        else:
+            if self.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+                p[0] = p[1] = p[2] = 0.0
+            elif self.command == mavlink.MAV_CMD_NAV_WAYPOINT:
+                p[2] = 0.0
+        return MissionItem(frame, self.command, 0, self.autocontinue, *p, self.x, self.y, self.z)
+
+    def to_message(self, mav: mavlink.MAVLink, seq: int, target: tuple[int, int], as_int: bool,
+                   current: bool = False, flavour: str = "ardupilot") -> mavlink.MAVLink_message:
+        flag = 1 if current else 0
         if as_int:
-            return mav.mission_item_int_encode(target[0], target[1], seq, self.frame, self.command, self.current,
+            return mav.mission_item_int_encode(target[0], target[1], seq, self.frame, self.command, flag,
                                                self.autocontinue, self.param1, self.param2, self.param3,
                                                self.param4, self.x, self.y, self.z, mavlink.MAV_MISSION_TYPE_MISSION)
-        scale = 1e-7 if self.is_global else 1.0
-        return mav.mission_item_encode(target[0], target[1], seq, self.frame, self.command, self.current,
+        positional = self.is_positional and self.is_global
+        scale = 1e-7 if positional else 1.0
+        frame = self.frame
+        if flavour == "px4" and positional:
+            frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT  # PX4's legacy answer (seen on the real firmware)
+        return mav.mission_item_encode(target[0], target[1], seq, frame, self.command, flag,
                                        self.autocontinue, self.param1, self.param2, self.param3, self.param4,
                                        self.x * scale, self.y * scale, self.z, mavlink.MAV_MISSION_TYPE_MISSION)
 
@@ -138,6 +175,8 @@ class _Upload:
     """PX4 collects the items here; ``None`` when they are written live (ArduPilot)."""
     last_request_s: float
     last_item_s: float
+    marked: list[bool] = field(default_factory=list)
+    """PX4: which buffered items came flagged ``current``."""
 
 
 class MissionServer:
@@ -147,7 +186,7 @@ class MissionServer:
                  send: Callable[[mavlink.MAVLink_message], None], faults: Faults,
                  home_item: Callable[[], MissionItem], statustext: Callable[[int, str], None],
                  on_replaced: Callable[[int | None], None], may_clear: Callable[[], bool],
-                 on_cleared: Callable[[], None]) -> None:
+                 on_cleared: Callable[[], None], current: Callable[[], int] = lambda: -1) -> None:
         self.flavour = flavour
         self.store = store
         self._mav = mav
@@ -158,6 +197,7 @@ class MissionServer:
         self._on_replaced = on_replaced
         self._may_clear = may_clear
         self._on_cleared = on_cleared
+        self._current = current
         self._upload: _Upload | None = None
         self.uploads_completed = 0
 
@@ -265,18 +305,23 @@ class MissionServer:
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "WPM: Invalid sequence")
                 self._upload = None
             return
-        item = MissionItem.from_message(msg)
+        received = MissionItem.from_message(msg)
+        item = received.stored(self.flavour.name)
         if up.buffer is not None:
             up.buffer.append(item)
+            up.marked.append(bool(received.current))
         else:
             self.store.write(msg.seq, item)
         up.next_seq += 1
         up.last_item_s = t_s
         if up.next_seq > up.last_seq:
             self._upload = None
+            if up.buffer is not None and up.buffer == self.store.items and not any(up.marked):
+                self._complete(partner)  # PX4: the same mission (same CRC) is ignored, the vehicle flies on
+                return
             if up.buffer is not None:
                 self.store.replace(up.buffer)
-                marked = next((i for i, it in enumerate(up.buffer) if it.current), None)
+                marked = next((i for i, it in enumerate(up.marked) if it), None)
                 self._on_replaced(marked)
             self._complete(partner)
         else:
@@ -298,7 +343,8 @@ class MissionServer:
             self._ack(partner, mavlink.MAV_MISSION_INVALID_SEQUENCE)
             return
         item = self._home_item() if (self.store.home_item and seq == 0) else self.store.items[seq]
-        self._send(item.to_message(self._mav, seq, partner, as_int))
+        current = self.flavour.name == "px4" and seq == self._current()
+        self._send(item.to_message(self._mav, seq, partner, as_int, current, self.flavour.name))
 
     def _clear(self, partner: tuple[int, int]) -> None:
         if self._upload is not None or not self._may_clear():

@@ -3,11 +3,19 @@
 - The current item ``k`` is a NAV command (waypoint, takeoff, land, RTL, loiter); the DO commands that follow a
   NAV command run at the instant it completes (a DO_DIGICAM_CONTROL with param5 = 1, or an IMAGE_START_CAPTURE,
   fires the camera), and every item gets a MISSION_ITEM_REACHED. A waypoint's param1 is a hold time.
-- ArduPilot: item 0 is home; the mission is written live, and when the items at and just after the current
-  index change while flying, the current command restarts ("Auto mission changed, restarted command"), or
-  cannot if the new mission is shorter, then the old target completes and the vehicle hovers in AUTO.
+- ArduPilot: item 0 is home; the mission is written live. After every write seen while flying a waypoint in
+  AUTO (one per simulation step that received items: a burst counts once), the current command restarts ("Auto
+  mission changed, restarted command") whatever was written, as the real ArduCopter V4.8.0-dev does (measured:
+  an identical rewrite of the last item restarts it too); it cannot restart if the new mission is shorter than
+  the current index: then the old target completes and the vehicle hovers in AUTO. MISSION_ITEM_REACHED comes
+  for NAV items only. Armed on the ground, AUTO waits at its NAV_TAKEOFF ("Mission: 1 Takeoff") until
+  MAV_CMD_MISSION_START (there is no RC throttle to raise). Each command started is announced ("Mission: 3 WP").
 - PX4: a new mission arrives whole; the vehicle retargets at once to the item marked ``current`` (else keeps its
-  index, and re-flies the item there if it changed).
+  index, and re-flies the item there if it changed); the same mission again is ignored. MISSION_ITEM_REACHED
+  carries only the latest item reached, sent on 10 consecutive steps: a waypoint whose DO items run in the same
+  step is never reported (0, 2, 3 for takeoff, waypoint, camera, waypoint); none for RTL. At RTL start PX4 sends
+  NAV_RETURN_TO_LAUNCH and DO_TRIGGER_CONTROL to component 0, at touchdown a COMMAND_LONG with command 0, each
+  4 times unless acknowledged.
 - Entering AUTO resumes at the current item when the mission was paused (or the current item was set), else
   starts from the first item.
 """
@@ -28,8 +36,13 @@ if TYPE_CHECKING:
 
 M = mavlink
 _ABSOLUTE_FRAMES = frozenset({M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT})
-_CHANGE_WINDOW = 4
-"""Items from the current one on that ArduPilot's mission-change detector compares."""
+_REACHED_REPEATS = 10
+"""PX4 sends its latest MISSION_ITEM_REACHED this many times."""
+_COMMAND_NAMES = {M.MAV_CMD_NAV_WAYPOINT: "WP", M.MAV_CMD_NAV_TAKEOFF: "Takeoff", M.MAV_CMD_NAV_LAND: "Land",
+                  M.MAV_CMD_NAV_RETURN_TO_LAUNCH: "RTL", M.MAV_CMD_NAV_LOITER_TIME: "LoitTime",
+                  M.MAV_CMD_NAV_LOITER_UNLIM: "LoitUnlim", M.MAV_CMD_DO_DIGICAM_CONTROL: "DigiCamCtrl",
+                  M.MAV_CMD_DO_CHANGE_SPEED: "ChangeSpeed"}
+"""ArduPilot's names in its "Mission: N NAME" announcements."""
 
 
 class MissionRunner:
@@ -45,7 +58,10 @@ class MissionRunner:
         self.reached: list[int] = []
         """Every MISSION_ITEM_REACHED sent, in order."""
         self._active_item: MissionItem | None = None
-        self._watch: tuple[int, tuple[MissionItem, ...]] = (0, ())
+        self._watch_version = 0
+        self.waiting_for_start = False
+        """ArduPilot: AUTO entered armed on the ground; the NAV_TAKEOFF waits for MISSION_START."""
+        self._reached_repeats: list[int] = []
 
     @property
     def reported_state(self) -> int:
@@ -64,6 +80,7 @@ class MissionRunner:
 
     # -- starting and stopping -------------------------------------------------------------------------------
     def pause(self) -> None:
+        self.waiting_for_start = False
         if self.active:
             self.active = False
             self.state = M.MISSION_STATE_PAUSED
@@ -75,7 +92,22 @@ class MissionRunner:
         start = self.current if self.state == M.MISSION_STATE_PAUSED else self.store.first_index
         self.active = True
         self.state = M.MISSION_STATE_ACTIVE
+        if self.ap.flavour.name == "ardupilot" and self.ap.landed:
+            # No RC throttle to raise: sit at the take-off until MAV_CMD_MISSION_START.
+            self.current = start
+            self.waiting_for_start = True
+            self.ap.statustext(M.MAV_SEVERITY_INFO, f"Mission: {start} {self._name(self.store.items[start])}")
+            self.send_current()
+            return
         self.run_from(start, t_s)
+
+    def start(self, t_s: float) -> None:
+        """MAV_CMD_MISSION_START in AUTO: the waiting take-off begins."""
+        if self.waiting_for_start:
+            self.waiting_for_start = False
+            self.run_from(self.current, t_s, announce=False)
+        elif not self.active:
+            self.enter(t_s)
 
     def set_current(self, seq: int, t_s: float) -> int:
         """DO_SET_MISSION_CURRENT / MISSION_SET_CURRENT: fly item ``seq`` now (in AUTO) or resume there later."""
@@ -99,36 +131,57 @@ class MissionRunner:
         self.send_current()
 
     # -- execution -------------------------------------------------------------------------------------------
-    def run_from(self, k: int, t_s: float) -> None:
+    @staticmethod
+    def _name(item: MissionItem) -> str:
+        return _COMMAND_NAMES.get(item.command, f"Cmd{item.command}")
+
+    def run_from(self, k: int, t_s: float, announce: bool = True) -> None:
         """Run the DO items from ``k`` on, then start the first NAV item (or complete the mission)."""
         items = self.store.items
         k = max(k, self.store.first_index)
+        ardupilot = self.ap.flavour.name == "ardupilot"
         while k < len(items):
             item = items[k]
+            if ardupilot and announce:
+                self.ap.statustext(M.MAV_SEVERITY_INFO, f"Mission: {k} {self._name(item)}")
+            announce = True
             if item.is_nav:
                 if not self.ap.armed:
                     break
                 if k != self.current:
                     self.current = k
                     self.send_current()
-                # The change detector compares against the items from the command now flown, as ArduPilot does;
-                # a snapshot taken at a DO item before it would make every later upload look like a change.
-                self._watch = (self.store.version, tuple(items[k:k + _CHANGE_WINDOW]))
+                self._watch_version = self.store.version
                 self._active_item = item
                 self._begin_nav(k, item, t_s)
                 return
             self._do_command(item, t_s)
-            self._mark_reached(k)
+            self._mark_reached(k, nav=False)
             k += 1
         self.complete(t_s)
 
-    def _mark_reached(self, k: int) -> None:
+    def _mark_reached(self, k: int, nav: bool) -> None:
+        if self.ap.flavour.name == "ardupilot":
+            if nav:
+                self.reached.append(k)
+                self.ap.send(self.ap.mav.mission_item_reached_encode(k))
+            return
+        # PX4: only the latest item of a step is reported (a later one in the same step replaces it).
+        if self.reached and self._reached_repeats and self._reached_repeats[0] == _REACHED_REPEATS:
+            self.reached.pop()
         self.reached.append(k)
-        self.ap.send(self.ap.mav.mission_item_reached_encode(k))
+        self._reached_repeats = [_REACHED_REPEATS, k]
+
+    def tick(self) -> None:
+        """Once per simulation step: PX4 repeats its latest MISSION_ITEM_REACHED."""
+        if self._reached_repeats:
+            left, k = self._reached_repeats
+            self.ap.send(self.ap.mav.mission_item_reached_encode(k))
+            self._reached_repeats = [left - 1, k] if left > 1 else []
 
     def _nav_done(self, k: int) -> Callable[[float], None]:
         def done(t_s: float) -> None:
-            self._mark_reached(k)
+            self._mark_reached(k, nav=True)
             self.run_from(k + 1, t_s)
         return done
 
@@ -166,8 +219,7 @@ class MissionRunner:
             ap.fly(ap.land_route(t_s, xy), done, t_s)
         elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             if ap.flavour.name == "px4":
-                # PX4 hands the vehicle to its RTL mode: the mission is over.
-                self._mark_reached(k)
+                # PX4 hands the vehicle to its RTL mode: the mission is over (no MISSION_ITEM_REACHED for it).
                 self.complete(t_s)
                 ap.set_mode(ap.flavour.mode(ap.flavour.rtl_mode), t_s)
             else:
@@ -190,19 +242,22 @@ class MissionRunner:
 
     # -- missions changed under it ---------------------------------------------------------------------------
     def watch(self, t_s: float) -> None:
-        """ArduPilot's mission-change detector: restart the current command when the items around it change."""
-        if self.ap.flavour.atomic_upload or not self.active or self._watch[0] == self.store.version:
+        """ArduPilot's mission-change detector, as the real one behaves: any write seen while flying a waypoint
+        in AUTO restarts the current command (once per step that received items)."""
+        if self.ap.flavour.atomic_upload or not self.active or self._watch_version == self.store.version:
             return
-        window = tuple(self.store.items[self.current:self.current + _CHANGE_WINDOW])
-        if window == self._watch[1]:
-            self._watch = (self.store.version, window)
+        self._watch_version = self.store.version
+        if self._active_item is None or self._active_item.command != M.MAV_CMD_NAV_WAYPOINT:
             return
         if self.current < len(self.store):
             self.ap.statustext(M.MAV_SEVERITY_CRITICAL, "Auto mission changed, restarted command")
-            self.run_from(self.current, t_s)
+            if self.store.items[self.current] != self._active_item:
+                self.run_from(self.current, t_s)  # a new target: brake and fly there
+            else:
+                # The same waypoint: ArduCopter re-plans the leg from where it is, at the speed it has.
+                self.ap.statustext(M.MAV_SEVERITY_INFO, f"Mission: {self.current} WP")
         else:
             self.ap.statustext(M.MAV_SEVERITY_CRITICAL, "Auto mission changed but failed to restart command")
-            self._watch = (self.store.version, window)
 
     def on_replaced(self, marked: int | None) -> None:
         """PX4: a whole new mission has been switched in; ``marked`` is the item flagged ``current``."""

@@ -67,8 +67,8 @@ mission:
   takeoff: true                   # missions uploaded on the ground start with NAV_TAKEOFF (needed to start AUTO there)
   set_speed: true                 # DO_CHANGE_SPEED to problem.flight.max_speed_m_s before the first waypoint, so the
                                   # vehicle flies at the speed the planner costs (off: problem.flight must match it)
-  acceptance_radius_m: 0.5        # each waypoint's acceptance radius (PX4 uses it, default NAV_ACC_RAD 2 m; ArduCopter
-                                  # ignores it); the camera fires this close to the planned position
+  acceptance_radius_m: 1.0        # each waypoint's acceptance radius (PX4 uses it, default NAV_ACC_RAD 2 m; ArduCopter
+                                  # ignores it and keeps whole metres); the camera fires this close to the position
   max_pose_error_m: 5.0           # an image taken further than this from its waypoint (GPS glitch) is not fused
   end_timeout_s: 5.0              # repeat the end action if neither COMMAND_ACK nor the mode change confirms it
 

@@ -192,10 +192,11 @@ def vehicle_home(connection: str, timeout_s: float = 60.0) -> tuple[float, float
                 elif kind == "HOME_POSITION" and target is not None and msg.get_srcSystem() == target[0] \
                         and (msg.latitude, msg.longitude) != (0, 0):
                     return msg.latitude / 1e7, msg.longitude / 1e7
-            if target is not None and time.monotonic() >= next_ask:
+            if time.monotonic() >= next_ask:
                 next_ask = time.monotonic() + 1.0
-                link.heartbeat()
-                link.send(link.mav.command_long_encode(*target, 512, 0, 242, 0, 0, 0, 0, 0, 0))
+                link.heartbeat()  # a UDP server (udpout: here) answers only peers it has heard
+                if target is not None:
+                    link.send(link.mav.command_long_encode(*target, 512, 0, 242, 0, 0, 0, 0, 0, 0))
     finally:
         link.close()
     heard = "no autopilot HEARTBEAT" if target is None else "no HOME_POSITION (no GPS fix yet?)"
@@ -251,7 +252,7 @@ def fly_external(config_map: dict[str, Any], operator_url: str | None, *, progre
 
     limit = timeout_s if timeout_s is not None else 3 * config.problem.budget_s / speedup + 120
     try:
-        summary = service.run(until_done=True, max_wall_s=limit, on_step=step)
+        summary = service.run(until_done=True, max_wall_s=limit, on_step=step, until_landed=True)
     finally:
         if operator is not None:
             operator.close()

@@ -17,7 +17,8 @@ from types import FrameType
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="the YAML config file (see systemd/companion.example.yaml)")
     parser.add_argument("--until-done", action="store_true",
-                        help="exit once the mission is done instead of waiting for the next flight")
+                        help="exit once the mission is done and the vehicle has landed after its end action, "
+                             "instead of waiting for the next flight")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     print(f"companion: mission log {service.log_dir}", file=sys.stderr, flush=True)
-    summary = service.run(until_done=args.until_done, stop=lambda: stopping["now"])
+    summary = service.run(until_done=args.until_done, until_landed=True, stop=lambda: stopping["now"])
     if service.fatal_error is not None:
         print(f"companion run: {service.fatal_error}", file=sys.stderr)
         return 2

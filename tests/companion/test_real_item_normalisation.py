@@ -82,6 +82,16 @@ def test_arducopter_turns_loiter_time_param3_0_into_1_and_the_hold_still_counts(
     assert not sent.same_as(dataclasses.replace(got, param1=5.0))  # a shorter hold is a change
 
 
+def test_arducopter_does_not_keep_the_acceptance_radius() -> None:
+    # ArduCopter returns NAV_WAYPOINT param2 as 0 whatever was sent (seen with 0.5 and 1.0 m on the real
+    # firmware): before this rule a companion run with an acceptance radius refused the hand-over of its own
+    # mission. PX4 keeps it, and there a different radius is a different item.
+    wp = next(a for a, _ in _pairs(ARDU, "downloaded_int", 1) if a.command == WAYPOINT)
+    sent, back = dataclasses.replace(wp, param2=1.0), dataclasses.replace(wp, param2=0.0)
+    assert sent.same_as(back) and back.same_as(sent)
+    assert not dataclasses.replace(wp, param2=2.0).same_as(sent)
+
+
 def test_arducopter_item_0_is_its_home_and_the_mission_is_still_the_companions() -> None:
     home = _int_items(ARDU["downloaded_int"])[0]
     assert home.frame == 0 and home.z == pytest.approx(584.09, abs=0.01)

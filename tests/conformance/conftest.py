@@ -26,13 +26,6 @@ SPEEDUP = {"builtin-ardupilot": 10.0, "builtin-px4": 10.0, "ardupilot": 10.0, "p
 VEHICLES = tuple(SPEEDUP)
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    here = Path(__file__).parent
-    for item in items:
-        if here in Path(str(item.fspath)).parents:
-            item.add_marker(pytest.mark.real_autopilot)
-
-
 @dataclass
 class Vehicle:
     name: str

@@ -9,8 +9,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from companion.fieldtest import FieldTest
 from tests.conformance.conftest import Vehicle
+
+pytestmark = pytest.mark.real_autopilot
 
 
 def _timeout_s(vehicle: Vehicle) -> float:

@@ -146,6 +146,14 @@ class Client:
             return self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
         return self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode.custom_mode)
 
+    def start_mission(self, flavour: str) -> int | None:
+        """Armed on the ground: AUTO, then (ArduPilot, which has no RC throttle here) MAV_CMD_MISSION_START, as
+        QGroundControl does; PX4 starts in AUTO.MISSION by itself. The first refusal, or the last result."""
+        result = self.set_mode(flavour, sitl.flavours.flavour(flavour).mission_mode)
+        if flavour == "ardupilot" and result == M.MAV_RESULT_ACCEPTED:
+            result = self.command(M.MAV_CMD_MISSION_START, 0, 0)
+        return result
+
     def upload(self, items: Sequence[Item], timeout_s: float = 5.0, answer: bool = True) -> int | None:
         """Upload; answers both request kinds; returns the final MISSION_ACK type (``None`` if none arrived)."""
         self.mav.mission_count_send(1, 1, len(items), 0)

@@ -73,7 +73,7 @@ def test_pilot_mode_change_stops_the_mission(make_sitl, flavour: str, pilot_mode
     sim, client = make_sitl(flavour=flavour, speedup=20.0)
     items = survey(flavour, sim.config.home, [(40.0, 0.0, 8.0)])
     assert client.upload(items) == M.MAV_MISSION_ACCEPTED
-    assert client.arm() == 0 and client.set_mode(flavour, sim.flavour.mission_mode) == 0
+    assert client.arm() == 0 and client.start_mission(flavour) == 0
     wp = 2 if flavour == "ardupilot" else 1
     assert client.wait("MISSION_CURRENT", 10.0, lambda m: m.seq == wp) is not None
     client.collect(0.2)

@@ -104,8 +104,14 @@ def test_mission_round_trip(make_sitl, flavour: str) -> None:
             assert lat == pytest.approx(round(sim.config.home[0] * 1e7), abs=0 if as_int else 50)
         for got, sent in zip(down[first:], items[first:], strict=True):
             # The legacy float MISSION_ITEM carries degrees as float32 (≈ 4e-6° here): hence MISSION_ITEM_INT.
-            x = got.x if as_int else round(got.x * (1e7 if sent.frame != M.MAV_FRAME_MISSION else 1))
-            assert (got.command, got.frame, got.z) == (sent.command, sent.frame, pytest.approx(sent.z))
+            positional = sent.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_TAKEOFF)
+            x = got.x if as_int else round(got.x * (1e7 if positional else 1))
+            # Frames come back as each real firmware returns them (tests/fixtures/real_missions/).
+            if flavour == "ardupilot":
+                frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT if positional else M.MAV_FRAME_GLOBAL
+            else:
+                frame = sent.frame if as_int or not positional else M.MAV_FRAME_GLOBAL_RELATIVE_ALT
+            assert (got.command, got.frame, got.z) == (sent.command, frame, pytest.approx(sent.z))
             assert x == pytest.approx(sent.x, abs=0 if as_int else 50)
 
 
@@ -179,7 +185,7 @@ def test_clear_all_while_flying_the_mission(make_sitl, flavour: str, refused: bo
     sim, client = make_sitl(flavour=flavour, speedup=10.0)
     items = survey(flavour, sim.config.home, [(20.0, 20.0, 8.0)])
     assert client.upload(items) == M.MAV_MISSION_ACCEPTED
-    assert client.arm() == 0 and client.set_mode(flavour, sim.flavour.mission_mode) == 0
+    assert client.arm() == 0 and client.start_mission(flavour) == 0
     client.collect(0.3)
     client.mav.mission_clear_all_send(1, 1, 0)
     ack = client.wait("MISSION_ACK", 2.0)

@@ -3,8 +3,11 @@ PX4 swaps atomically and retargets to the item marked current."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
+from planning.problem import FlightModel
 from tests.sitl.client import Client, M, survey, waypoint
 
 A, B, C = (20.0, 0.0, 8.0), (20.0, 20.0, 8.0), (0.0, 20.0, 8.0)
@@ -15,7 +18,7 @@ def _start(make_sitl, flavour: str, points):  # type: ignore[no-untyped-def]
     items = survey(flavour, sim.config.home, points)
     assert client.upload(items) == M.MAV_MISSION_ACCEPTED
     assert client.arm() == M.MAV_RESULT_ACCEPTED
-    assert client.set_mode(flavour, sim.flavour.mission_mode) == M.MAV_RESULT_ACCEPTED
+    assert client.start_mission(flavour) == M.MAV_RESULT_ACCEPTED
     return sim, client, items
 
 
@@ -39,9 +42,12 @@ def test_ardupilot_restarts_the_command_at_the_current_index(make_sitl) -> None:
     assert sim.state().mode == "AUTO"
 
 
-def test_ardupilot_keeps_flying_when_only_items_beyond_the_window_change(make_sitl) -> None:
-    # Items: 0 home, 1 takeoff, 2 A, 3 cam, 4 B, 5 cam, 6 C, 7 cam, 8 D, 9 cam, 10 RTL. Flying to B (4) after the
-    # capture at A, the detector compares items 4..7; a new D (item 8) is outside that window.
+def test_ardupilot_restarts_after_every_write_in_auto_even_beyond_the_window(make_sitl) -> None:
+    """As the real ArduCopter V4.8.0-dev does (docs/real-autopilot.md): a write anywhere restarts the current
+    waypoint, once per write the vehicle sees (items sent one per request here: once per item); a restart to the
+    same target keeps the vehicle flying (no stop)."""
+    # Items: 0 home, 1 takeoff, 2 A, 3 cam, 4 B, 5 cam, 6 C, 7 cam, 8 D, 9 cam, 10 RTL; D (item 8) is four NAV
+    # commands past B.
     d, d2 = (10.0, 10.0, 8.0), (5.0, 15.0, 8.0)
     sim, client, items = _start(make_sitl, "ardupilot", [A, B, C, d])
     _wait_current(client, 4)
@@ -49,7 +55,10 @@ def test_ardupilot_keeps_flying_when_only_items_beyond_the_window_change(make_si
     assert client.upload(survey("ardupilot", sim.config.home, [A, B, C, d2])) == M.MAV_MISSION_ACCEPTED
     assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == 4, mark) is not None
     restarted = [m for m in client.log[mark:] if m.get_type() == "STATUSTEXT" and "mission changed" in m.text]
-    assert restarted == []
+    assert len(restarted) >= 2  # the 11 items arrived over several steps
+    # The leg A → B was not broken off: B was reached when the cost model says, counted from A.
+    leg_s = (sim.captures[1].time_usec - sim.captures[0].time_usec) / 1e6
+    assert leg_s == pytest.approx(float(FlightModel().flight_time_s(math.dist(A, B))), abs=0.05)
 
 
 def test_ardupilot_shorter_mission_completes_and_hovers_until_set_current(make_sitl) -> None:
@@ -93,9 +102,10 @@ def test_px4_keeps_its_index_when_nothing_is_marked(make_sitl) -> None:
     _wait_current(client, 1)
     new = survey("px4", sim.config.home, [A, C])  # same item at index 1, new tail
     assert client.upload(new) == M.MAV_MISSION_ACCEPTED
-    assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == 3) is not None
+    # PX4 reports only the latest item reached: a waypoint and its camera item come in one step as the camera's.
+    assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == 4) is not None
     assert _capture_lats(sim)[:2] == [new[1].x, new[3].x]
-    assert sim.reached[:4] == [0, 1, 2, 3]
+    assert sim.reached[:3] == [0, 2, 4]
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
@@ -105,6 +115,7 @@ def test_do_set_mission_current_jumps(make_sitl, flavour: str) -> None:
     _wait_current(client, first_wp)
     target = first_wp + 4  # the waypoint at C
     assert client.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, target) == M.MAV_RESULT_ACCEPTED
-    assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == target) is not None
+    reported = target if flavour == "ardupilot" else target + 1  # PX4: its camera item, reached in the same step
+    assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == reported) is not None
     assert _capture_lats(sim)[0] == items[target].x  # the first image is taken at C
     assert client.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, len(items) + 3) == M.MAV_RESULT_FAILED

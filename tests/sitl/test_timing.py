@@ -31,7 +31,7 @@ def test_leg_times_match_the_planner_cost_model(make_sitl, speedup: float) -> No
         items += [waypoint(home, *p), digicam()]
     assert client.upload(items) == M.MAV_MISSION_ACCEPTED
     assert client.arm() == M.MAV_RESULT_ACCEPTED
-    assert client.set_mode("ardupilot", "AUTO") == M.MAV_RESULT_ACCEPTED
+    assert client.start_mission("ardupilot") == M.MAV_RESULT_ACCEPTED
     arrivals_s: list[float] = []
     for _ in range(len(points) + 1):
         msg = client.wait("CAMERA_FEEDBACK", 30.0 / speedup + 15.0)

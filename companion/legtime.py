@@ -1,0 +1,50 @@
+"""How long the vehicle really takes for a leg: the planner's flight model plus a correction learnt in flight.
+
+The planner costs a leg of ``d`` metres with its flight model ``t(d)`` (a trapezoidal speed profile). A real
+autopilot differs: ArduCopter is jerk-limited (WP_JERK 1 m/s³ by default: short legs take longer) and blends
+through waypoints it knows the next one of (long legs take less); PX4 reaches a waypoint within its acceptance
+radius. Measured on the real firmware (docs/real-autopilot.md) the error is close to affine in ``d``, so the
+companion fits
+
+    flown(d) − t(d) ≈ c0 + c1 · d
+
+by ridge-regularised least squares over the legs flown so far (ridge ``λ`` pulls both towards 0 while few legs
+are known), and charges ``t(d) + c0 + c1 · d`` to the budget for the legs still ahead. The residual of a leg is
+its flown time minus what it was charged before it was flown: how far the budget's leg costs were off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class LegTimeModel:
+    """Online fit of the per-leg overhead ``c0 + c1 · d`` (seconds; ``d`` in metres)."""
+
+    ridge: float = 0.5
+    """``λ``: prior weight on ``c0 = c1 = 0``, in legs' worth of evidence."""
+    scale_m: float = 5.0
+    """Distances are divided by this before the fit, so that ``λ`` weighs both coefficients alike."""
+    _gram: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
+    _moment: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    legs: int = 0
+
+    def coefficients(self) -> tuple[float, float]:
+        """``(c0 s, c1 s/m)``: ``(0, 0)`` before any leg."""
+        a = self._gram + self.ridge * np.eye(2)
+        c = np.linalg.solve(a, self._moment)
+        return float(c[0]), float(c[1]) / self.scale_m
+
+    def correction_s(self, distance_m: float) -> float:
+        c0, c1 = self.coefficients()
+        return c0 + c1 * distance_m
+
+    def add(self, distance_m: float, overhead_s: float) -> None:
+        """A leg of ``distance_m`` flew ``overhead_s`` longer than the flight model."""
+        x = np.array([1.0, distance_m / self.scale_m])
+        self._gram += np.outer(x, x)
+        self._moment += x * overhead_s
+        self.legs += 1
