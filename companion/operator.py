@@ -132,11 +132,12 @@ class Operator:
         else:
             self._plan.append(arm if self.mode == "AUTO" else self._mode("AUTO"))
 
-    def take_over(self) -> None:
-        """The pilot's mode switch: LOITER (ArduPilot) / POSCTL (PX4)."""
+    def take_over(self, mode: str = "LOITER") -> None:
+        """The pilot's mode switch: LOITER (ArduPilot LOITER, PX4 AUTO.LOITER, QGroundControl's "Hold"; PX4
+        refuses POSCTL without a manual control source, as the real SIH vehicle here has none)."""
         if self.profile is None:
             raise RuntimeError("operator: no autopilot heard yet")
-        self._plan.append(self._mode("LOITER" if self.profile.name == "ardupilot" else "POSCTL"))
+        self._plan.append(self._mode(mode))
 
     def land(self) -> None:
         """Bring the vehicle home: RTL (ArduPilot RTL, PX4 AUTO.RTL)."""

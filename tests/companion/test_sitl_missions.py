@@ -121,7 +121,7 @@ def test_the_operator_presses_again_when_a_command_goes_unanswered(tmp_path) -> 
     try:
         assert wait_for(lambda: operator.profile is not None, lambda: operator.step(0.01), 10.0)
         sim.faults.set_packet_loss(100.0)
-        operator.take_over()  # POSCTL
+        operator.take_over("POSCTL")
         assert wait_for(lambda: "command 176: no answer" in operator.log, lambda: operator.step(0.01), 10.0)
         sim.faults.set_packet_loss(0.0)
         assert wait_for(lambda: not operator.busy, lambda: operator.step(0.01), 15.0)
