@@ -120,7 +120,8 @@ def main() -> int:
             rows.append(row)
             print(f"{kind:<18} {speedup:>3g} {seed:>4} {str(row['state']):<6} {_fmt(row['images'], '4d')} "
                   f"{_fmt(row['trace_ratio'] and 100 * row['trace_ratio'], '7.1f')} "
-                  f"{_fmt(row['upload_failures'], '4d')} {_fmt(row['hover_share'] and 100 * row['hover_share'], '6.1f')} "
+                  f"{_fmt(row['upload_failures'], '4d')} "
+                  f"{_fmt(row['hover_share'] and 100 * row['hover_share'], '6.1f')} "
                   f"{'yes' if row['exited_by_itself'] else 'NO':>4} {_fmt(row['uploads'], '4d')} "
                   f"{_fmt(row['restarts_per_upload'], '6.2f')} {_fmt(row['leg_overhead_s'], '+7.3f')} "
                   f"{_fmt(row['leg_residual_s'], '+7.3f')} {row['wall_s']:>6.0f}", flush=True)

@@ -50,6 +50,9 @@ class Settings:
     takeoff_altitude_m: float
     auto_disarm_s: float
     """Disarm after this long armed on the ground without moving (0: never)."""
+    trigger_mode: float = 4.0
+    """PX4 TRIG_MODE: 0 (PX4's default) takes no images, DO_DIGICAM_CONTROL is only passed on to component 0;
+    4 (mission-based) fires the camera. The stand-in starts at 4, as a vehicle set up for this companion is."""
 
 
 Route = list[tuple[FloatArray, float]]

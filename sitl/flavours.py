@@ -160,9 +160,10 @@ ARDUPILOT = Flavour(
     # A fresh ArduPilot link carries HEARTBEAT and STATUSTEXT only until rates are requested.
     default_rates_hz={},
     params=(
-        Param("WPNAV_SPEED", "speed_m_s", 0.01),
-        Param("WPNAV_ACCEL", "acceleration_m_s2", 0.01),
-        Param("RTL_ALT", "rtl_altitude_m", 0.01),
+        # ArduCopter 4.8 names and units (the real V4.8.0-dev: WPNAV_SPEED in cm/s became WP_SPD in m/s, ...).
+        Param("WP_SPD", "speed_m_s", 1.0),
+        Param("WP_ACC", "acceleration_m_s2", 1.0),
+        Param("RTL_ALT_M", "rtl_altitude_m", 1.0),
         Param("LAND_SPEED", "land_speed_m_s", 0.01),
         Param("DISARM_DELAY", "auto_disarm_s", 1.0),
     ),
@@ -223,6 +224,7 @@ PX4 = Flavour(
         Param("MPC_LAND_SPEED", "land_speed_m_s", 1.0),
         Param("MIS_TAKEOFF_ALT", "takeoff_altitude_m", 1.0),
         Param("COM_DISARM_PRFLT", "auto_disarm_s", 1.0),
+        Param("TRIG_MODE", "trigger_mode", 1.0),
     ),
     flight_sw_version=_version(1, 15, 0),
     capabilities=_CAPABILITIES | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE

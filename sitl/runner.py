@@ -4,7 +4,7 @@
   NAV command run at the instant it completes (a DO_DIGICAM_CONTROL with param5 = 1, or an IMAGE_START_CAPTURE,
   fires the camera), and every item gets a MISSION_ITEM_REACHED. A waypoint's param1 is a hold time.
 - ArduPilot: item 0 is home; the mission is written live. After every write seen while flying a waypoint in
-  AUTO (one per simulation step that received items: a burst counts once), the current command restarts ("Auto
+  AUTO (once the writes pause for a simulation step: a burst counts once), the current command restarts ("Auto
   mission changed, restarted command") whatever was written, as the real ArduCopter V4.8.0-dev does (measured:
   an identical rewrite of the last item restarts it too); it cannot restart if the new mission is shorter than
   the current index: then the old target completes and the vehicle hovers in AUTO. MISSION_ITEM_REACHED comes
@@ -59,6 +59,7 @@ class MissionRunner:
         """Every MISSION_ITEM_REACHED sent, in order."""
         self._active_item: MissionItem | None = None
         self._watch_version = 0
+        self._step_version = 0
         self.waiting_for_start = False
         """ArduPilot: AUTO entered armed on the ground; the NAV_TAKEOFF waits for MISSION_START."""
         self._reached_repeats: list[int] = []
@@ -151,7 +152,7 @@ class MissionRunner:
                 if k != self.current:
                     self.current = k
                     self.send_current()
-                self._watch_version = self.store.version
+                self._watch_version = self._step_version = self.store.version
                 self._active_item = item
                 self._begin_nav(k, item, t_s)
                 return
@@ -233,7 +234,10 @@ class MissionRunner:
             ap.fly([], done, t_s)
 
     def _do_command(self, item: MissionItem, t_s: float) -> None:
-        if item.command == M.MAV_CMD_DO_DIGICAM_CONTROL and item.x == 1:
+        if item.command == M.MAV_CMD_DO_DIGICAM_CONTROL and self.ap.flavour.name == "px4" \
+                and self.ap.settings.trigger_mode == 0:
+            self.ap.command_to_components(M.MAV_CMD_DO_DIGICAM_CONTROL, t_s)  # TRIG_MODE 0: no camera here
+        elif item.command == M.MAV_CMD_DO_DIGICAM_CONTROL and item.x == 1:
             self.ap.capture(t_s)
         elif item.command == M.MAV_CMD_IMAGE_START_CAPTURE:
             self.ap.capture(t_s)
@@ -245,6 +249,11 @@ class MissionRunner:
         """ArduPilot's mission-change detector, as the real one behaves: any write seen while flying a waypoint
         in AUTO restarts the current command (once per step that received items)."""
         if self.ap.flavour.atomic_upload or not self.active or self._watch_version == self.store.version:
+            return
+        if self._step_version != self.store.version:
+            # Written in this step: a burst may go on in the next one (the real vehicle reads what has arrived in
+            # one pass of its receive loop, a burst on a fast link at once); decide once the writes pause.
+            self._step_version = self.store.version
             return
         self._watch_version = self.store.version
         if self._active_item is None or self._active_item.command != M.MAV_CMD_NAV_WAYPOINT:

@@ -20,6 +20,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -160,6 +161,8 @@ class Sitl:
         self.autopilot = Autopilot(self.flavour, config.home, settings, camera, self.faults, self.mav,
                                    self.mav.send, config.gps_fix_delay_s, epoch)
         self.streams = Streams(self.flavour, config.step_s)
+        self._home_sent = False
+        self._next_timesync_s = 0.0
         self.autopilot.silenced = self.streams.silenced
         self.dispatcher = Dispatcher(self.autopilot, self.streams)
         self._link: Link | None = None
@@ -304,8 +307,20 @@ class Sitl:
                 ap.send(msg)
 
         self.streams.due(t_s, emit)
+        if self.flavour.name == "ardupilot":
+            self._ardupilot_unrequested(t_s, emit)
         self._flush(t_s)
         self.steps += 1
+
+    def _ardupilot_unrequested(self, t_s: float, emit: Callable[[int], None]) -> None:
+        """What the real ArduCopter sends a client that asked for nothing, besides HEARTBEAT: HOME_POSITION once
+        its home is set, and its own TIMESYNC request every 10 s."""
+        if not self._home_sent and self.autopilot.gps_fix:
+            self._home_sent = True
+            emit(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+        if t_s >= self._next_timesync_s:
+            self._next_timesync_s = t_s + 10.0
+            self.autopilot.send(self.mav.timesync_encode(0, round(t_s * 1e9)))
 
     # -- inspection (any thread) -----------------------------------------------------------------------------
     def state(self) -> VehicleState:

@@ -54,3 +54,20 @@ def test_a_pilot_takeover_makes_the_companion_passive_and_silent(vehicle: Vehicl
     states = [(r["previous"], r["state"], r["reason"]) for r in result.log.of_kind("state")]
     assert any(p == "active" and s == "passive" and "pilot took over" in why for p, s, why in states), states
     assert result.sent_after_takeover() == []
+
+
+def test_a_dry_run_flies_against_the_vehicle_with_the_built_in_operator(vehicle: Vehicle, tmp_path: Path) -> None:
+    """``companion --sitl --connect URL --operator URL``: the dry-run mission against a vehicle the user runs."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "summary.json"
+    done = subprocess.run([sys.executable, "-m", "companion.cli", "--sitl", "--connect", vehicle.connection,
+                           "--operator", vehicle.operator, "--speedup", f"{vehicle.speedup:g}", "--seed", "2",
+                           "--quiet", "--log-dir", str(tmp_path / "logs"), "--summary-json", str(out)],
+                          capture_output=True, text=True, timeout=_timeout_s(vehicle))
+    assert done.returncode == 0, done.stderr[-2000:]
+    s = json.loads(out.read_text())
+    assert s["state"] == "done" and s["flavour"] == vehicle.flavour and s["upload_failures"] == 0
+    assert s["measurements"] >= 20 and s["final_roi_trace"] <= 0.15 * s["initial_roi_trace"]

@@ -25,10 +25,15 @@ def test_heartbeat_identity(make_sitl, flavour: str, autopilot: int, boot_mode: 
     assert hb.get_msgbuf()[0] == 0xFD  # MAVLink 2 framing
 
 
-def test_fresh_ardupilot_streams_only_heartbeat_and_statustext(make_sitl) -> None:
-    _, client = make_sitl(flavour="ardupilot")
-    kinds = {m.get_type() for m in client.collect(0.5)}
-    assert kinds <= {"HEARTBEAT", "STATUSTEXT"}
+def test_fresh_ardupilot_streams_only_what_the_real_one_does(make_sitl) -> None:
+    """The real ArduCopter to a client that asked for nothing: HEARTBEAT, STATUSTEXT, HOME_POSITION once its home
+    is set, and its own TIMESYNC requests (../shared/ardupilot/README.md)."""
+    _, client = make_sitl(flavour="ardupilot", speedup=10.0)
+    got = client.collect(1.5)
+    kinds = {m.get_type() for m in got}
+    assert kinds <= {"HEARTBEAT", "STATUSTEXT", "HOME_POSITION", "TIMESYNC"}
+    assert [m.get_type() for m in got].count("HOME_POSITION") == 1
+    assert all(m.tc1 == 0 for m in got if m.get_type() == "TIMESYNC")
 
 
 def test_fresh_px4_streams_its_defaults(make_sitl) -> None:
@@ -195,15 +200,15 @@ def test_clear_all_while_flying_the_mission(make_sitl, flavour: str, refused: bo
 
 def test_params_change_the_flight_model(make_sitl) -> None:
     sim, client = make_sitl(flavour="ardupilot")
-    client.mav.param_request_read_send(1, 1, b"WPNAV_SPEED", -1)
+    client.mav.param_request_read_send(1, 1, b"WP_SPD", -1)
     value = client.wait("PARAM_VALUE", 2.0)
-    assert value.param_id == "WPNAV_SPEED" and value.param_value == pytest.approx(200.0)
-    client.mav.param_set_send(1, 1, b"WPNAV_SPEED", 350.0, M.MAV_PARAM_TYPE_REAL32)
+    assert value.param_id == "WP_SPD" and value.param_value == pytest.approx(2.0)
+    client.mav.param_set_send(1, 1, b"WP_SPD", 3.5, M.MAV_PARAM_TYPE_REAL32)
     echoed = client.wait("PARAM_VALUE", 2.0)
-    assert echoed.param_value == pytest.approx(350.0) and sim.autopilot.settings.speed_m_s == pytest.approx(3.5)
+    assert echoed.param_value == pytest.approx(3.5) and sim.autopilot.settings.speed_m_s == pytest.approx(3.5)
     client.mav.param_request_list_send(1, 1)
     names = {m.param_id for m in client.collect(0.3) if m.get_type() == "PARAM_VALUE"}
-    assert {"WPNAV_SPEED", "WPNAV_ACCEL", "RTL_ALT"} <= names
+    assert {"WP_SPD", "WP_ACC", "RTL_ALT_M", "DISARM_DELAY"} <= names
 
 
 def test_garbage_bytes_do_not_stop_the_vehicle(make_sitl) -> None:

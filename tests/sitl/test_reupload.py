@@ -44,8 +44,9 @@ def test_ardupilot_restarts_the_command_at_the_current_index(make_sitl) -> None:
 
 def test_ardupilot_restarts_after_every_write_in_auto_even_beyond_the_window(make_sitl) -> None:
     """As the real ArduCopter V4.8.0-dev does (docs/real-autopilot.md): a write anywhere restarts the current
-    waypoint, once per write the vehicle sees (items sent one per request here: once per item); a restart to the
-    same target keeps the vehicle flying (no stop)."""
+    waypoint; a restart to the same target keeps the vehicle flying (no stop). (The real one restarts once per
+    pass of its receive loop that wrote items, so once per item of an item-by-item upload; the stand-in once per
+    pause in the writes: docs/sitl.md.)"""
     # Items: 0 home, 1 takeoff, 2 A, 3 cam, 4 B, 5 cam, 6 C, 7 cam, 8 D, 9 cam, 10 RTL; D (item 8) is four NAV
     # commands past B.
     d, d2 = (10.0, 10.0, 8.0), (5.0, 15.0, 8.0)
@@ -55,7 +56,7 @@ def test_ardupilot_restarts_after_every_write_in_auto_even_beyond_the_window(mak
     assert client.upload(survey("ardupilot", sim.config.home, [A, B, C, d2])) == M.MAV_MISSION_ACCEPTED
     assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == 4, mark) is not None
     restarted = [m for m in client.log[mark:] if m.get_type() == "STATUSTEXT" and "mission changed" in m.text]
-    assert len(restarted) >= 2  # the 11 items arrived over several steps
+    assert len(restarted) >= 1
     # The leg A → B was not broken off: B was reached when the cost model says, counted from A.
     leg_s = (sim.captures[1].time_usec - sim.captures[0].time_usec) / 1e6
     assert leg_s == pytest.approx(float(FlightModel().flight_time_s(math.dist(A, B))), abs=0.05)
