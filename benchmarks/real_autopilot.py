@@ -44,7 +44,8 @@ def _builtin(flavour: str, speedup: float) -> tuple[subprocess.Popen[str], str]:
     return proc, found.group(1)
 
 
-def one(kind: str, script: str | None, speedup: float, seed: int, work: Path) -> dict[str, Any]:
+def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
+        take_over_after_images: int | None = None) -> dict[str, Any]:
     from sitl.real import start
 
     proc = real = None
@@ -59,15 +60,30 @@ def one(kind: str, script: str | None, speedup: float, seed: int, work: Path) ->
     try:
         home = vehicle_home(connection, 120.0)
         test = FieldTest(connection, operator, work / "mission", home, seed=seed)
-        result = test.fly(timeout_s=150.0 * 3 / speedup + 240.0)
+        result = test.fly(timeout_s=150.0 * 3 / speedup + 240.0, take_over_after_images=take_over_after_images)
     finally:
         if proc is not None:
             proc.terminate()
             proc.wait(10)
         if real is not None:
             real.stop()
+    if take_over_after_images is not None:
+        from collections import Counter
+
+        states = [(r["previous"], r["state"], r["reason"]) for r in result.log.of_kind("state")]
+        return {"vehicle": kind, "speedup": speedup, "seed": seed, "took_over": result.took_over,
+                "passive": [s for s in states if s[0] == "active"],
+                "images_before": len(result.log.of_kind("measurement")),
+                "sent_after_switch": dict(Counter(result.companion_messages_after_takeover())),
+                "writes_or_commands_after_switch": result.sent_after_takeover()}
     s = result.summary
     log = result.log
+    if not s:
+        return {"vehicle": kind, "speedup": speedup, "seed": seed, "wall_s": round(time.monotonic() - t0, 1),
+                "state": "no end", "images": len(log.of_kind("measurement")) if log else None,
+                "trace_ratio": None, "upload_failures": None, "hover_share": None, "exited_by_itself": False,
+                "uploads": None, "restarts_per_upload": None, "leg_overhead_s": None, "leg_residual_s": None,
+                "states": [(r["previous"], r["state"], r["reason"]) for r in log.of_kind("state")] if log else []}
     start_s = log.of_kind("budget_start")[0]["budget_start_s"] if log and log.of_kind("budget_start") else None
     in_flight = [r for r in (log.of_kind("upload") if log else []) if r["ok"] and start_s is not None
                  and r["autopilot_time_s"] > start_s]
@@ -101,6 +117,10 @@ def main() -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--only", nargs="*", help="vehicle@speedup pairs to run, e.g. ardupilot@10 builtin-px4@10")
     p.add_argument("--json", help="write all rows here")
+    p.add_argument("--keep", help="keep each mission's folder (config, mission log, .tlog) under this directory")
+    p.add_argument("--takeover", action="store_true",
+                   help="instead: a pilot takeover (LOITER) after 3 images on each vehicle; print what the companion "
+                        "sent after the mode switch (from its .tlog)")
     args = p.parse_args()
     plan = [("ardupilot", 1.0), ("ardupilot", 10.0), ("px4", 1.0), ("px4", 4.0),
             ("builtin-ardupilot", 10.0), ("builtin-px4", 10.0)]
@@ -108,6 +128,16 @@ def main() -> int:
         plan = [(k, s) for k, s in plan if f"{k}@{s:g}" in args.only]
     scripts = {"ardupilot": args.ardupilot, "px4": args.px4}
     rows: list[dict[str, Any]] = []
+    if args.takeover:
+        for kind, speedup in plan:
+            if kind.startswith("builtin-") or scripts[kind]:
+                with tempfile.TemporaryDirectory(prefix=f"takeover-{kind}-") as tmp:
+                    row = one(kind, scripts.get(kind), speedup, args.seeds[0], Path(tmp), take_over_after_images=3)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
+        return 0
     header = (f"{'vehicle':<18} {'x':>3} {'seed':>4} {'state':<6} {'img':>4} {'trace%':>7} {'fail':>4} {'hover%':>6} "
               f"{'exit':>4} {'upl':>4} {'rst/up':>6} {'over_s':>7} {'resid_s':>7} {'wall':>6}")
     print(header, flush=True)
@@ -115,8 +145,12 @@ def main() -> int:
         if not kind.startswith("builtin-") and not scripts[kind]:
             continue
         for seed in args.seeds:
-            with tempfile.TemporaryDirectory(prefix=f"bench-{kind}-") as tmp:
-                row = one(kind, scripts.get(kind), speedup, seed, Path(tmp))
+            if args.keep:
+                work = Path(args.keep) / f"{kind}-x{speedup:g}-seed{seed}"
+                row = one(kind, scripts.get(kind), speedup, seed, work)
+            else:
+                with tempfile.TemporaryDirectory(prefix=f"bench-{kind}-") as tmp:
+                    row = one(kind, scripts.get(kind), speedup, seed, Path(tmp))
             rows.append(row)
             print(f"{kind:<18} {speedup:>3g} {seed:>4} {str(row['state']):<6} {_fmt(row['images'], '4d')} "
                   f"{_fmt(row['trace_ratio'] and 100 * row['trace_ratio'], '7.1f')} "

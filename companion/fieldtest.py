@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,9 +74,11 @@ class FieldTest:
         return config
 
     # ------------------------------------------------------------------------------------------------------
-    def fly(self, *, timeout_s: float, take_over_after_images: int | None = None) -> FieldTestResult:
+    def fly(self, *, timeout_s: float, take_over_after_images: int | None = None,
+            during: Callable[[Any], None] | None = None) -> FieldTestResult:
         """Run the mission: the companion until it exits (``--until-done``) or, after a takeover, until it has
-        gone passive; the operator starts the mission once the first upload landed."""
+        gone passive; the operator starts the mission once the first upload landed. ``during(log)`` is called
+        with the mission log as read every 0.2 s (a test freezes the vehicle there)."""
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         stderr = open(self.work_dir / "companion.stderr", "w")  # noqa: SIM115 - closed below
         proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--config", str(self.config_path),
@@ -97,6 +100,8 @@ class FieldTest:
                 if not started and operator.profile is not None and any(r["ok"] for r in log.of_kind("upload")):
                     operator.start_mission()
                     started = True
+                if during is not None:
+                    during(log)
                 images = len(log.of_kind("measurement"))
                 if take_over_after_images is not None and not took_over and images >= take_over_after_images:
                     operator.take_over()
@@ -164,6 +169,10 @@ class FieldTestResult:
     def sent_after_takeover(self) -> list[str]:
         """Mission writes and commands the companion sent after the first vehicle HEARTBEAT in the pilot's mode
         (the .tlog holds both directions, in order)."""
+        return [kind for kind in self.companion_messages_after_takeover() if kind in _SENT_AFTER_TAKEOVER]
+
+    def companion_messages_after_takeover(self) -> list[str]:
+        """Every message type the companion sent after the first vehicle HEARTBEAT in the pilot's mode."""
         from pymavlink import mavutil
 
         from companion.profiles import profile_for
@@ -179,7 +188,7 @@ class FieldTestResult:
                 if profile is not None and bool(m.base_mode & 128) and \
                         profile.mode_name(int(m.custom_mode)) in ("LOITER", "POSCTL"):
                     switched = True
-            elif switched and m.get_srcComponent() == COMPANION_COMPONENT and kind in _SENT_AFTER_TAKEOVER:
+            elif switched and m.get_srcComponent() == COMPANION_COMPONENT:
                 sent.append(kind)
         assert switched, "the .tlog has no HEARTBEAT in the pilot's mode"
         return sent

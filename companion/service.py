@@ -145,6 +145,7 @@ class Service:
         self._switch_mode_pending = False
         self._upload_wanted = False
         self._at_end_item = False
+        self._end_seen_seq: int | None = None
         """The vehicle was last seen (armed, in the hand-over mode) at its mission's end-action item."""
         self._plan_for = 0
         self._pending_captures: list[tuple[Capture, float]] = []
@@ -634,8 +635,14 @@ class Service:
             self._go_passive(why)
             return
         on_board = self._my_mission(self.record.uploaded_waypoints)
-        self._at_end_item = on_board is not None and v.mission_current is not None and \
+        at_end = on_board is not None and v.mission_current is not None and \
             v.mission_current >= on_board.end_seq(self.profile)
+        if at_end:
+            self._end_seen_seq = v.mission_current
+        # Sticky until the vehicle reports another item: an upload that lands after the vehicle began its end
+        # action moves the end item further on, but the vehicle is still flying the old one (ArduCopter does not
+        # leave an RTL item for a write; measured on the real firmware).
+        self._at_end_item = at_end or (self._end_seen_seq is not None and v.mission_current == self._end_seen_seq)
         mission = self._my_mission()
         if r.budget_start_s is None and mission is not None:
             if mission.takeoff_m is None or (v.mission_current is not None
@@ -968,10 +975,8 @@ class Service:
         """The correction for the legs still ahead: into each queued waypoint, and the one being planned (at the
         mean length of the legs flown so far, or of the queued ones)."""
         r = self.record
-        k = self._flying_to()
-        ends = r.waypoints[k:]
-        starts = ([r.waypoints[k - 1]] if k >= 1 else []) + r.waypoints[k:-1]
-        lengths = [math.dist(a, b) for a, b in zip(starts, ends[len(ends) - len(starts):], strict=True)]
+        wp = r.waypoints
+        lengths = [math.dist(wp[j - 1], wp[j]) for j in range(max(self._flying_to(), 1), len(wp))]
         flown = r.leg_distance_sum_m / r.legs_timed if r.legs_timed else None
         typical = flown if flown is not None else (sum(lengths) / len(lengths) if lengths else 0.0)
         return sum(self._leg_charge_s(d) for d in lengths) + self._leg_charge_s(typical)

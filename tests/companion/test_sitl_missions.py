@@ -94,7 +94,8 @@ def test_a_lost_handover_download_is_tried_again(tmp_path) -> None:
     phase = {"n": 0}
 
     def during(service, sim, operator) -> None:
-        if phase["n"] == 0 and service.state == "passive" and service._flying() \
+        # The hand-over check: armed in AUTO (ArduPilot waits on the ground for MISSION_START, so it may run there).
+        if phase["n"] == 0 and service.state == "passive" and service.vehicle.armed \
                 and isinstance(service._transfer, MissionDownload):
             sim.faults.set_packet_loss(100.0)  # this download is lost for good
             phase["n"] = 1
