@@ -16,6 +16,8 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import math
+import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +30,13 @@ from mapping import GeoFrame, Grid, load_raster
 from planning.config import ConfigError, check_fields, from_mapping, setting, to_mapping
 from planning.planner import available_planners, make_planner, planner_config
 from planning.problem import PlanningProblem, ProblemConfig
+
+CONNECTION_FORMS = ("DEVICE:BAUD", "DEVICE,BAUD", "udpin:HOST:PORT", "udpout:HOST:PORT", "udp:HOST:PORT",
+                    "tcp:HOST:PORT", "tcpin:HOST:PORT")
+"""The accepted ``link.connection`` forms (``DEVICE`` an absolute path such as ``/dev/ttyAMA0``, ``PORT``
+1-65535)."""
+_NETWORK = re.compile(r"(udpin|udpout|udp|tcp|tcpin):([^:\s]+):(\d+)")
+_SERIAL = re.compile(r"(/\S+)[:,](\d+)")
 
 COVARIANCE_COPIES = 4
 """Dense ``N × N`` float64 arrays alive at once in the worst case: the belief, the planner's predicted copy, the
@@ -69,8 +78,24 @@ class LinkConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
-        if not self.connection.strip():
-            raise ConfigError("connection", "must be a pymavlink connection string, got ''")
+        why = connection_problem(self.connection)
+        if why is not None:
+            raise ConfigError("connection", f"{why}, got {self.connection!r}; accepted: {', '.join(CONNECTION_FORMS)}")
+
+
+def connection_problem(connection: str) -> str | None:
+    """Why ``connection`` is not one of :data:`CONNECTION_FORMS`, or ``None``.
+
+    pymavlink takes almost any string as a serial device, so a typo (``foo``, ``udp:14550``) would only show as
+    a link that never comes up; parsing it here makes it a one-line error at start instead.
+    """
+    network, serial = _NETWORK.fullmatch(connection), _SERIAL.fullmatch(connection)
+    if network is not None:
+        port = int(network.group(3))
+        return None if 1 <= port <= 65535 else f"has port {port}, which must be 1-65535"
+    if serial is not None:
+        return None if int(serial.group(2)) > 0 else "has baud rate 0"
+    return "is not a connection string"
 
 
 @dataclass(frozen=True)
@@ -254,6 +279,21 @@ class SensingConfig:
         if self.source == "frames" and not self.frames_dir:
             raise ConfigError("frames_dir", "is required when source is 'frames'")
 
+    def unused_keys(self) -> list[str]:
+        """Keys set (to other than their defaults) that the chosen ``source`` does not read.
+
+        A warning, not an error: switching ``source`` back and forth in a file that keeps both sets of keys is
+        normal, but a key that silently does nothing (a ``field`` with ``source: frames``) is worth a line.
+        """
+        default = SensingConfig()
+        return [name for name in _SOURCE_KEYS if self.source not in _SOURCE_KEYS[name]
+                and getattr(self, name) != getattr(default, name)]
+
+
+_SOURCE_KEYS = {"field": ("simulated",), "field_seed": ("simulated",), "noise_seed": ("simulated",),
+                "frames_dir": ("frames",), "frame_timeout_s": ("frames",)}
+"""The ``sensing`` keys that apply to one source only, and which."""
+
 
 @dataclass(frozen=True)
 class LogConfig:
@@ -329,6 +369,24 @@ def _check_file(key: str, path: str | None, what: str) -> None:
         raise ConfigError(key, f"names {what} {path!r}, which cannot be read ({exc.strerror})") from None
 
 
+def _check_dir(key: str, path: str, what: str) -> None:
+    p = Path(path)
+    if not p.is_dir():
+        which = "is not a directory" if p.exists() else "does not exist"
+        raise ConfigError(key, f"names {what} {path!r}, which {which}; accepted: an existing, readable directory")
+    if not os.access(p, os.R_OK | os.X_OK):
+        raise ConfigError(key, f"names {what} {path!r}, which cannot be read; accepted: an existing, readable "
+                               f"directory")
+
+
+def config_warnings(config: CompanionConfig) -> list[str]:
+    """One line per key that is valid but has no effect (``check-config`` and ``companion run`` print them)."""
+    s = config.sensing
+    return [f"config: warning: sensing.{key} = {getattr(s, key)!r} has no effect with sensing.source "
+            f"{s.source!r} (it applies to {' / '.join(repr(x) for x in _SOURCE_KEYS[key])}); ignored"
+            for key in s.unused_keys()]
+
+
 def _planner_key(exc: ConfigError, name: str) -> ConfigError:
     """Planner errors under the keys of this file (``planner.name``, ``planner.settings.<key>``)."""
     if exc.key == "planner":
@@ -392,8 +450,11 @@ def config_from_mapping(data: Mapping[str, Any] | None, check_files: bool = True
     planner_name = config.planner.name
     if check_files:
         _check_file("link.signing_key_file", config.link.signing_key_file, "a key file")
-        _check_file("sensing.field", config.sensing.field, "a raster file")
-        if config.sensing.field is not None:
+        if config.sensing.source == "frames":
+            assert config.sensing.frames_dir is not None
+            _check_dir("sensing.frames_dir", config.sensing.frames_dir, "the frames directory")
+        elif config.sensing.field is not None:
+            _check_file("sensing.field", config.sensing.field, "a raster file")
             try:
                 load_raster(config.sensing.field, grid)
             except ValueError as exc:

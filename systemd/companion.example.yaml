@@ -4,8 +4,9 @@
 # Times are seconds, distances metres, altitudes above home.
 
 link:                             # the MAVLink connection to the autopilot
-  connection: /dev/ttyAMA0:921600 # serial DEVICE:BAUD, or udpin:HOST:PORT / udpout:HOST:PORT / tcp:HOST:PORT / tcpin:HOST:PORT
-                                  # (e.g. udpin:0.0.0.0:14540 behind mavlink-router)
+  connection: /dev/ttyAMA0:921600 # serial DEVICE:BAUD or DEVICE,BAUD (DEVICE an absolute path), or udpin:HOST:PORT /
+                                  # udpout:HOST:PORT / udp:HOST:PORT / tcp:HOST:PORT / tcpin:HOST:PORT, PORT 1-65535
+                                  # (e.g. udpin:0.0.0.0:14540 behind mavlink-router); anything else is an error
   system_id: null                 # null = the vehicle's own system id (what an onboard computer should use)
   component_id: 191               # MAV_COMP_ID_ONBOARD_COMPUTER
   heartbeat_timeout_s: 3.0        # commands need an autopilot HEARTBEAT at most this old; silence this long = link lost
@@ -79,12 +80,14 @@ handover:                         # the companion is passive until the operator 
   preflight_upload: true          # upload the first mission while disarmed on the ground, for the operator to start
   airborne_altitude_m: 1.0        # airborne per EXTENDED_SYS_STATE, or (without it) above this height
 
-sensing:
+sensing:                          # a key marked frames: / simulated: only applies to that source; set to other than its
+                                  # default with the other source, it is ignored with a warning (check-config, run)
   source: frames                  # frames: images a camera driver writes to frames_dir; simulated: a ground-truth field
   field: null                     # simulated: ground-truth raster (.npy, grayscale .png, GeoTIFF); null = random field
   field_seed: 0                   # simulated: seed of the random field
   noise_seed: 1                   # simulated: seed of the measurement noise
-  frames_dir: /var/lib/companion/frames  # frames: the camera driver's output (IMG_*.json + pixels; docs/companion.md)
+  frames_dir: /var/lib/companion/frames  # frames: the camera driver's output (IMG_*.json + pixels; docs/companion.md);
+                                  # must be an existing, readable directory
   frame_timeout_s: 5.0            # frames: wait this long for a frame after its capture message
 
 log:

@@ -1,7 +1,7 @@
 """``companion check-config FILE``: validate a service config and explain what it will do.
 
-Exit status 0 when the file is valid (a short explanation is printed), 2 with a one-line error naming the key
-otherwise.
+Exit status 0 when the file is valid (a short explanation is printed, and a warning line on stderr for each key
+that has no effect), 2 with a one-line error naming the key otherwise.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def explain(config: CompanionConfig) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.config import load_config
+    from companion.config import config_warnings, load_config
     from planning.config import ConfigError
 
     try:
@@ -52,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 2
+    for warning in config_warnings(config):
+        print(warning, file=sys.stderr)
     print(f"{args.file}: valid")
     for line in explain(config):
         print(f"  {line}")

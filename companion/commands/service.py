@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.config import load_config
+    from companion.config import config_warnings, load_config
     from companion.sensing import FramesSource, SimulatedSource
     from companion.service import Service
     from planning.config import ConfigError
@@ -32,6 +32,8 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 2
+    for warning in config_warnings(config):
+        print(warning, file=sys.stderr)
     s = config.sensing
     grid, camera = config.area.grid, config.problem.camera
     source: SimulatedSource | FramesSource

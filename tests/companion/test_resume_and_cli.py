@@ -118,6 +118,12 @@ AREA = {"origin_lat_deg": 47.39, "origin_lon_deg": 8.54}
      "planner.settings.model", "does not exist"),
     ({"area": AREA, "link": {"signing_key_file": "/nonexistent/key"}}, "link.signing_key_file", "does not exist"),
     ({"area": AREA, "handover": {"mode": "GUIDED"}}, "handover.mode", "must be a mode"),
+    ({"area": AREA, "sensing": {"source": "frames", "frames_dir": "/nonexistent/frames"}}, "sensing.frames_dir",
+     "'/nonexistent/frames', which does not exist; accepted: an existing, readable directory"),
+    ({"area": AREA, "link": {"connection": "foo"}}, "link.connection",
+     "is not a connection string, got 'foo'; accepted: DEVICE:BAUD, DEVICE,BAUD, udpin:HOST:PORT"),
+    ({"area": AREA, "link": {"connection": "udpin:0.0.0.0:70000"}}, "link.connection",
+     "has port 70000, which must be 1-65535"),
 ])
 def test_bad_configs_exit_2_with_one_line_naming_the_key(tmp_path, config, key, words) -> None:
     result = _check(tmp_path, config)
@@ -127,9 +133,15 @@ def test_bad_configs_exit_2_with_one_line_naming_the_key(tmp_path, config, key, 
 
 
 def test_check_config_accepts_the_example_and_explains_it(tmp_path) -> None:
-    example = Path(__file__).resolve().parents[2] / "systemd" / "companion.example.yaml"
+    shipped = Path(__file__).resolve().parents[2] / "systemd" / "companion.example.yaml"
+    text = shipped.read_text()
+    assert "frames_dir: /var/lib/companion/frames" in text
+    example = tmp_path / "example.yaml"  # the example as installed: its frames directory exists
+    (tmp_path / "frames").mkdir()
+    example.write_text(text.replace("/var/lib/companion/frames", str(tmp_path / "frames")))
     result = subprocess.run([*COMMAND, "check-config", str(example)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
+    assert result.stderr == ""  # no warnings: every key set applies to its source
     assert "valid" in result.stdout and "planner:" in result.stdout and "RTL" in result.stdout
     bad_yaml = tmp_path / "broken.yaml"
     bad_yaml.write_text("area: [1, 2\n")
