@@ -55,6 +55,13 @@ class LinkConfig:
     computer)."""
     component_id: int = setting(191, ge=1, le=255)
     """The companion's component id; 191 = ``MAV_COMP_ID_ONBOARD_COMPUTER``."""
+    vehicle_system_id: int | None = setting(None, ge=1, le=255)
+    """The system id of the vehicle to fly; ``null``: the only autopilot heard for ``heartbeat_timeout_s`` (with
+    two on the link, e.g. behind a shared mavlink-router, the companion names both and waits for this key).
+    Nothing from another system changes what the companion does."""
+    gcs_system_ids: tuple[int, ...] = setting((), ge=1, le=255)
+    """The ground stations whose MAV_CMD_USER_1 hands the vehicle over; empty: any system whose HEARTBEAT says
+    MAV_TYPE_GCS (never another vehicle)."""
     heartbeat_timeout_s: float = setting(3.0, gt=0.0)
     """The autopilot counts as lost when its HEARTBEAT is older than this, seconds."""
     position_rate_hz: float = setting(10.0, gt=0.0, le=50.0)
@@ -272,7 +279,8 @@ class SensingConfig:
     frames_dir: str | None = None
     """``frames``: the directory the camera driver writes frames and their metadata into."""
     frame_timeout_s: float = setting(5.0, gt=0.0)
-    """``frames``: wait this long for a frame after its capture message, seconds."""
+    """Wait this long for a frame after its capture message (``frames``), or for a late image after the last
+    waypoint, seconds."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -291,8 +299,9 @@ class SensingConfig:
 
 
 _SOURCE_KEYS = {"field": ("simulated",), "field_seed": ("simulated",), "noise_seed": ("simulated",),
-                "frames_dir": ("frames",), "frame_timeout_s": ("frames",)}
-"""The ``sensing`` keys that apply to one source only, and which."""
+                "frames_dir": ("frames",)}
+"""The ``sensing`` keys that apply to one source only, and which (``frame_timeout_s`` applies to both: it is also
+how long the service waits for a late image after the last waypoint)."""
 
 
 @dataclass(frozen=True)

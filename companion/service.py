@@ -96,7 +96,8 @@ class Service:
         self.planner_name = config.planner.name
         self.planner = PlannerHost(self.planner_name, config.problem, config.planner.settings,
                                    config.planner.isolation)
-        self.vehicle = VehicleState()
+        self.vehicle = VehicleState(config.link.vehicle_system_id, config.link.gcs_system_ids,
+                                    config.link.heartbeat_timeout_s)
         self.clock_map = ClockMap()
         self.state = "connecting"
         self.stop_reason: str | None = None
@@ -278,6 +279,12 @@ class Service:
         kind = msg.get_type()
         was_known, reboots = self.vehicle.known, self.vehicle.reboots
         capture = self.vehicle.handle(msg, now)
+        for notice in self.vehicle.pop_notices():
+            self._event(notice.kind, **notice.payload)
+            if notice.text is not None:
+                self.announce(notice.text, "warning")
+        if self.vehicle.rejected:
+            return
         if not was_known and self.vehicle.known:
             self._vehicle_found()
         if self.vehicle.reboots != reboots:
@@ -304,7 +311,11 @@ class Service:
         assert v.system_id is not None
         if self.config.link.system_id is None:
             self.link.set_system_id(v.system_id)
-        self._event("vehicle", autopilot=self.profile.name, system_id=v.system_id, component_id=v.component_id)
+        self._event("vehicle", autopilot=self.profile.name, system_id=v.system_id, component_id=v.component_id,
+                    type=v.type_name)
+        if not v.multicopter:
+            self._event("vehicle_type_refused", type=v.type_name, reason="not a multicopter: staying passive")
+            self.announce(f"{v.type_name} is not a multicopter: passive", "warning")
 
     def _timesync(self, msg: Any, now: float) -> None:
         if not self.vehicle.is_autopilot(msg):
@@ -321,7 +332,10 @@ class Service:
         if msg.command != MAV_CMD_USER_1 or msg.target_system not in (0, self.link.system_id) or \
                 msg.target_component not in (0, self.config.link.component_id):
             return
-        accepted = self.state == "passive" and int(msg.param1) == 1 and \
+        if not self.vehicle.may_command(msg):
+            self.vehicle.dropped["MAV_CMD_USER_1 not from a ground station"] += 1
+            return
+        accepted = self.state == "passive" and int(msg.param1) == 1 and self.vehicle.multicopter and \
             self.config.handover.trigger in ("user_command", "either")
         self.link.send(self.link.mav.command_ack_encode(MAV_CMD_USER_1, 0 if accepted else 1))
         if accepted:
@@ -348,7 +362,8 @@ class Service:
         if interval is not None and now >= self._next_watchdog_s:
             self._next_watchdog_s = now + interval
             self.notifier.watchdog()
-        if self._status_queue and now >= self._next_status_s and self.vehicle.known and self.link.is_open:
+        if self._status_queue and now >= self._next_status_s and self.link.is_open and \
+                (self.vehicle.known or len(self.vehicle.candidates) > 1):  # (or saying which vehicle to fly)
             severity, text = self._status_queue.popleft()
             self._next_status_s = now + 1.0 / _STATUS_PER_S
             self.link.send(self.link.mav.statustext_encode(severity, text[:50].encode()))
@@ -511,8 +526,8 @@ class Service:
     # --- passive -----------------------------------------------------------------------------------------------
     def _passive(self) -> None:
         v, h, r = self.vehicle, self.config.handover, self.record
-        if self._transfer is not None or self.planner.busy:
-            return
+        if self._transfer is not None or self.planner.busy or not v.multicopter:
+            return  # (not a multicopter: the companion only watches)
         # Armed in the hand-over mode, the vehicle is starting the mission (ArduPilot AUTO climbs through the
         # NAV_TAKEOFF, PX4 arms in AUTO.MISSION): check it now, not once airborne, so a download slowed by a lossy
         # link does not make the first waypoints fly, and their images go unused, while the companion is passive.
@@ -710,6 +725,8 @@ class Service:
 
     def _gate(self, positions: list[Position]) -> str | None:
         v, now = self.vehicle, self.clock()
+        if not v.multicopter:
+            return f"vehicle type {v.type_name} is not a multicopter"
         if self.state == "passive":
             return preflight_gate(v, now, heartbeat_timeout_s=self.config.link.heartbeat_timeout_s,
                                   link_open=self.link.is_open, positions_m=positions, area=self.area,
@@ -1091,6 +1108,7 @@ class Service:
             "leg_overhead_s": round(r.leg_overhead_s, 3),
             "leg_residual_s": round(r.leg_residual_s, 3),
             "legs_timed": r.legs_timed,
+            "dropped_inputs": dict(self.vehicle.dropped),
             "state": self.state,
             "log_dir": str(self.log_dir),
         }

@@ -9,22 +9,67 @@ time, no pose) all become one :class:`Capture` ``(image index, capture time in a
 pose)``. Unix times are mapped to boot time with ``SYSTEM_TIME``; a capture without a pose gets one interpolated
 linearly in time from the GLOBAL_POSITION_INT history. PX4 sends TRIGGER and IMAGE_CAPTURED for the same image:
 captures are de-duplicated by image index, the one with a measured pose wins.
+
+Which autopilot: ``link.vehicle_system_id`` names it; ``null`` binds to the only one heard once it has been
+the only one for ``link.heartbeat_timeout_s`` (any other autopilot on the link would have sent its HEARTBEAT by
+then), so that a second vehicle whose HEARTBEAT happens to arrive first is not taken for this one. With ``null``
+and two heard before that, it binds to neither and waits (a :class:`Notice` says so, naming both ids and
+the key). Once bound, nothing from any other system changes this state. Commands to the companion
+(``MAV_CMD_USER_1``) are taken from ground stations only: systems whose HEARTBEAT says ``MAV_TYPE_GCS``, or the
+systems in ``link.gcs_system_ids`` when it is set.
+
+Inputs are checked at the edge (:meth:`VehicleState.handle`): a message from the vehicle with a non-finite or
+out-of-range field it uses (latitude beyond ±90°, an altitude of 1e30, a NaN yaw, a ``time_boot_ms`` far ahead
+of the vehicle's clock, ...) is dropped whole and counted per reason in :attr:`VehicleState.dropped`, so no
+such value reaches the map, the clock or a waypoint (a corrupted frame that still passes the CRC, or a buggy
+driver, must not put a NaN in the map).
 """
 
 from __future__ import annotations
 
 import bisect
 import math
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.profiles import MAV_MODE_FLAG_SAFETY_ARMED, AutopilotProfile, profile_for
 
 MAV_LANDED_STATE_UNDEFINED = 0
 MAV_LANDED_STATE_ON_GROUND = 1
+MULTICOPTER_TYPES = frozenset({mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_TYPE_COAXIAL, mavlink.MAV_TYPE_HELICOPTER,
+                               mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_TYPE_OCTOROTOR, mavlink.MAV_TYPE_TRICOPTER,
+                               mavlink.MAV_TYPE_DODECAROTOR})
+"""The vehicle types the companion flies: its missions, modes and flight model are a multicopter's (ArduPlane
+and ArduRover also report ``MAV_AUTOPILOT_ARDUPILOTMEGA``, and RTL = 6 is FBWB on a plane)."""
+_NOT_AUTOPILOTS = frozenset({mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GIMBAL,
+                             mavlink.MAV_TYPE_ADSB})
 _UNIX_EPOCH_MIN_US = 10**15  # anything later than 2001-09 is a Unix time, not time since boot
+_UNIX_MAX_US = 4 * 10**15  # 2096: a later Unix time is junk
 _HISTORY_S = 120.0
+_MAX_ALT_M = 1e5
+"""Altitudes (above home or MSL) beyond ±100 km are junk, metres."""
+_CLOCK_AHEAD_S = 30.0
+_CLOCK_RATE = 100.0
+"""An autopilot time more than ``_CLOCK_AHEAD_S`` + ``_CLOCK_RATE`` × (local seconds since the vehicle was last
+heard) ahead of its clock is junk: its clock runs at most this much faster than ours (a sped-up simulator)."""
+_FIELDS: dict[str, tuple[tuple[str, float, float], ...]] = {
+    "GLOBAL_POSITION_INT": (("lat", 1e-7, 90.0), ("lon", 1e-7, 180.0), ("alt", 1e-3, _MAX_ALT_M),
+                            ("relative_alt", 1e-3, _MAX_ALT_M)),
+    "HOME_POSITION": (("latitude", 1e-7, 90.0), ("longitude", 1e-7, 180.0), ("altitude", 1e-3, _MAX_ALT_M)),
+    "CAMERA_FEEDBACK": (("lat", 1e-7, 90.0), ("lng", 1e-7, 180.0), ("alt_rel", 1.0, _MAX_ALT_M),
+                        ("yaw", 1.0, 360.0)),
+    "CAMERA_IMAGE_CAPTURED": (("lat", 1e-7, 90.0), ("lon", 1e-7, 180.0), ("relative_alt", 1e-3, _MAX_ALT_M)),
+    "CAMERA_TRIGGER": (("time_usec", 1e-6, _UNIX_MAX_US / 1e6), ("seq", 1.0, 2.0**32)),
+    "SYSTEM_TIME": (("time_unix_usec", 1e-6, _UNIX_MAX_US / 1e6),),
+    "TIMESYNC": (("tc1", 1e-9, 2.0**63 / 1e9), ("ts1", 1e-9, 2.0**63 / 1e9)),
+    "MISSION_CURRENT": (("seq", 1.0, 65535.0),),
+}
+"""The fields the companion uses, per message: ``(name, scale to SI, largest magnitude)``; a value must be finite
+and its scaled magnitude at most that. Time stamps and sequence numbers must also be ≥ 0."""
+_UNSIGNED = frozenset({"time_usec", "seq", "time_unix_usec", "tc1", "ts1"})
 
 
 @dataclass(frozen=True)
@@ -34,6 +79,15 @@ class PositionFix:
     lat_deg: float
     lon_deg: float
     relative_alt_m: float
+
+
+@dataclass(frozen=True)
+class Notice:
+    """Something about the link the service logs (``kind``, ``payload``) and, with ``text``, announces."""
+
+    kind: str
+    payload: dict[str, Any]
+    text: str | None = None
 
 
 @dataclass(frozen=True)
@@ -56,10 +110,19 @@ class Capture:
 class VehicleState:
     """The autopilot's state as last reported."""
 
-    def __init__(self) -> None:
+    def __init__(self, vehicle_system_id: int | None = None, gcs_system_ids: tuple[int, ...] = (),
+                 bind_after_s: float = 3.0) -> None:
+        self.vehicle_system_id = vehicle_system_id
+        """``link.vehicle_system_id``: the only system this state binds to; ``None``: the only autopilot heard."""
+        self.bind_after_s = bind_after_s
+        """``vehicle_system_id`` null: bind once an autopilot has been the only one heard this long (local s)."""
+        self.gcs_system_ids = frozenset(gcs_system_ids)
+        """``link.gcs_system_ids``: the systems commands are taken from; empty: any ground station heard."""
         self.system_id: int | None = None
         self.component_id: int | None = None
         self.profile: AutopilotProfile | None = None
+        self.mav_type: int | None = None
+        """The vehicle's ``MAV_TYPE``, from its HEARTBEAT."""
         self.heartbeat_local_s: float | None = None
         """Local monotonic time of the last autopilot HEARTBEAT."""
         self.heard_local_s: float | None = None
@@ -79,11 +142,32 @@ class VehicleState:
         self._fixes: deque[PositionFix] = deque()
         self._captured: dict[int, Capture] = {}
         self.reboots = 0
+        self.candidates: dict[int, float] = {}
+        """Unbound (``vehicle_system_id`` null): autopilot system id → local time of its first HEARTBEAT."""
+        self.others: dict[int, int] = {}
+        """Autopilots heard that are not the vehicle: system id → ``MAV_TYPE``."""
+        self.ground_stations: set[int] = set()
+        """Systems whose HEARTBEAT says ``MAV_TYPE_GCS``."""
+        self.dropped: Counter[str] = Counter()
+        """Messages from the vehicle dropped at the edge, per reason (``"GLOBAL_POSITION_INT.lat out of range"``)."""
+        self.rejected = False
+        """The last message given to :meth:`handle` was dropped at the edge."""
+        self._notices: list[Notice] = []
 
     # --- derived -------------------------------------------------------------------------------------------------
     @property
     def known(self) -> bool:
         return self.profile is not None
+
+    @property
+    def multicopter(self) -> bool:
+        return self.mav_type in MULTICOPTER_TYPES
+
+    @property
+    def type_name(self) -> str:
+        """The vehicle's ``MAV_TYPE`` as pymavlink names it (``QUADROTOR``, ``FIXED_WING``), or ``unknown``."""
+        entry = mavlink.enums["MAV_TYPE"].get(self.mav_type) if self.mav_type is not None else None
+        return entry.name.removeprefix("MAV_TYPE_") if entry is not None else "unknown"
 
     @property
     def mode(self) -> str | None:
@@ -134,13 +218,34 @@ class VehicleState:
             return False
         return bool(msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == self.component_id)
 
+    def may_command(self, msg: Any) -> bool:
+        """Whether a command to the companion (``MAV_CMD_USER_1``) from ``msg``'s sender is taken: a ground station
+        (``link.gcs_system_ids`` when set, else any system heard as ``MAV_TYPE_GCS``), never another vehicle."""
+        source = msg.get_srcSystem()
+        return source in self.gcs_system_ids if self.gcs_system_ids else source in self.ground_stations
+
+    def pop_notices(self) -> list[Notice]:
+        """What happened on the link since the last call that the service should log (and maybe announce)."""
+        notices, self._notices = self._notices, []
+        return notices
+
     def handle(self, msg: Any, local_now_s: float) -> Capture | None:
-        """Update from one message; returns a new :class:`Capture` when the message reports one."""
+        """Update from one message; returns a new :class:`Capture` when the message reports one.
+
+        :attr:`rejected` says whether the message was dropped at the edge (the service then ignores it too)."""
+        self.rejected = False
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             self._heartbeat(msg, local_now_s)
             return None
         if not self.is_autopilot(msg):
+            return None
+        reason = self._drop_reason(msg, kind, local_now_s)
+        if reason is not None:
+            self.rejected = True
+            self.dropped[reason] += 1
+            if self.dropped[reason] == 1:
+                self._notices.append(Notice("input_dropped", {"reason": reason, "dropped": dict(self.dropped)}))
             return None
         self.heard_local_s = local_now_s
         boot_ms = getattr(msg, "time_boot_ms", None)
@@ -177,20 +282,76 @@ class VehicleState:
             return self._capture(int(msg.seq), self._usec_to_boot_s(int(msg.time_usec)), None, None, kind)
         return None
 
+    def _drop_reason(self, msg: Any, kind: str, local_now_s: float) -> str | None:
+        for name, scale, largest in _FIELDS.get(kind, ()):
+            value = getattr(msg, name, None)
+            if value is None:
+                continue
+            if not math.isfinite(value):
+                return f"{kind}.{name} not finite"
+            if abs(value * scale) > largest or (name in _UNSIGNED and value < 0):
+                return f"{kind}.{name} out of range"
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if boot_ms is not None and not (math.isfinite(boot_ms) and boot_ms >= 0):
+            return f"{kind}.time_boot_ms out of range"
+        if boot_ms is not None and self._far_ahead(boot_ms / 1e3, local_now_s):
+            return f"{kind}.time_boot_ms ahead of the vehicle's clock"
+        if kind == "TIMESYNC" and msg.tc1 > 0 and self._far_ahead(msg.tc1 / 1e9, local_now_s):
+            return "TIMESYNC.tc1 ahead of the vehicle's clock"
+        if kind in ("CAMERA_FEEDBACK", "CAMERA_TRIGGER"):
+            t = self._usec_to_boot_s(int(msg.time_usec))
+            if t is not None and self._far_ahead(t, local_now_s):
+                return f"{kind}.time_usec ahead of the vehicle's clock"
+        return None
+
+    def _far_ahead(self, boot_s: float, local_now_s: float) -> bool:
+        if self.boot_time_s is None:
+            return False
+        gap = 0.0 if self.heard_local_s is None else max(0.0, local_now_s - self.heard_local_s)
+        return boot_s > self.boot_time_s + _CLOCK_AHEAD_S + _CLOCK_RATE * gap
+
     def _heartbeat(self, msg: Any, local_now_s: float) -> None:
-        if msg.get_srcComponent() != 1 or msg.type in (6, 18, 26, 27):  # GCS, onboard, gimbal, ADS-B
+        source = msg.get_srcSystem()
+        if msg.type == mavlink.MAV_TYPE_GCS:
+            self.ground_stations.add(source)
+        if msg.get_srcComponent() != 1 or msg.type in _NOT_AUTOPILOTS:
             return
         profile = profile_for(int(msg.autopilot))
         if profile is None:
             return
-        if self.system_id is None:
-            self.system_id, self.component_id, self.profile = msg.get_srcSystem(), msg.get_srcComponent(), profile
-        elif msg.get_srcSystem() != self.system_id:
+        if self.system_id is None and not self._bind(source, profile, local_now_s):
+            return
+        if source != self.system_id:
+            if source not in self.others:
+                self.others[source] = int(msg.type)
+                self._notices.append(Notice("other_autopilot", {"system_id": source, "vehicle_system_id":
+                                                                self.system_id, "type": int(msg.type)}))
             return
         self.heartbeat_local_s = self.heard_local_s = local_now_s
+        self.mav_type = int(msg.type)
         self.custom_mode = int(msg.custom_mode)
         self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         self.system_status = int(msg.system_status)
+
+    def _bind(self, source: int, profile: AutopilotProfile, local_now_s: float) -> bool:
+        """Whether the HEARTBEAT of autopilot ``source`` makes it the vehicle (it then is, from now on)."""
+        if self.vehicle_system_id is None:
+            before = len(self.candidates)
+            first_s = self.candidates.setdefault(source, local_now_s)
+            if len(self.candidates) > 1:
+                if len(self.candidates) > before:
+                    ids = sorted(self.candidates)
+                    listed = ", ".join(str(i) for i in ids)
+                    self._notices.append(Notice(
+                        "vehicle_ambiguous", {"system_ids": ids, "key": "link.vehicle_system_id"},
+                        f"systems {listed}: set link.vehicle_system_id"))
+                return False
+            if local_now_s - first_s < self.bind_after_s:
+                return False
+        elif source != self.vehicle_system_id:
+            return False
+        self.system_id, self.component_id, self.profile = source, 1, profile
+        return True
 
     def _clock(self, boot_s: float) -> None:
         if self.boot_time_s is not None and boot_s < self.boot_time_s - 5.0:

@@ -9,6 +9,9 @@ link:                             # the MAVLink connection to the autopilot
                                   # (e.g. udpin:0.0.0.0:14540 behind mavlink-router); anything else is an error
   system_id: null                 # null = the vehicle's own system id (what an onboard computer should use)
   component_id: 191               # MAV_COMP_ID_ONBOARD_COMPUTER
+  vehicle_system_id: null         # the vehicle to fly; null = the only autopilot heard (with two heard, the companion
+                                  # names both in a STATUSTEXT and waits for this key); other systems are ignored
+  gcs_system_ids: []              # ground stations whose MAV_CMD_USER_1 hands over; [] = any MAV_TYPE_GCS heartbeat
   heartbeat_timeout_s: 3.0        # commands need an autopilot HEARTBEAT at most this old; silence this long = link lost
   position_rate_hz: 10.0          # requested GLOBAL_POSITION_INT rate (rates are requested again after each reconnect)
   reconnect_interval_s: 1.0       # pause between attempts to reopen a broken serial port / TCP connection
@@ -88,7 +91,7 @@ sensing:                          # a key marked frames: / simulated: only appli
   noise_seed: 1                   # simulated: seed of the measurement noise
   frames_dir: /var/lib/companion/frames  # frames: the camera driver's output (IMG_*.json + pixels; docs/companion.md);
                                   # must be an existing, readable directory
-  frame_timeout_s: 5.0            # frames: wait this long for a frame after its capture message
+  frame_timeout_s: 5.0            # wait this long for a frame after its capture message, or for a late image
 
 log:
   state_dir: /var/lib/companion   # mission logs in <state_dir>/missions/<id>/ (systemd StateDirectory=)

@@ -90,8 +90,9 @@ def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: in
                  "command_timeout_s": 1.5 * s, "reconnect_interval_s": 1.0 * s},
         "mission": {"end_timeout_s": 5.0 * s},
         # Only the keys the source reads (the others would be warned about).
-        "sensing": {"source": sensing, "frames_dir": str(frames_dir), "frame_timeout_s": 5.0 * s}
-        if sensing == "frames" else {"source": sensing, "field": field, "noise_seed": seed + 1},
+        "sensing": {"source": sensing, "frame_timeout_s": 5.0 * s,
+                    **({"frames_dir": str(frames_dir)} if sensing == "frames" else {"field": field,
+                                                                                    "noise_seed": seed + 1})},
         "log": {"state_dir": str(log_dir), "resume": False, "statustext_interval_s": 1.0 * s},
     }
     for section, values in (overrides or {}).items():

@@ -77,7 +77,7 @@ def test_unreadable_frames_dir_is_rejected(tmp_path) -> None:
 def test_keys_of_the_other_source_are_warned_about_not_rejected(tmp_path) -> None:
     simulated = config_from_mapping({"area": AREA, "sensing": {"source": "simulated", "frames_dir": str(tmp_path),
                                                                "frame_timeout_s": 2.0}}, build_planner=False)
-    assert simulated.sensing.unused_keys() == ["frames_dir", "frame_timeout_s"]
+    assert simulated.sensing.unused_keys() == ["frames_dir"]  # (frame_timeout_s also times late images)
     assert config_warnings(simulated)[0] == (f"config: warning: sensing.frames_dir = {str(tmp_path)!r} has no effect "
                                              f"with sensing.source 'simulated' (it applies to 'frames'); ignored")
     frames = config_from_mapping({"area": AREA, "sensing": {"source": "frames", "frames_dir": str(tmp_path),
