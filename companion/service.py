@@ -32,6 +32,7 @@ next one was not uploaded yet.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import statistics
@@ -985,10 +986,8 @@ class Service:
         """The correction for the legs still ahead: into each queued waypoint, and the one being planned (at the
         mean length of the legs flown so far, or of the queued ones)."""
         r = self.record
-        k = self._flying_to()
-        ends = r.waypoints[k:]
-        starts = ([r.waypoints[k - 1]] if k >= 1 else []) + r.waypoints[k:-1]
-        lengths = [math.dist(a, b) for a, b in zip(starts, ends[len(ends) - len(starts):], strict=True)]
+        # The legs into each waypoint not reached yet (none once the vehicle is past the last queued one).
+        lengths = [math.dist(a, b) for a, b in itertools.pairwise(r.waypoints[max(self._flying_to() - 1, 0):])]
         flown = r.leg_distance_sum_m / r.legs_timed if r.legs_timed else None
         typical = flown if flown is not None else (sum(lengths) / len(lengths) if lengths else 0.0)
         return sum(self._leg_charge_s(d) for d in lengths) + self._leg_charge_s(typical)

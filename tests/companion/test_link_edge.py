@@ -248,3 +248,29 @@ def test_two_vehicles_and_no_key_the_companion_waits_and_says_why(tmp_path) -> N
     while (m := tlog.recv_match(type="STATUSTEXT")) is not None:
         notes.append(m.text)
     assert "IPP: systems 1, 42: set link.vehicle_system_id" in notes
+
+
+class _AsPlane:
+    """pymavlink's module as the SITL's telemetry sees it, but with the quadrotor HEARTBEAT type of a plane."""
+
+    MAV_TYPE_QUADROTOR = M.MAV_TYPE_FIXED_WING
+
+    def __getattr__(self, name: str):
+        return getattr(mavlink, name)
+
+
+def test_a_plane_is_watched_never_commanded(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr("sitl.telemetry.M", _AsPlane())
+    passes = {"passive": 0}
+
+    def during(service, _sim, _operator) -> None:
+        if service.state == "passive":
+            passes["passive"] += 1
+
+    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", during=during,
+                               stop=lambda: passes["passive"] >= 300)
+    assert summary["state"] == "passive" and summary["error"] == "stopped"
+    assert [r["type"] for r in records(service, "vehicle")] == ["FIXED_WING"]
+    assert [r["type"] for r in records(service, "vehicle_type_refused")] == ["FIXED_WING"]
+    assert not records(service, "preflight") and not records(service, "upload") and not records(service, "plan")
+    assert {r["command"] for r in records(service, "command")} <= {511, 512}  # telemetry rates and HOME only

@@ -62,7 +62,7 @@ class _Hb:
 
 def test_flight_gate_refuses_stale_heartbeat_other_mode_disarm_failsafe_and_bad_waypoints() -> None:
     area = MissionArea(Grid(10, 10, 4.0), GeoFrame(47.0, 8.0), 5.0, 30.0)
-    v = VehicleState()
+    v = VehicleState(bind_after_s=0.0)  # bound at its first HEARTBEAT: this test is about the gate
     v.handle(_Hb(3, True), 10.0)
     ok = dict(handed_mode="AUTO", requested_modes=(), heartbeat_timeout_s=3.0, link_open=True, area=area)
     assert flight_gate(v, 11.0, positions_m=[(5.0, 5.0, 8.0)], **ok) is None
