@@ -18,7 +18,9 @@ the vehicle takes items that arrive in the sequence it expects, so the whole tra
 its receive loop, and ArduCopter's mission change detector (which restarts the current waypoint after *every*
 write seen in AUTO, even an identical one: measured on the real firmware) fires once per upload instead of once
 per item. The vehicle's requests for items already in flight are not answered again within ``timeout_s / 2``;
-a request after that (an item was lost) is served, and the transfer goes on item by item as usual.
+a request after that (an item was lost) is served, and the transfer goes on item by item as usual. No ACK
+within ``timeout_s`` of a burst: the opening is sent again and the transfer goes on item by item (a burst on a
+lossy link loses one of its many items more often than not).
 
 When the final ACK does not come, the upload may still have worked (the ACK was lost): the machine downloads
 the mission and compares; equal means done (``verified_by_download``), different means upload again.
@@ -67,6 +69,8 @@ class TransferStats:
     error: str | None = None
     cancelled: bool = False
     """Ended by this side (:meth:`_Transfer.cancel`), not by the vehicle or a timeout."""
+    burst_fell_back: bool = False
+    """A burst got no ACK and the transfer went on item by item."""
 
     @property
     def retries(self) -> int:
@@ -396,6 +400,17 @@ class MissionUpload(_Transfer):
         if self._phase.refused_s is not None:
             self._restart(now_s, "upload refused by the vehicle")
             return
+        if self.burst and self._phase.all_sent:
+            # A burst that got no ACK: an item of it may have been lost (the vehicle then waits for it and turns
+            # the later ones away) or only the ACK. Open the transfer again and go item by item, as requested.
+            if not self._use_retry(now_s, "upload"):
+                return
+            self.stats.resends += 1
+            self.burst = False
+            self.stats.burst_fell_back = True
+            self._phase = _UploadPhase(opened=self._phase.opened)  # nothing counts as sent any more
+            self._open(now_s, again=True)
+            return
         if self._phase.all_sent:
             # Every item went out but no ACK came: it may have been lost. Ask the vehicle what it has: the range
             # written, for a partial write (ArduPilot; see MissionRangeRead), else the whole mission.
@@ -430,10 +445,17 @@ class CommandLong:
         self.outcome = Outcome.RUNNING
         self.result: int | None = None
         self.sends = 0
+        self.cancelled = False
         self._deadline_s = 0.0
 
     def start(self, now_s: float) -> None:
         self._send(now_s)
+
+    def cancel(self) -> None:
+        """Stop: nothing more is sent for this command (its outcome is FAILED, its result stays unknown)."""
+        if self.outcome is Outcome.RUNNING:
+            self.outcome = Outcome.FAILED
+            self.cancelled = True
 
     def _send(self, now_s: float) -> None:
         self.send(self.mav.command_long_encode(*self.target, self.command, min(self.sends, 255), *self.params))
@@ -444,6 +466,11 @@ class CommandLong:
         if self.outcome is not Outcome.RUNNING or msg.get_type() != "COMMAND_ACK" or msg.command != self.command:
             return
         if msg.get_srcSystem() != self.target[0]:
+            return
+        # An ACK for another sender of the same command (a GCS's mode change on a shared link) is not ours;
+        # MAVLink 1 ACKs have no target and count as broadcast.
+        if getattr(msg, "target_system", 0) not in (0, self.mav.srcSystem) or \
+                getattr(msg, "target_component", 0) not in (0, self.mav.srcComponent):
             return
         self.result = int(msg.result)
         if self.result == MAV_RESULT_IN_PROGRESS:

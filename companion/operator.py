@@ -37,8 +37,11 @@ MAV_CMD_MISSION_START = 300
 class Operator:
     """A GCS on its own link to the vehicle, driven step by step from the caller's loop."""
 
-    def __init__(self, connection: str) -> None:
+    def __init__(self, connection: str, speedup: float = 1.0) -> None:
         self.link = Link(connection, component_id=190, system_id=255)
+        self.timeout_s = 0.5 / speedup
+        """Resend an unanswered command after this long: half a simulated second (a vehicle sped up 10× would
+        otherwise wait 5 simulated s per lost command, and ArduPilot disarms 10 s after arming on the ground)."""
         self.profile: AutopilotProfile | None = None
         self.target: tuple[int, int] | None = None
         self._plan: list[tuple[int, tuple[float, ...]]] = []
@@ -91,7 +94,7 @@ class Operator:
             if unanswered or (not ok and answered and command == MAV_CMD_COMPONENT_ARM_DISARM):
                 self._unanswered += int(unanswered)
                 self._plan.insert(0, (command, done.params))
-                self._next_try_s = now + 0.2
+                self._next_try_s = now + 0.4 * self.timeout_s
                 return
             self._unanswered = 0
             self._settled_s = now  # decide the next step on a HEARTBEAT sent after this command
@@ -99,7 +102,8 @@ class Operator:
             self._plan_start()
         if self._plan and self.target is not None and now >= self._next_try_s:
             command, params = self._plan.pop(0)
-            self._command = CommandLong(self.link.mav, self.link.send, self.target, command, params, 0.5, 5)
+            self._command = CommandLong(self.link.mav, self.link.send, self.target, command, params,
+                                        self.timeout_s, 5)
             self._command.start(now)
 
     @property

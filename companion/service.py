@@ -70,6 +70,8 @@ _SEVERITY = {"warning": 4, "notice": 5, "info": 6}
 _RATES_HZ = {33: None, 42: 1.0, 242: 1.0, 245: 1.0, 2: 1.0}  # GLOBAL_POSITION_INT (configured), MISSION_CURRENT,
 # HOME_POSITION, EXTENDED_SYS_STATE, SYSTEM_TIME
 _MSG_HOME_POSITION = 242
+_STEERING = frozenset({MAV_CMD_DO_SET_MODE, MAV_CMD_DO_SET_MISSION_CURRENT})
+"""Commands that steer the vehicle: sent only while the safety gate is open, checked at every send."""
 _STATUS_PER_S = 2.0
 _POSE_WAIT = 0.1
 """Wait this fraction of ``link.heartbeat_timeout_s`` (0.3 s by default) for the measured pose of an image
@@ -155,6 +157,8 @@ class Service:
         self._last_refusal: tuple[str, str] | None = None
         self._last_capture_s: float | None = None
         self._history: deque[tuple[Belief, Position]] = deque(maxlen=2)
+        self._bursts = True
+        """ArduPilot uploads go as bursts (see :class:`MissionUpload`) until one is lost on this link."""
         self._stay_done = False
         """``run(until_landed=True)``: after the end action, wait in done for the landing instead of the next
         flight."""
@@ -411,6 +415,9 @@ class Service:
                 self._transfer = self._transfer_done = None
                 assert done is not None
                 done(transfer)
+        if self._command is not None and self._command[0].command in _STEERING \
+                and self._command[0].outcome is Outcome.RUNNING and self._gate([]) is not None:
+            self._cancel_commands(f"safety gate closed: {self._gate([])}")  # checked at every send, not at queueing
         if self._command is not None:
             self._command[0].poll(now)
             if self._command[0].outcome is not Outcome.RUNNING:
@@ -422,7 +429,24 @@ class Service:
                     done(c)
         if self._command is None and self._commands and self.link.is_open:
             self._command = self._commands.popleft()
+            if self._command[0].command in _STEERING and self._gate([]) is not None:
+                self._cancel_commands(f"safety gate closed: {self._gate([])}")
+                return
             self._command[0].start(now)
+
+    def _cancel_commands(self, reason: str) -> None:
+        """Drop every queued command and stop the one in flight: called on every takeover, failsafe, link loss
+        and end, so that nothing the companion asked for before can override the pilot afterwards."""
+        dropped = [c.command for c, _ in self._commands]
+        self._commands.clear()
+        if self._command is not None:
+            c, _ = self._command
+            if c.outcome is Outcome.RUNNING:
+                c.cancel()
+                dropped.insert(0, c.command)
+            self._command = None
+        if dropped:
+            self._event("commands_cancelled", commands=dropped, reason=reason)
 
     def _request_rates(self) -> None:
         def until_answered(c: CommandLong) -> None:
@@ -481,11 +505,11 @@ class Service:
         self._set_state("connecting", f"autopilot link lost (silent {self.vehicle.silence_s(now):.1f} s, heartbeat "
                                       f"{self.vehicle.heartbeat_age_s(now):.1f} s old)")
         self._transfer = self._transfer_done = None
-        self._commands.clear()
-        self._command = None
+        self._cancel_commands("autopilot link lost")
         self.vehicle_items = None
         self._handover_checked = None
         self._upload_wanted = False
+        self._bursts = True
         if not self.link.connection.startswith("udp"):
             self.link.reopen()  # a stream or serial port may be half-dead; datagram sockets cannot be
 
@@ -728,6 +752,7 @@ class Service:
         self._switch_mode_pending = False
         self._handover_checked = None
         self.requested_modes.clear()
+        self._cancel_commands(reason)
         self._set_state("passive", reason)
 
     def _gate(self, positions: list[Position]) -> str | None:
@@ -876,7 +901,8 @@ class Service:
             transfer = MissionUpload(self.link.mav, self.link.send, self.target, list(step.items), step.partial,
                                      up.set_current if profile.atomic_upload and last else None,
                                      self.config.link.mission_timeout_s, self.config.link.mission_retries,
-                                     compare=lambda got: same(got, step.items), burst=profile.burst_upload,
+                                     compare=lambda got: same(got, step.items),
+                                     burst=profile.burst_upload and self._bursts,
                                      send_many=self.link.send_many)
             self._start_transfer(transfer, lambda t: done(i, t))
 
@@ -886,6 +912,11 @@ class Service:
             totals["resends"] += t.stats.resends
             totals["restarts"] += t.stats.restarts
             totals["verified"] = bool(totals["verified"] or t.stats.verified_by_download)
+            if t.stats.burst_fell_back and self._bursts:
+                # A lossy link: a burst of many items rarely arrives whole. Item by item from now on (until the
+                # link is reconnected): one restart per item on ArduCopter, but no hover.
+                self._bursts = False
+                self._event("bursts_off", reason="a burst upload got no ACK")
             if ok:
                 self.vehicle_items = list(up.steps[i].items)
                 if i + 1 < len(up.steps):
@@ -1067,6 +1098,7 @@ class Service:
         self._queue_command(MAV_CMD_DO_SET_MODE, self.profile.mode_params(end_mode), done)
 
     def _finish(self, reason: str) -> None:
+        self._cancel_commands(reason)
         self._set_state("done", reason)
         self._finish_log(reason)
         self._pending_captures.clear()

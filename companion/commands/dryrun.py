@@ -102,7 +102,7 @@ def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: in
 
 def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
         timeout_s: float | None = None, during: Any = None, stop: Any = None,
-        notifier: Any = None) -> tuple[dict[str, Any], Any]:
+        notifier: Any = None, until_landed: bool = False) -> tuple[dict[str, Any], Any]:
     """Run the SITL, the companion and the operator until the mission is done; ``(summary, service)``.
 
     ``during(service, sim, operator)`` is called every loop pass (tests inject faults there); ``stop()`` ends
@@ -146,7 +146,7 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
         service = Service(config, source, on_progress=show, notifier=notifier,
                           header_extra={"sitl": {"flavour": sitl_config.flavour, "seed": sitl_config.seed,
                                                  "speedup": sitl_config.speedup}})
-        operator = Operator(endpoint)
+        operator = Operator(endpoint, sitl_config.speedup)
         started = False
         limit = timeout_s if timeout_s is not None else 3 * config.problem.budget_s / sitl_config.speedup + 60
 
@@ -160,7 +160,7 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
             if during is not None:
                 during(service, sim, operator)
 
-        summary = service.run(until_done=True, max_wall_s=limit, on_step=step, stop=stop)
+        summary = service.run(until_done=True, max_wall_s=limit, on_step=step, stop=stop, until_landed=until_landed)
         if service.fatal_error is not None:
             raise ValueError(service.fatal_error)
         if service.stop_reason is not None:
@@ -236,7 +236,7 @@ def fly_external(config_map: dict[str, Any], operator_url: str | None, *, progre
                                            s.noise_seed)
     service = Service(config, source, header_extra={"sitl": {"external": config.link.connection,
                                                              "speedup": speedup}})
-    operator = Operator(operator_url) if operator_url is not None else None
+    operator = Operator(operator_url, speedup) if operator_url is not None else None
     if operator is None:
         print("companion --sitl: start the mission from your ground station once the companion has uploaded it "
               "(ArduPilot: GUIDED, arm, AUTO, MISSION_START; PX4: AUTO.MISSION, arm)", file=sys.stderr)

@@ -16,14 +16,16 @@ from companion.service import Service
 def mission(tmp_path: Path, flavour: str, *, faults: tuple[str, ...] = (), budget_s: float = 40.0,
             speedup: float = 10.0, sensing: str = "frames", seed: int = 1, planner: str = "greedy",
             during: Any = None, stop: Any = None, overrides: dict[str, Any] | None = None,
-            timeout_s: float = 60.0, notifier: Any = None) -> tuple[dict[str, Any], Service]:
+            timeout_s: float = 60.0, notifier: Any = None,
+            until_landed: bool = False) -> tuple[dict[str, Any], Service]:
     """One dry-run mission (greedy planner, short budget) and the service that flew it."""
     merged: dict[str, Any] = {"problem": {"budget_s": budget_s}}
     for section, values in (overrides or {}).items():
         merged[section] = {**merged.get(section, {}), **values}
     sitl_config, config = build(flavour, "benchmark", planner, speedup, seed, None, sensing, tmp_path,
                                 list(faults), merged)
-    return fly(sitl_config, config, timeout_s=timeout_s, during=during, stop=stop, notifier=notifier)
+    return fly(sitl_config, config, timeout_s=timeout_s, during=during, stop=stop, notifier=notifier,
+               until_landed=until_landed)
 
 
 def records(service: Service, kind: str | None = None) -> list[dict[str, Any]]:
