@@ -177,13 +177,14 @@ class UploadPlan:
 
 
 def plan_upload(profile: AutopilotProfile, old: list[MissionItem] | None, new: list[MissionItem],
-                vehicle_current: int | None) -> UploadPlan | None:
+                vehicle_current: int | None, bursts: bool = True) -> UploadPlan | None:
     """The cheapest safe way from ``old`` (what the vehicle has; ``None`` if unknown) to ``new``.
 
     PX4, or an unknown or shorter old mission: one whole (MISSION_COUNT) upload. ArduPilot, which sends its
     uploads as bursts (``profile.burst_upload``): one transfer, since every transfer written in AUTO restarts the
     current waypoint once: a partial write of the changed range when the length is unchanged, else the whole
-    mission. Without bursts: partial writes when they cost fewer messages than the whole mission (see
+    mission. Without bursts (``bursts`` False: they are off on a lossy link): partial writes when they cost
+    fewer messages than the whole mission (see
     :func:`_messages`). A partial write may end at most one item past the current end (ArduPilot's
     ``end_index ≤ count`` rule), so a mission that grows by ``g`` items first gets ``g`` one-item writes that
     append copies of its last item (the end action: the live mission always ends with it), then one write of the
@@ -206,7 +207,7 @@ def plan_upload(profile: AutopilotProfile, old: list[MissionItem] | None, new: l
     if profile.atomic_upload or old is None or len(old) <= skip or len(new) < len(old):
         return whole
     last = len(new) - 1
-    if profile.burst_upload:
+    if profile.burst_upload and bursts:
         if len(new) != len(old):
             return whole
         while last > first and old[last].same_as(new[last]):

@@ -883,7 +883,7 @@ class Service:
             return
         profile = self.profile
         items = mission.items(self.area, profile)
-        up = plan_upload(profile, self.vehicle_items, items, self.vehicle.mission_current)
+        up = plan_upload(profile, self.vehicle_items, items, self.vehicle.mission_current, self._bursts)
         if up is None:
             self.record.uploaded_waypoints = len(mission.waypoints_m)
             self._upload_landed()
