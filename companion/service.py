@@ -415,9 +415,11 @@ class Service:
                 self._transfer = self._transfer_done = None
                 assert done is not None
                 done(transfer)
-        if self._command is not None and self._command[0].command in _STEERING \
-                and self._command[0].outcome is Outcome.RUNNING and self._gate([]) is not None:
-            self._cancel_commands(f"safety gate closed: {self._gate([])}")  # checked at every send, not at queueing
+        # Steering commands pass the safety gate at every send, not only when they were queued.
+        if self._command is not None and self._command[0].outcome is Outcome.RUNNING:
+            closed = self._steering_refused(self._command[0])
+            if closed is not None:
+                self._cancel_commands(closed)
         if self._command is not None:
             self._command[0].poll(now)
             if self._command[0].outcome is not Outcome.RUNNING:
@@ -429,10 +431,18 @@ class Service:
                     done(c)
         if self._command is None and self._commands and self.link.is_open:
             self._command = self._commands.popleft()
-            if self._command[0].command in _STEERING and self._gate([]) is not None:
-                self._cancel_commands(f"safety gate closed: {self._gate([])}")
+            closed = self._steering_refused(self._command[0])
+            if closed is not None:
+                self._cancel_commands(closed)
                 return
             self._command[0].start(now)
+
+    def _steering_refused(self, command: CommandLong) -> str | None:
+        """Why a steering command may not go out now (``None``: it may, or it does not steer)."""
+        if command.command not in _STEERING:
+            return None
+        why = self._gate([])
+        return None if why is None else f"safety gate closed: {why}"
 
     def _cancel_commands(self, reason: str) -> None:
         """Drop every queued command and stop the one in flight: called on every takeover, failsafe, link loss

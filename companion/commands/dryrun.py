@@ -275,20 +275,18 @@ def run(args: argparse.Namespace) -> int:
     from planning.config import ConfigError
 
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="companion-sitl-"))
-    args.speedup_given = args.speedup is not None
-    if args.speedup is None:
-        args.speedup = 10.0
+    # The built-in SITL runs 10× by default; an external vehicle at its own speed, 1× unless told.
+    speedup = args.speedup if args.speedup is not None else (1.0 if args.connect is not None else 10.0)
     try:
         t0 = time.monotonic()
         if args.connect is not None:
-            speedup = args.speedup if args.speedup_given else 1.0
             config_map = build_external(args.connect, args.preset, args.planner, speedup, args.seed, args.field,
                                         log_dir, vehicle_home(args.connect))
             summary, _ = fly_external(config_map, args.operator, timeout_s=args.timeout, speedup=speedup)
         else:
             if args.operator is not None:
                 raise ValueError("--operator goes with --connect (the built-in SITL has its own operator)")
-            sitl_config, config_map = build(args.flavour, args.preset, args.planner, args.speedup, args.seed,
+            sitl_config, config_map = build(args.flavour, args.preset, args.planner, speedup, args.seed,
                                             args.field, args.sensing, log_dir, args.fault)
             summary, _ = fly(sitl_config, config_map, progress=not args.quiet, timeout_s=args.timeout)
     except (ConfigError, ValueError) as exc:
