@@ -12,7 +12,15 @@ the config, the map geometry). Numeric arrays are stored exactly, as ``{"dtype":
 Crash safety: each record is written with one ``write`` of the whole line before the writer returns, so a killed
 process (``kill -9``) loses nothing that was appended; a background thread then ``fsync``-s the file (the
 service's loop never waits on the disk, which on an SD card can take a few hundred milliseconds), so after a
-power loss at most the records of the last ``fsync`` are missing and at most the last line is torn. Readers
+power loss at most the records of the last ``fsync`` are missing and at most the last line is torn.
+
+The exception is a record with a large array (a map checkpoint: the ``N × N`` covariance, 72 MB at 3,000 cells,
+96 MB of base64 and 0.8 s to encode in one piece). It is handed, with the arrays themselves (the map's arrays are
+read-only, so no copy is needed), to a writer thread that encodes and writes it in pieces of about 1 MB, letting
+the service's loop run between them; records appended meanwhile queue behind it, so the file keeps their order.
+A ``kill -9`` while it is being written loses it and the records queued behind it (a torn last line, skipped by
+readers), never an earlier one: the log stays a prefix of what was appended. :meth:`MissionLogWriter.flush`
+waits for the queue, :meth:`~MissionLogWriter.close` drains it. Readers
 skip any line whose checksum or JSON does not verify (a torn last record, or a record cut off by a crash before a
 resume) and count it in :attr:`MissionLog.skipped`; it is never fatal. A writer reopening a log whose last line
 is torn first ends that line, so new records start on a line of their own.
@@ -29,8 +37,10 @@ import base64
 import json
 import math
 import os
+import queue
 import threading
 import time
+import uuid
 import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -55,10 +65,8 @@ class LogError(ValueError):
 
 def encode_array(a: NDArray[Any]) -> dict[str, Any]:
     """An array as a JSON-safe mapping that decodes to exactly the same values."""
-    arr = np.ascontiguousarray(a)
-    dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder not in ("<", "|") else arr.dtype
-    arr = arr.astype(dtype, copy=False)
-    return {"dtype": dtype.str, "shape": list(arr.shape), "b64": base64.b64encode(arr.tobytes()).decode()}
+    arr = _little_endian(a)
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "b64": base64.b64encode(arr.tobytes()).decode()}
 
 
 def decode_array(d: Mapping[str, Any]) -> NDArray[Any]:
@@ -67,13 +75,30 @@ def decode_array(d: Mapping[str, Any]) -> NDArray[Any]:
     return np.frombuffer(raw, dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
 
 
-def _jsonable(value: Any) -> Any:
+LARGE_ARRAY = 1 << 16
+"""Arrays of at least this many elements make a record large: it is encoded and written off the caller's thread,
+in pieces (:meth:`MissionLogWriter.append`)."""
+_B64_CHUNK = 3 << 18
+"""Bytes of an array base64-encoded at a time (a multiple of 3, so the pieces join into the one-piece encoding)."""
+_IOV_MAX = 512
+
+
+def _little_endian(a: NDArray[Any]) -> NDArray[Any]:
+    arr = np.ascontiguousarray(a)
+    dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder not in ("<", "|") else arr.dtype
+    return arr.astype(dtype, copy=False)
+
+
+def _jsonable(value: Any, large: list[NDArray[Any]] | None = None, token: str = "") -> Any:
     if isinstance(value, np.ndarray):
+        if large is not None and value.size >= LARGE_ARRAY:
+            large.append(value)
+            return f"{token}{len(large) - 1}"
         return encode_array(value)
     if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): _jsonable(v, large, token) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
+        return [_jsonable(v, large, token) for v in value]
     if isinstance(value, np.integer):
         return int(value)
     if isinstance(value, float | np.floating):
@@ -82,11 +107,47 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def has_large_array(value: Any) -> bool:
+    """Whether ``value`` holds an array of at least :data:`LARGE_ARRAY` elements (at any depth)."""
+    if isinstance(value, np.ndarray):
+        return value.size >= LARGE_ARRAY
+    if isinstance(value, Mapping):
+        return any(has_large_array(v) for v in value.values())
+    if isinstance(value, list | tuple):
+        return any(has_large_array(v) for v in value)
+    return False
+
+
 def encode_record(record: Mapping[str, Any]) -> bytes:
     """One line of the log for ``record``."""
     text = json.dumps(_jsonable(record), separators=(",", ":"), allow_nan=False, ensure_ascii=False)
     crc = zlib.crc32(text.encode()) & 0xFFFFFFFF
     return f"{crc:08x} {text}\n".encode()
+
+
+def encode_record_pieces(record: Mapping[str, Any]) -> list[bytes]:
+    """The line of :func:`encode_record` in pieces of at most about 1 MB (they join into exactly that line),
+    made without one long call that would hold the interpreter: large arrays are base64-encoded a chunk at a
+    time, straight from their memory."""
+    large: list[NDArray[Any]] = []
+    token = f"@@ipp-array-{uuid.uuid4().hex}-"
+    text = json.dumps(_jsonable(record, large, token), separators=(",", ":"), allow_nan=False, ensure_ascii=False)
+    pieces: list[bytes] = []
+    rest = text
+    for i, a in enumerate(large):
+        head, rest = rest.split(f'"{token}{i}"', 1)
+        pieces.append(head.encode())
+        arr = _little_endian(a)
+        pieces.append(f'{{"dtype":"{arr.dtype.str}","shape":{json.dumps(list(arr.shape))},"b64":"'
+                      .replace(", ", ",").encode())
+        raw = memoryview(arr).cast("B") if arr.size else memoryview(b"")
+        pieces.extend(base64.b64encode(raw[j:j + _B64_CHUNK]) for j in range(0, len(raw), _B64_CHUNK))
+        pieces.append(b'"}')
+    pieces.append(rest.encode())
+    crc = 0
+    for piece in pieces:
+        crc = zlib.crc32(piece, crc)
+    return [f"{crc & 0xFFFFFFFF:08x} ".encode(), *pieces, b"\n"]
 
 
 def decode_line(line: bytes) -> dict[str, Any] | None:
@@ -119,6 +180,10 @@ class MissionLogWriter:
         self._dirty = threading.Event()
         self._closing = False
         self._syncer: threading.Thread | None = None
+        self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue()
+        self._writer: threading.Thread | None = None
+        self.write_error: OSError | None = None
+        """The error that stopped the writer thread (a full disk), if any; later records are not written."""
         if fsync:
             self._syncer = threading.Thread(target=self._sync_loop, name="missionlog-fsync", daemon=True)
             self._syncer.start()
@@ -153,16 +218,67 @@ class MissionLogWriter:
         self._dirty.set()
 
     def append(self, kind: str, payload: Mapping[str, Any] | None = None) -> int:
-        """Write one record (one ``write`` call); returns its ``seq``."""
+        """Write one record (one ``write`` call); returns its ``seq``.
+
+        A record with a large array (:data:`LARGE_ARRAY`), and any record appended while one is still being
+        written, goes to the writer thread instead and is written in order; its arrays must not change
+        afterwards (the map's never do)."""
         seq = self._seq
         record = {"kind": kind, "seq": seq, "wall_time_s": time.time(), **(payload or {})}
-        self._write(encode_record(record))
         self._seq += 1
+        if self._queue.unfinished_tasks or has_large_array(record):
+            if self._writer is None:
+                self._writer = threading.Thread(target=self._write_loop, name="missionlog-writer", daemon=True)
+                self._writer.start()
+            self._queue.put(record)
+        else:
+            self._write(encode_record(record))
         return seq
+
+    @property
+    def backlog(self) -> int:
+        """Records appended and not written yet."""
+        return self._queue.unfinished_tasks
+
+    def flush(self) -> None:
+        """Wait until every record appended so far is written."""
+        if self._writer is not None:
+            self._queue.join()
+
+    def _write_loop(self) -> None:
+        while True:
+            record = self._queue.get()
+            try:
+                if record is None:
+                    return
+                if self.write_error is None:
+                    self._write_pieces(encode_record_pieces(record))
+            except OSError as exc:
+                self.write_error = exc
+            finally:
+                self._queue.task_done()
+
+    def _write_pieces(self, pieces: list[bytes]) -> None:
+        while pieces:
+            batch = pieces[:_IOV_MAX]
+            n = os.writev(self._fd, batch)
+            done = 0
+            for k, piece in enumerate(batch):
+                if done + len(piece) > n:
+                    pieces = [piece[n - done:], *pieces[k + 1:]]
+                    break
+                done += len(piece)
+            else:
+                pieces = pieces[len(batch):]
+        self._dirty.set()
 
     def close(self) -> None:
         if self._fd < 0:
             return
+        if self._writer is not None:
+            self._queue.put(None)
+            self._writer.join()
+            self._writer = None
         if self._syncer is not None:
             self._closing = True
             self._dirty.set()

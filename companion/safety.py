@@ -11,18 +11,26 @@ the service logs and announces. In flight (:func:`flight_gate`), all of these mu
 
 Before flight (:func:`preflight_gate`, the mission an operator will start): fresh heartbeat, open link,
 disarmed, on the ground, valid positions. Anything else is the pilot's business, and the companion stays out.
+
+:class:`Safety` is the service's side of it: the gate on its current state, hand-over (the vehicle armed in
+``handover.mode`` with the companion's mission, checked by download; or ``MAV_CMD_USER_1`` from a ground station)
+and takeover (a mode the companion did not ask for, a disarm, a failsafe).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
 
-from companion.geo import MissionArea
+from companion.geo import MissionArea, MissionItem
+from companion.mav import FAILSAFE_STATES, MAV_CMD_USER_1
+from companion.mission import CommandLong
+from companion.protocol import STEERING
 from companion.vehicle import VehicleState
 from planning.problem import Position
 
-MAV_STATE_CRITICAL = 5
-MAV_STATE_EMERGENCY = 6
+if TYPE_CHECKING:
+    from companion.service import Service
 
 
 def _link_and_positions(vehicle: VehicleState, now_s: float, heartbeat_timeout_s: float, link_open: bool,
@@ -47,7 +55,7 @@ def flight_gate(vehicle: VehicleState, now_s: float, *, handed_mode: str, reques
         return why
     if not vehicle.armed:
         return "vehicle disarmed"
-    if vehicle.system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY):
+    if vehicle.system_status in FAILSAFE_STATES:
         return "autopilot in failsafe"
     mode = vehicle.mode
     if mode != handed_mode and mode not in set(requested_modes):
@@ -66,3 +74,117 @@ def preflight_gate(vehicle: VehicleState, now_s: float, *, heartbeat_timeout_s: 
     if vehicle.airborne(airborne_altitude_m):
         return "vehicle airborne"
     return None
+
+
+class Safety:
+    """Hand-over, takeover and the safety gate for the service's current state."""
+
+    def __init__(self, service: Service) -> None:
+        self.svc = service
+        self.requested_modes: set[str] = set()
+        """Modes the companion asked for: entering them is not a takeover."""
+        self.user_handover = False
+        """A ground station asked for the hand-over (MAV_CMD_USER_1); taken once the vehicle is airborne."""
+        self.checked_mode: str | None = None
+        """The mode in which the vehicle's mission was last checked for an automatic hand-over."""
+        self._last_refusal: tuple[str, str] | None = None
+
+    # --- the gate -------------------------------------------------------------------------------------------
+    def gate(self, positions: list[Position]) -> str | None:
+        """``None`` when the companion may send ``positions`` (and steer) now, else why not."""
+        svc = self.svc
+        v, now, link = svc.vehicle, svc.clock(), svc.config.link
+        if not v.multicopter:
+            return f"vehicle type {v.type_name} is not a multicopter"
+        if svc.state == "passive":
+            return preflight_gate(v, now, heartbeat_timeout_s=link.heartbeat_timeout_s,
+                                  link_open=svc.link.is_open, positions_m=positions, area=svc.area,
+                                  airborne_altitude_m=svc.config.handover.airborne_altitude_m)
+        if svc.state not in ("active", "ending"):
+            return f"companion is {svc.state}"
+        return flight_gate(v, now, handed_mode=svc.config.handover.mode, requested_modes=self.requested_modes,
+                           heartbeat_timeout_s=link.heartbeat_timeout_s, link_open=svc.link.is_open,
+                           positions_m=positions, area=svc.area)
+
+    def steering_refused(self, command: CommandLong) -> str | None:
+        """Why a steering command may not go out now (``None``: it may, or it does not steer)."""
+        if command.command not in STEERING:
+            return None
+        why = self.gate([])
+        return None if why is None else f"safety gate closed: {why}"
+
+    def refused(self, action: str, why: str) -> None:
+        """Count a gate refusal; log and announce it when the reason changes (not on every loop pass)."""
+        self.svc.record.gate_refusals += 1
+        if self._last_refusal != (action, why):
+            self._last_refusal = (action, why)
+            self.svc.event("gate_refused", action=action, reason=why)
+            self.svc.announce(f"{action} refused: {why}", "warning")
+
+    # --- takeover -------------------------------------------------------------------------------------------
+    def takeover_reason(self) -> str | None:
+        """Why the companion must let go now (``None``: it keeps the vehicle)."""
+        svc = self.svc
+        v, h = svc.vehicle, svc.config.handover
+        if not v.armed:
+            return "vehicle disarmed"
+        if v.system_status in FAILSAFE_STATES:
+            return "autopilot failsafe"
+        mode = v.mode
+        if mode == h.mode:
+            self.requested_modes.intersection_update({svc.config.mission.end_action})
+            return None
+        if mode not in self.requested_modes:
+            return f"pilot took over (mode {mode})"
+        return None
+
+    def let_go(self) -> None:
+        """Passive again: no hand-over pending, nothing the companion asked for counts any more."""
+        self.checked_mode = None
+        self.user_handover = False
+        self.requested_modes.clear()
+
+    # --- hand-over ------------------------------------------------------------------------------------------
+    def command_long(self, msg: Any) -> None:
+        """A COMMAND_LONG to the companion: MAV_CMD_USER_1 (param1 = 1) from a ground station asks for the
+        hand-over; it is acknowledged (accepted only when passive, on a multicopter, with that trigger)."""
+        svc = self.svc
+        if msg.command != MAV_CMD_USER_1 or msg.target_system not in (0, svc.link.system_id) or \
+                msg.target_component not in (0, svc.config.link.component_id):
+            return
+        if not svc.vehicle.may_command(msg):
+            svc.vehicle.dropped["MAV_CMD_USER_1 not from a ground station"] += 1
+            return
+        accepted = svc.state == "passive" and int(msg.param1) == 1 and svc.vehicle.multicopter and \
+            svc.config.handover.trigger in ("user_command", "either")
+        svc.link.send(svc.link.mav.command_ack_encode(MAV_CMD_USER_1, 0 if accepted else 1))
+        if accepted:
+            self.user_handover = True
+            svc.event("handover_request", source_system=msg.get_srcSystem())
+
+    def check_handover(self) -> None:
+        """The vehicle is in the hand-over mode: download its mission, and hand over if it is the companion's
+        (once per entry into the mode; again when the download was lost)."""
+        svc = self.svc
+        mode = svc.config.handover.mode
+        if self.checked_mode == svc.vehicle.mode:
+            return
+        self.checked_mode = svc.vehicle.mode
+
+        def downloaded(items: list[MissionItem] | None) -> None:
+            if items is None:
+                # Lost on a lossy link, not an answer: check again on the next pass (only a mission that is
+                # not the companion's refuses the hand-over in this mode).
+                self.checked_mode = None
+                svc.event("handover_check_failed", reason="mission download failed; downloading again")
+                return
+            svc.uploads.vehicle_items = items
+            mine = svc.my_mission()
+            if mine is not None and mine.accepts(items, svc.area, svc.profile) and svc.vehicle.mode == mode:
+                svc.activate(f"handed over in {mode}")
+            else:
+                diff = None if mine is None else mine.first_difference(items, svc.area, svc.profile)
+                svc.event("handover_refused", reason="the vehicle's mission is not the companion's",
+                          first_difference=diff)
+
+        svc.protocol.download(downloaded)

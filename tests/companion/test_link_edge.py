@@ -226,7 +226,7 @@ def test_two_vehicles_and_no_key_the_companion_waits_and_says_why(tmp_path) -> N
 
     def during(service, sim, operator) -> None:
         intruder(service, sim, operator)
-        if len(service.vehicle.candidates) > 1 and not service._status_queue:
+        if len(service.vehicle.candidates) > 1 and not service.announcer.pending:
             passes["since_both"] += 1  # both heard and the announcement sent: keep waiting a while
 
     def both_heard_a_while() -> bool:

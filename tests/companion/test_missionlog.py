@@ -89,3 +89,34 @@ def test_not_a_log_and_newer_version_are_clear_errors(tmp_path) -> None:
         pass
     with pytest.raises(LogError, match="version 99"):
         read_log(tmp_path)
+
+
+def test_a_large_record_in_pieces_is_the_same_line() -> None:
+    from companion.missionlog import LARGE_ARRAY, encode_record, encode_record_pieces
+
+    rng = np.random.default_rng(3)
+    for n in (0, 7, LARGE_ARRAY, 400 * 400):
+        a = rng.standard_normal(n)
+        record = {"kind": "checkpoint", "seq": 1, "nan": float("nan"), "small": a[:3], "cov": a.reshape(-1, 1),
+                  "text": "@@ipp-array-0", "nested": [{"big": a}]}
+        pieces = encode_record_pieces(record)
+        assert b"".join(pieces) == encode_record(record)
+        assert max(len(p) for p in pieces) <= (1 << 20) + 2  # ~1 MB pieces
+
+
+def test_records_behind_a_large_one_keep_their_order_and_nothing_waits_for_it(tmp_path) -> None:
+    big = np.arange(1500 * 1500, dtype=np.float64).reshape(1500, 1500)  # 18 MB: ~24 MB of base64
+    big.setflags(write=False)
+    with MissionLogWriter(tmp_path, {"grid": {}}, fsync=False) as w:
+        w.append("before")
+        w.append("checkpoint", {"measurements": 1, "cov": big})
+        for i in range(5):
+            w.append("after", {"i": i})
+        queued = w.backlog
+        w.flush()
+        assert w.backlog == 0
+    log = read_log(tmp_path)
+    assert [r["kind"] for r in log.records] == ["before", "checkpoint", "after", "after", "after", "after", "after"]
+    assert [r["seq"] for r in log.records] == list(range(1, 8))
+    assert np.array_equal(decode_array(log.records[1]["cov"]), big)
+    assert queued >= 1, "the checkpoint was encoded on the caller's thread"

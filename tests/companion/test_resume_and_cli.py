@@ -51,8 +51,11 @@ def _wait(condition, operator: Operator, timeout_s: float) -> bool:
 
 
 def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path) -> None:
+    # The vehicle flies on while the companion is dead and restarting, and its planner worker starting (10 s and
+    # more on a loaded 2-core machine, ×5 here): it holds at its last queued waypoint for up to 200 s, and the
+    # budget leaves room after that, so the resumed companion finds the mission still going.
     sitl_config, config = build("ardupilot", "benchmark", "greedy", 5.0, 4, None, "simulated", tmp_path, [],
-                                {"problem": {"budget_s": 60.0}})
+                                {"problem": {"budget_s": 200.0}, "mission": {"hold_s": 200.0}})
     sim = Sitl(sitl_config)
     endpoint = sim.start()
     field = tmp_path / "field.npy"
@@ -80,7 +83,7 @@ def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path)
         budget_start = before.of_kind("budget_start")[0]["budget_start_s"]
 
         second = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        assert _wait(lambda: bool(_kinds(state, "end")), operator, 60), "the resumed mission did not end"
+        assert _wait(lambda: bool(_kinds(state, "end")), operator, 180), "the resumed mission did not end"
         assert second.wait(timeout=20) == 0
     finally:
         for p in (first, second):
@@ -98,7 +101,7 @@ def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path)
     assert len(log.of_kind("measurement")) > n_before  # and it went on measuring
     end = log.of_kind("end")[0]
     assert end["summary"]["state"] == "done"
-    assert end["summary"]["mission_time_s"] <= 60.0 + 1.0
+    assert end["summary"]["mission_time_s"] <= 200.0 + 1.0  # the budget, dead time included
 
 
 def _check(tmp_path: Path, config: dict) -> subprocess.CompletedProcess:

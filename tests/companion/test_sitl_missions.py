@@ -37,7 +37,7 @@ def test_pilot_takeover_makes_the_companion_passive_and_silent(tmp_path) -> None
     taken: dict[str, float] = {}
 
     def during(service, sim, operator) -> None:
-        if not taken and service.record.measurements >= 3 and isinstance(service._transfer, MissionUpload):
+        if not taken and service.record.measurements >= 3 and isinstance(service.protocol.transfer, MissionUpload):
             sim.faults.pilot_mode_change()
             taken["at"] = time.monotonic()
 
@@ -96,10 +96,10 @@ def test_a_lost_handover_download_is_tried_again(tmp_path) -> None:
     def during(service, sim, operator) -> None:
         # The hand-over check: armed in AUTO (ArduPilot waits on the ground for MISSION_START, so it may run there).
         if phase["n"] == 0 and service.state == "passive" and service.vehicle.armed \
-                and isinstance(service._transfer, MissionDownload):
+                and isinstance(service.protocol.transfer, MissionDownload):
             sim.faults.set_packet_loss(100.0)  # this download is lost for good
             phase["n"] = 1
-        elif phase["n"] == 1 and service._transfer is None:
+        elif phase["n"] == 1 and service.protocol.transfer is None:
             sim.faults.set_packet_loss(0.0)
             phase["n"] = 2
 

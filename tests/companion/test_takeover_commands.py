@@ -43,9 +43,9 @@ def test_a_takeover_during_the_end_action_cancels_the_rtl_being_resent(tmp_path)
 
             sim.dispatcher._command = lossy
             state["patched"] = True
-        command = service._command
+        command = service.protocol.command
         if not state["taken"] and service.state == "ending" and command is not None \
-                and command[0].command == DO_SET_MODE and command[0].sends == 1:
+                and command.command == DO_SET_MODE and command.sends == 1:
             sim.faults.pilot_mode_change()  # the pilot switches to LOITER while the RTL waits for its ACK
             state["taken"] = True
 

@@ -1,0 +1,116 @@
+"""Capture association and fusion: each camera event becomes one Kalman update of the mission's map.
+
+A capture (CAMERA_FEEDBACK on ArduPilot, CAMERA_TRIGGER then CAMERA_IMAGE_CAPTURED on PX4,
+:class:`companion.vehicle.Capture`) is
+
+1. given a moment for its measured pose when it was first announced without one (:data:`POSE_WAIT` of the
+   heartbeat timeout);
+2. associated with the nearest of the next :data:`ASSOCIATE_AHEAD` committed waypoints not measured yet; farther
+   than ``mission.max_pose_error_m`` from all of them it is skipped (logged, announced);
+3. measured by the sensing source at its pose (a frame may come later than the event: wait up to
+   ``sensing.frame_timeout_s``);
+4. fused (:func:`mapping.update`) and logged with the exact update (``measurement``: cells, H, z, R), so a replay
+   rebuilds the map bit for bit; every ``log.checkpoint_every`` measurements the whole map is checkpointed.
+
+Waypoints passed without an image are logged as ``waypoint_missed``; the leg into the measured waypoint is timed
+(:meth:`companion.budget.Budget.time_leg`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from companion.vehicle import Capture
+from mapping import Belief, evaluate_map, roi_trace, update
+
+if TYPE_CHECKING:
+    from companion.service import Service
+
+POSE_WAIT = 0.1
+"""Wait this fraction of ``link.heartbeat_timeout_s`` (0.3 s by default) for the measured pose of an image
+first announced without one (PX4 sends CAMERA_TRIGGER, then CAMERA_IMAGE_CAPTURED)."""
+ASSOCIATE_AHEAD = 4
+"""Images are matched to one of this many committed waypoints from the first one not measured yet."""
+
+
+class Fusion:
+    """The captures waiting to be fused, and the fusion itself."""
+
+    def __init__(self, service: Service) -> None:
+        self.svc = service
+        self.pending: list[tuple[Capture, float]] = []
+        """Captures seen (with the local time they were first seen) and not fused or given up yet."""
+
+    def add(self, capture: Capture, now: float) -> None:
+        self.pending.append((capture, now))
+
+    def clear(self) -> None:
+        self.pending.clear()
+
+    def poll(self, now: float) -> None:
+        keep = []
+        pose_wait_s = POSE_WAIT * self.svc.config.link.heartbeat_timeout_s
+        for capture, seen in self.pending:
+            best = self.svc.vehicle.best_capture(capture.image_index) or capture
+            if (not best.pose_measured and now - seen < pose_wait_s) or not self._measure(best, now, seen):
+                keep.append((capture, seen))
+        self.pending = keep
+
+    def _measure(self, capture: Capture, now: float, seen: float) -> bool:
+        """Fuse one image; ``False`` to try again later (its frame is not there yet)."""
+        svc, r = self.svc, self.svc.record
+        event = svc.event
+        if svc.state not in ("active", "ending") or r.budget_start_s is None:
+            event("capture_ignored", image_index=capture.image_index, state=svc.state)
+            return True
+        pose = svc.area.to_local(capture.lat_deg, capture.lon_deg, capture.relative_alt_m)
+        ahead = range(r.next_waypoint, min(len(r.waypoints), r.next_waypoint + ASSOCIATE_AHEAD))
+        k = min(ahead, key=lambda j: math.dist(pose, r.waypoints[j]), default=None)
+        distance = math.inf if k is None else math.dist(pose, r.waypoints[k])
+        if k is None or distance > svc.config.mission.max_pose_error_m:
+            r.skipped_captures += 1
+            event("capture_skipped", image_index=capture.image_index, pose_m=list(pose), distance_m=distance,
+                  reason="no queued waypoint within mission.max_pose_error_m")
+            svc.announce(f"image {capture.image_index} off its waypoint: skipped", "warning")
+            return True
+        m = svc.sensing.measure(capture.image_index, pose, capture.yaw_deg, capture.time_s)
+        if m is None and now - seen < svc.config.sensing.frame_timeout_s:
+            return False
+        for missed in range(r.next_waypoint, k):
+            event("waypoint_missed", index=missed)
+        svc.budget.time_leg(k, capture.time_s)
+        if m is None:
+            r.skipped_captures += 1
+            event("capture_skipped", image_index=capture.image_index, reason="no frame for the image")
+            event("waypoint_missed", index=k)
+            return True
+        if r.next_waypoint >= r.uploaded_waypoints and not r.planning_done:
+            svc.budget.hover_start(capture.time_s)
+        r.belief = update(r.belief, m.model, m.z)
+        r.measurements += 1
+        event("measurement", index=k, image_index=capture.image_index, capture_time_s=capture.time_s,
+              pose_m=list(m.pose_m), pose_measured=capture.pose_measured, message=capture.message,
+              lat_deg=capture.lat_deg, lon_deg=capture.lon_deg, relative_alt_m=capture.relative_alt_m,
+              cells=m.model.cells, h=m.model.h, z=m.z, noise_variance=m.model.noise_variance,
+              altitude_m=m.model.altitude_m, elapsed_s=svc.budget.elapsed_s(), roi_trace=self.roi_trace(r.belief),
+              leg_overhead_s=r.leg_overhead_s, leg_residual_s=r.leg_residual_s, legs_timed=r.legs_timed)
+        if r.measurements % svc.config.log.checkpoint_every == 0:
+            self.checkpoint()
+        if svc.on_progress is not None:
+            svc.on_progress(svc.progress())
+        return True
+
+    def roi_trace(self, belief: Belief) -> float:
+        """Uncertainty over the ROI: the ground truth's (≥ 0.4) when known, else the belief's planning ROI."""
+        svc = self.svc
+        if svc.sensing.truth is not None:
+            return evaluate_map(belief.mean, belief.variance, svc.sensing.truth).roi_trace
+        return roi_trace(belief.variance, svc.problem.roi(belief))
+
+    def checkpoint(self) -> None:
+        """The whole map in the log. The belief's arrays are read-only (every update makes new ones), so the log
+        writer encodes them on its own thread while the loop goes on (:class:`~companion.missionlog.MissionLogWriter`).
+        """
+        r = self.svc.record
+        self.svc.event("checkpoint", measurements=r.measurements, mean=r.belief.mean, cov=r.belief.cov)

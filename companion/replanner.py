@@ -1,0 +1,120 @@
+"""The replanner: asks the planner (in its worker, :class:`companion.planner_host.PlannerHost`) for the next
+waypoint and commits its answer.
+
+The plan starts from the last committed waypoint (where the vehicle will be when the plan is ready) on the map
+with the images of the committed, unmeasured waypoints predicted (covariance only), with what the budget leaves
+(:meth:`companion.budget.Budget.planning_s`). An answer that comes back after the mission moved on, or after the
+pilot took over, is stale and dropped. A committed waypoint is clipped to the area and logged (``plan``); in
+flight it is queued for upload, before flight the queue is planned to its depth and uploaded once.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import TYPE_CHECKING
+
+from companion.planner_host import PlannerError
+from mapping import Belief, predict_covariance
+from planning.problem import PlanningState, Position
+
+if TYPE_CHECKING:
+    from companion.service import Service
+
+
+class Replanner:
+    """One plan at a time from the service's mission state."""
+
+    def __init__(self, service: Service) -> None:
+        self.svc = service
+        self.history: deque[tuple[Belief, Position]] = deque(maxlen=2)
+        """The last beliefs planned from and their origins (the learned planner's input features)."""
+        self._plan_for = 0
+
+    def reset(self) -> None:
+        """A new mission."""
+        self.history = deque(maxlen=2)
+
+    def ready(self) -> bool:
+        """Whether the planner worker is up (a failure to start it is fatal for the service)."""
+        svc = self.svc
+        if svc.fatal_error is not None:
+            return False
+        try:
+            ready = svc.planner.poll_ready()
+        except PlannerError as exc:
+            svc.fatal_error = str(exc)
+            svc.event("planner_error", error=svc.fatal_error)
+            return False
+        if ready and svc.planner.name != svc.planner_name:
+            svc.event("planner", name=svc.planner.name, configured=svc.planner_name)
+            svc.planner_name = svc.planner.name
+        return ready
+
+    def planning_belief(self) -> Belief:
+        """The map with the images of the committed, unmeasured waypoints predicted (covariance only)."""
+        svc = self.svc
+        belief = svc.record.belief
+        cov = belief.cov
+        for p in svc.record.waypoints[svc.record.next_waypoint:]:
+            cov = predict_covariance(cov, svc.problem.measurement_model(p))
+        return belief if cov is belief.cov else Belief(belief.mean, cov)
+
+    def plan_next(self) -> None:
+        svc, r = self.svc, self.svc.record
+        origin = r.waypoints[-1] if r.waypoints else r.start_m
+        if origin is None or svc.planner.busy or not self.ready():
+            return
+        spent, remaining = svc.budget.planning_s()
+        state = PlanningState(self.planning_belief(), origin, remaining, spent, tuple(self.history))
+        self.history.appendleft((state.belief, origin))
+        self._plan_for = len(r.waypoints)
+        svc.planner.submit(state, (svc.config.planner.seed, len(r.waypoints)))
+
+    def _failed(self, why: str) -> None:
+        svc, r = self.svc, self.svc.record
+        svc.event("planner_error", error=why)
+        if not r.planning_done:
+            svc.announce("planner failed: ending the mission", "warning")
+            self.end_planning(0.0)
+
+    def end_planning(self, planning_ms: float, latency_ms: float | None = None) -> None:
+        """Nothing more is planned in this mission (logged as a ``plan`` without a waypoint)."""
+        svc = self.svc
+        svc.record.planning_done = True
+        extra = {} if latency_ms is None else {"latency_ms": latency_ms}
+        svc.event("plan", chosen_m=None, planning_ms=planning_ms, **extra, budget_left_s=svc.budget.left_s())
+
+    def poll(self) -> None:
+        svc = self.svc
+        try:
+            answer = svc.planner.poll()
+        except PlannerError as exc:
+            self._failed(str(exc))
+            return
+        if answer is None:
+            return
+        plan, planning_ms = answer
+        r = svc.record
+        latency_ms = (time.perf_counter() - svc.planner.submitted_s) * 1e3
+        if self._plan_for != len(r.waypoints) or svc.state not in ("passive", "active") or (
+                svc.state == "passive" and (svc.flying() or r.budget_start_s is not None)):
+            return  # stale: the mission moved on, or the pilot took over while it was planning
+        r.replan_ms.append(planning_ms)
+        if plan.done:
+            self.end_planning(planning_ms, latency_ms)
+            return
+        raw = plan.waypoints_m[0]
+        wp = svc.area.clip(raw)
+        r.waypoints.append(wp)
+        svc.event("plan", index=len(r.waypoints) - 1, chosen_m=list(wp), clipped=wp != raw,
+                  horizon_m=[list(p) for p in plan.waypoints_m], planning_ms=planning_ms,
+                  latency_ms=latency_ms, budget_left_s=svc.budget.left_s())
+        if svc.state == "active":
+            svc.announce(f"replanned, {svc.queued_ahead() + 1} wp queued, {svc.budget.left_s():.0f} s left",
+                         replan_note=True)
+            svc.uploads.wanted = True
+        elif len(r.waypoints) <= svc.queue_depth:
+            self.plan_next()  # pre-flight: the first waypoint and the queue behind it, then one upload
+        else:
+            svc.uploads.upload()
