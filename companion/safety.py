@@ -23,7 +23,7 @@ from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
 from companion.geo import MissionArea, MissionItem
-from companion.mav import FAILSAFE_STATES, MAV_CMD_USER_1
+from companion.mav import FAILSAFE_STATES, MAV_CMD_DO_SET_MODE, MAV_CMD_USER_1
 from companion.mission import CommandLong
 from companion.protocol import STEERING
 from companion.vehicle import VehicleState
@@ -87,6 +87,8 @@ class Safety:
         """A ground station asked for the hand-over (MAV_CMD_USER_1); taken once the vehicle is airborne."""
         self.checked_mode: str | None = None
         """The mode in which the vehicle's mission was last checked for an automatic hand-over."""
+        self.switch_mode_pending = False
+        """Handed over by command: switch to ``handover.mode`` once the mission is on the vehicle."""
         self._last_refusal: tuple[str, str] | None = None
 
     # --- the gate -------------------------------------------------------------------------------------------
@@ -142,6 +144,7 @@ class Safety:
         """Passive again: no hand-over pending, nothing the companion asked for counts any more."""
         self.checked_mode = None
         self.user_handover = False
+        self.switch_mode_pending = False
         self.requested_modes.clear()
 
     # --- hand-over ------------------------------------------------------------------------------------------
@@ -162,7 +165,46 @@ class Safety:
             self.user_handover = True
             svc.event("handover_request", source_system=msg.get_srcSystem())
 
-    def check_handover(self) -> None:
+    def handover(self) -> None:
+        """Passive, the vehicle flying or starting its mission: hand over when it is time (by command, or the
+        vehicle in ``handover.mode`` with the companion's mission)."""
+        svc = self.svc
+        h = svc.config.handover
+        if self.user_handover and svc.flying():
+            self.user_handover = False
+            self._take_over_by_command()
+            return
+        if svc.vehicle.mode != h.mode:
+            self.checked_mode = None
+            return
+        if h.trigger != "user_command" and svc.record.waypoints:
+            self._check_handover()
+
+    def _take_over_by_command(self) -> None:
+        """MAV_CMD_USER_1 in flight: plan from here, upload, then switch to the hand-over mode."""
+        svc = self.svc
+        start = svc.start_position()
+        if start is None:
+            return
+        if not svc.record.waypoints:
+            svc.record.start_m = start
+        mode = svc.vehicle.mode
+        svc.activate("handed over by MAV_CMD_USER_1")
+        if mode is not None:
+            self.requested_modes.add(mode)  # until the switch to the hand-over mode is done
+        self.requested_modes.add(svc.config.handover.mode)
+        self.switch_mode_pending = True
+        svc.uploads.wanted = bool(svc.record.waypoints)
+
+    def switch_mode_when_uploaded(self) -> None:
+        """After a hand-over by command: ``DO_SET_MODE handover.mode`` once the first upload has landed."""
+        svc = self.svc
+        if self.switch_mode_pending and svc.protocol.transfer is None and not svc.uploads.wanted \
+                and svc.record.uploaded_waypoints > 0:
+            self.switch_mode_pending = False
+            svc.protocol.queue_command(MAV_CMD_DO_SET_MODE, svc.profile.mode_params(svc.config.handover.mode))
+
+    def _check_handover(self) -> None:
         """The vehicle is in the hand-over mode: download its mission, and hand over if it is the companion's
         (once per entry into the mode; again when the download was lost)."""
         svc = self.svc

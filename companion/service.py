@@ -33,7 +33,6 @@ next one was not uploaded yet.
 from __future__ import annotations
 
 import os
-import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -41,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from companion import readout
 from companion.announcer import Announcer, AutopilotClock
 from companion.budget import Budget
 from companion.config import CompanionConfig
@@ -61,7 +61,6 @@ from companion.sensing import SensingSource
 from companion.state import MISSION_RESTART_TEXT, MissionRecord, belief_digest, find_resumable, new_mission_dir
 from companion.uploads import Uploads
 from companion.vehicle import VehicleState
-from mapping import evaluate_map
 from planning.problem import PlanningProblem, Position
 
 _TLOG_FLUSH_S = 0.25
@@ -130,7 +129,6 @@ class Service:
         self._next_watchdog_s = 0.0
         self._next_flush_s = 0.0
         self._ready_sent = False
-        self._switch_mode_pending = False
         self._at_end_item = False
         self._end_seen_seq: int | None = None
         """The vehicle was last seen (armed, in the hand-over mode) at its mission's end-action item."""
@@ -227,15 +225,6 @@ class Service:
 
     # ---------------------------------------------------------------------------------------------------------
     # what the parts share
-    def autopilot_now(self) -> float | None:
-        return self.autopilot_clock.now()
-
-    def elapsed_s(self) -> float:
-        return self.budget.elapsed_s()
-
-    def budget_left_s(self) -> float:
-        return self.budget.left_s()
-
     @property
     def target(self) -> tuple[int, int]:
         assert self.vehicle.system_id is not None and self.vehicle.component_id is not None
@@ -248,17 +237,11 @@ class Service:
 
     def event(self, kind: str, **payload: Any) -> None:
         """Log one record of ``kind``, stamped with the autopilot's time."""
-        self.log.append(kind, {"autopilot_time_s": self.autopilot_now(), **payload})
+        self.log.append(kind, {"autopilot_time_s": self.autopilot_clock.now(), **payload})
 
     def announce(self, text: str, severity: str = "info", replan_note: bool = False) -> None:
         """STATUSTEXT "IPP: ..." to the GCS (:class:`~companion.announcer.Announcer`)."""
         self.announcer.announce(text, severity, replan_note)
-
-    def gate(self, positions: list[Position]) -> str | None:
-        return self.safety.gate(positions)
-
-    def refused(self, action: str, why: str) -> None:
-        self.safety.refused(action, why)
 
     def my_mission(self, waypoints: int | None = None) -> CompanionMission | None:
         """The companion's mission: all its waypoints, or the first ``waypoints`` (as far as the vehicle holds
@@ -442,15 +425,7 @@ class Service:
                 elif r.uploaded_waypoints < len(r.waypoints) or self.uploads.wanted:
                     self.uploads.upload()
             return
-        if self.safety.user_handover and self.flying():
-            self.safety.user_handover = False
-            self._take_over_by_command()
-            return
-        if v.mode != h.mode:
-            self.safety.checked_mode = None
-            return
-        if h.trigger != "user_command" and r.waypoints:
-            self.safety.check_handover()
+        self.safety.handover()
 
     def activate(self, reason: str) -> None:
         self.safety.requested_modes.clear()
@@ -460,7 +435,7 @@ class Service:
         # only with the next plan: the planner may still be starting, and the vehicle would hover meanwhile.
         self.uploads.wanted = self.record.uploaded_waypoints < len(self.record.waypoints)
 
-    def _start_position(self) -> Position | None:
+    def start_position(self) -> Position | None:
         """Where planning starts: the vehicle clipped into the area, at the top lattice altitude on the ground."""
         p = self.vehicle.position
         if p is None:
@@ -470,7 +445,7 @@ class Service:
         return self.area.clip((x, y, z if self.flying() else top))
 
     def _preflight(self) -> None:
-        start = self._start_position()
+        start = self.start_position()
         if start is None or self.planner.busy or not self.replanner.ready():
             return  # (the worker may still be starting: plan, and log it, once it is ready)
         r = self.record
@@ -478,21 +453,6 @@ class Service:
         r.takeoff_m = start if self.config.mission.takeoff else None
         self.event("preflight", start_m=list(start), takeoff_m=None if r.takeoff_m is None else list(start))
         self.replanner.plan_next()
-
-    def _take_over_by_command(self) -> None:
-        """MAV_CMD_USER_1 in flight: plan from here, upload, then switch to the hand-over mode."""
-        start = self._start_position()
-        if start is None:
-            return
-        if not self.record.waypoints:
-            self.record.start_m = start
-        mode = self.vehicle.mode
-        self.activate("handed over by MAV_CMD_USER_1")
-        if mode is not None:
-            self.safety.requested_modes.add(mode)  # until the switch to the hand-over mode is done
-        self.safety.requested_modes.add(self.config.handover.mode)
-        self._switch_mode_pending = True
-        self.uploads.wanted = bool(self.record.waypoints)
 
     # --- active ------------------------------------------------------------------------------------------------
     def _active(self) -> None:
@@ -522,18 +482,16 @@ class Service:
         if r.budget_start_s is None and mission is not None:
             if mission.takeoff_m is None or (v.mission_current is not None
                                              and v.mission_current > self.profile.first_seq):
-                r.budget_start_s = self.autopilot_now()
+                r.budget_start_s = self.autopilot_clock.now()
                 self.event("budget_start", budget_start_s=r.budget_start_s)
         busy = self.protocol.transfer is not None
-        if self._switch_mode_pending and not busy and not self.uploads.wanted and r.uploaded_waypoints > 0:
-            self._switch_mode_pending = False
-            self.protocol.queue_command(MAV_CMD_DO_SET_MODE, self.profile.mode_params(self.config.handover.mode))
+        self.safety.switch_mode_when_uploaded()
         if self.uploads.wanted and not busy:
             self.uploads.upload()
         if not r.planning_done and not self.planner.busy and self.queued_ahead() < self.queue_depth:
             self.replanner.plan_next()
         if self.flying_to() >= r.uploaded_waypoints and r.waypoints and not r.planning_done:
-            self.budget.hover_start(self.autopilot_now())
+            self.budget.hover_start(self.autopilot_clock.now())
         if r.budget_start_s is not None and self.budget.left_s() <= 0:
             # Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now.
             self._give_up_waypoints("budget spent")
@@ -564,7 +522,6 @@ class Service:
         # hand-over's download sees it, and the next upload completes it).
         self.protocol.cancel_all(reason)
         self.uploads.wanted = False
-        self._switch_mode_pending = False
         self.safety.let_go()
         self._set_state("passive", reason)
 
@@ -587,9 +544,9 @@ class Service:
             return
         if self._end_sent_s is not None and now - self._end_sent_s < self.config.mission.end_timeout_s:
             return
-        why = self.gate([])
+        why = self.safety.gate([])
         if why is not None:
-            self.refused("end action", why)
+            self.safety.refused("end action", why)
             return
         self._end_sent_s = now
 
@@ -612,49 +569,12 @@ class Service:
 
     # ---------------------------------------------------------------------------------------------------------
     # read-outs
-    def roi_trace(self, belief: Any) -> float:
-        return self.fusion.roi_trace(belief)
-
     def progress(self) -> dict[str, Any]:
-        r = self.record
-        return {"state": self.state, "measurements": r.measurements, "waypoints": len(r.waypoints),
-                "elapsed_s": self.elapsed_s(), "budget_s": self.config.problem.budget_s,
-                "roi_trace": self.roi_trace(r.belief)}
+        return readout.progress(self)
 
     def summary(self) -> dict[str, Any]:
-        """The mission's figures (the keys ``companion --sitl`` prints)."""
-        r = self.record
-        final = r.belief
-        truth = self.sensing.truth
-        rmse = evaluate_map(final.mean, final.variance, truth).roi_rmse if truth is not None else None
-        ms = sorted(r.replan_ms)
-        mission_time = r.mission_time_s if r.mission_time_s is not None else self.elapsed_s()
-        return {
-            "planner": self.planner_name,
-            "flavour": self.vehicle.profile.name if self.vehicle.profile else None,
-            "waypoints": len(r.waypoints),
-            "measurements": r.measurements,
-            "budget_s": self.config.problem.budget_s,
-            "mission_time_s": round(mission_time, 3),
-            "hover_wait_s": round(r.hover_wait_s, 3),
-            "initial_roi_trace": round(self.roi_trace(self.problem.prior_belief()), 4),
-            "final_roi_trace": round(self.roi_trace(final), 4),
-            "final_roi_rmse": None if rmse is None else round(rmse, 4),
-            "replan_ms_p50": round(statistics.median(ms), 2) if ms else None,
-            "replan_ms_p95": round(ms[min(len(ms) - 1, -(-95 * len(ms) // 100) - 1)], 2) if ms else None,
-            "uploads": r.uploads,
-            "upload_retries": r.upload_retries,
-            "upload_failures": r.upload_failures,
-            "skipped_captures": r.skipped_captures,
-            "mission_restarts": r.mission_restarts,
-            "leg_overhead_s": round(r.leg_overhead_s, 3),
-            "leg_residual_s": round(r.leg_residual_s, 3),
-            "legs_timed": r.legs_timed,
-            "dropped_inputs": dict(self.vehicle.dropped),
-            "state": self.state,
-            "log_dir": str(self.log_dir),
-        }
-
+        """The mission's figures (the keys ``companion --sitl`` prints, :func:`companion.readout.summary`)."""
+        return readout.summary(self)
 
 def _text(raw: Any) -> str:
     if isinstance(raw, bytes | bytearray):

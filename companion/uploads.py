@@ -46,9 +46,9 @@ class Uploads:
         mission = svc.my_mission()
         if mission is None or svc.protocol.transfer is not None:
             return
-        why = svc.gate(list(mission.waypoints_m))
+        why = svc.safety.gate(list(mission.waypoints_m))
         if why is not None:
-            svc.refused("upload", why)
+            svc.safety.refused("upload", why)
             return
         profile = svc.profile
         items = mission.items(svc.area, profile)
@@ -114,7 +114,7 @@ class Uploads:
             r.uploaded_waypoints = n_waypoints
             svc.budget.hover_end()
             if up.set_current is not None and not profile.atomic_upload and svc.state == "active" \
-                    and svc.gate([]) is None:
+                    and svc.safety.gate([]) is None:
                 svc.protocol.queue_command(MAV_CMD_DO_SET_MISSION_CURRENT, (float(up.set_current),))
 
         start(0)
