@@ -26,7 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import _common  # noqa: F401, I001  (first: pins BLAS threads, un-shadows the packages)
+# The planner worker is spawned: it re-imports this file as __mp_main__ with _common's pruned sys.path.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common  # noqa: E402, F401, I001  (first: pins BLAS threads, un-shadows the packages)
 
 
 def _pct(xs: list[float], q: float) -> float:

@@ -9,8 +9,12 @@ A capture (CAMERA_FEEDBACK on ArduPilot, CAMERA_TRIGGER then CAMERA_IMAGE_CAPTUR
    than ``mission.max_pose_error_m`` from all of them it is skipped (logged, announced);
 3. measured by the sensing source at its pose (a frame may come later than the event: wait up to
    ``sensing.frame_timeout_s``);
-4. fused (:func:`mapping.update`) and logged with the exact update (``measurement``: cells, H, z, R), so a replay
-   rebuilds the map bit for bit; every ``log.checkpoint_every`` measurements the whole map is checkpointed.
+4. fused (:func:`mapping.update`) on the fusion thread — at 3,000 cells one update is O(N²k) on a 72 MB
+   covariance, a few hundred milliseconds the loop must not wait for (numpy releases the interpreter lock while it
+   computes) — one image at a time, and logged once fused with the exact update (``measurement``: cells, H, z, R),
+   so a replay rebuilds the map bit for bit; every ``log.checkpoint_every`` measurements the whole map is
+   checkpointed. The association of later images goes on meanwhile (the waypoint counts as measured at once); a
+   plan waits for the fusion, so it always sees every image taken.
 
 Waypoints passed without an image are logged as ``waypoint_missed``; the leg into the measured waypoint is timed
 (:meth:`companion.budget.Budget.time_leg`).
@@ -19,10 +23,11 @@ Waypoints passed without an image are logged as ``waypoint_missed``; the leg int
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TYPE_CHECKING, Any
 
 from companion.vehicle import Capture
-from mapping import Belief, evaluate_map, roi_trace, update
+from mapping import Belief, MeasurementModel, evaluate_map, roi_trace, update
 
 if TYPE_CHECKING:
     from companion.service import Service
@@ -41,19 +46,56 @@ class Fusion:
         self.svc = service
         self.pending: list[tuple[Capture, float]] = []
         """Captures seen (with the local time they were first seen) and not fused or given up yet."""
+        self._executor: ThreadPoolExecutor | None = None
+        self._inflight: tuple[Future[tuple[Belief, float]], dict[str, Any]] | None = None
+
+    @property
+    def busy(self) -> bool:
+        """An image is being fused."""
+        return self._inflight is not None
+
+    def _fuse(self, belief: Belief, model: MeasurementModel, z: Any) -> tuple[Belief, float]:
+        fused = update(belief, model, z)
+        return fused, self.roi_trace(fused)
+
+    def collect(self, wait: bool = False) -> None:
+        """Take the fused map when the fusion is done (``wait``: wait for it), and log the measurement."""
+        if self._inflight is None or (not wait and not self._inflight[0].done()):
+            return
+        future, record = self._inflight
+        self._inflight = None
+        svc, r = self.svc, self.svc.record
+        r.belief, trace = future.result()
+        r.measurements += 1
+        svc.event("measurement", **record, elapsed_s=svc.budget.elapsed_s(), roi_trace=trace,
+                  leg_overhead_s=r.leg_overhead_s, leg_residual_s=r.leg_residual_s, legs_timed=r.legs_timed)
+        if r.measurements % svc.config.log.checkpoint_every == 0:
+            self.checkpoint()
+        if svc.on_progress is not None:
+            svc.on_progress(svc.progress())
+
+    def close(self) -> None:
+        self.collect(wait=True)
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
 
     def add(self, capture: Capture, now: float) -> None:
         self.pending.append((capture, now))
 
     def clear(self) -> None:
+        """Forget the captures not fused yet (the mission is over); one being fused is still logged."""
         self.pending.clear()
+        self.collect(wait=True)
 
     def poll(self, now: float) -> None:
+        self.collect()
         keep = []
         pose_wait_s = POSE_WAIT * self.svc.config.link.heartbeat_timeout_s
         for capture, seen in self.pending:
             best = self.svc.vehicle.best_capture(capture.image_index) or capture
-            if (not best.pose_measured and now - seen < pose_wait_s) or not self._measure(best, now, seen):
+            if self.busy or (not best.pose_measured and now - seen < pose_wait_s) or \
+                    not self._measure(best, now, seen):
                 keep.append((capture, seen))
         self.pending = keep
 
@@ -87,18 +129,14 @@ class Fusion:
             return True
         if r.next_waypoint >= r.uploaded_waypoints and not r.planning_done:
             svc.budget.hover_start(capture.time_s)
-        r.belief = update(r.belief, m.model, m.z)
-        r.measurements += 1
-        event("measurement", index=k, image_index=capture.image_index, capture_time_s=capture.time_s,
-              pose_m=list(m.pose_m), pose_measured=capture.pose_measured, message=capture.message,
-              lat_deg=capture.lat_deg, lon_deg=capture.lon_deg, relative_alt_m=capture.relative_alt_m,
-              cells=m.model.cells, h=m.model.h, z=m.z, noise_variance=m.model.noise_variance,
-              altitude_m=m.model.altitude_m, elapsed_s=svc.budget.elapsed_s(), roi_trace=self.roi_trace(r.belief),
-              leg_overhead_s=r.leg_overhead_s, leg_residual_s=r.leg_residual_s, legs_timed=r.legs_timed)
-        if r.measurements % svc.config.log.checkpoint_every == 0:
-            self.checkpoint()
-        if svc.on_progress is not None:
-            svc.on_progress(svc.progress())
+        record = {"index": k, "image_index": capture.image_index, "capture_time_s": capture.time_s,
+                  "pose_m": list(m.pose_m), "pose_measured": capture.pose_measured, "message": capture.message,
+                  "lat_deg": capture.lat_deg, "lon_deg": capture.lon_deg, "relative_alt_m": capture.relative_alt_m,
+                  "cells": m.model.cells, "h": m.model.h, "z": m.z, "noise_variance": m.model.noise_variance,
+                  "altitude_m": m.model.altitude_m}
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusion")
+        self._inflight = (self._executor.submit(self._fuse, r.belief, m.model, m.z), record)
         return True
 
     def roi_trace(self, belief: Belief) -> float:

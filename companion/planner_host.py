@@ -5,7 +5,8 @@ down. In one process they share Python's interpreter lock: a planner thread that
 file call of the loop wait for the lock, and the loop (and an in-process simulator) steals time from the plan.
 A worker process has neither problem and also keeps a crashing or leaking planner away from the link. Its cost
 is one start-up (the worker imports the planner; the loop keeps running meanwhile) and pickling the state per
-plan (≈ 1 MB for a 15 × 15 map with its history: about a millisecond).
+plan (≈ 1 MB for a 15 × 15 map with its history: about a millisecond; 216 MB at 3,000 cells), which a sender
+thread does, with the state's own preparation, so the loop never waits for it.
 
 The worker builds the planner itself (``auto`` is resolved there, see :func:`companion.config.resolve_auto`), so
 the service process never imports what only the planner needs (torch for the learned planner).
@@ -19,9 +20,10 @@ from __future__ import annotations
 
 import multiprocessing
 import multiprocessing.connection
+import queue
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -85,6 +87,9 @@ class PlannerHost:
         self.ready = False
         self.busy = False
         self.submitted_s = 0.0
+        self._outbox: queue.Queue[tuple[Any, list[int]] | None] = queue.Queue()
+        self._sender: threading.Thread | None = None
+        self._send_error: str | None = None
 
     def _receive(self) -> tuple[str, Any] | None:
         if not self._conn.poll():
@@ -116,16 +121,38 @@ class PlannerHost:
             time.sleep(0.01)
         return True
 
-    def submit(self, state: PlanningState, seed: Sequence[int]) -> None:
+    def submit(self, state: PlanningState | Callable[[], PlanningState], seed: Sequence[int]) -> None:
+        """Ask for a plan; returns at once. ``state`` may be a function that makes it: it is called, and the
+        state pickled and written to the worker, on a sender thread, so the loop never waits for that (at
+        3,000 cells a state holds three 72 MB covariances, and a pipe write blocks until the worker reads)."""
         assert self.ready and not self.busy, "one plan at a time, once the planner is ready"
-        self._conn.send((state, list(seed)))
         self.busy = True
         self.submitted_s = time.perf_counter()
+        if self._sender is None:
+            self._sender = threading.Thread(target=self._send_loop, name=f"planner-{self.name}-send", daemon=True)
+            self._sender.start()
+        self._outbox.put((state, list(seed)))
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self._outbox.get()
+            if item is None:
+                return
+            make, seed = item
+            try:
+                state = make() if callable(make) else make
+                self._conn.send((state, seed))
+            except Exception as exc:  # noqa: BLE001 - reported by the next poll, as a worker error would be
+                self._send_error = f"{type(exc).__name__}: {exc}"
 
     def poll(self) -> tuple[Plan, float] | None:
         """``(plan, planning_ms)`` once the answer is in, else ``None``; :class:`PlannerError` on a failure."""
         if not self.busy:
             return None
+        if self._send_error is not None:
+            why, self._send_error = self._send_error, None
+            self.busy = False
+            raise PlannerError(f"planner {self.name}: the state could not be sent ({why})")
         msg = self._receive()
         if msg is None:
             return None
@@ -137,6 +164,9 @@ class PlannerHost:
         return plan, float(ms)
 
     def close(self) -> None:
+        if self._sender is not None:
+            self._outbox.put(None)
+            self._sender.join(timeout=5.0)
         try:
             self._conn.send(None)
         except (OSError, ValueError):

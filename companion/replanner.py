@@ -30,6 +30,8 @@ class Replanner:
         self.history: deque[tuple[Belief, Position]] = deque(maxlen=2)
         """The last beliefs planned from and their origins (the learned planner's input features)."""
         self._plan_for = 0
+        self._origin: Position | None = None
+        self.history_out: deque[Belief] = deque(maxlen=1)
 
     def reset(self) -> None:
         """A new mission."""
@@ -51,25 +53,34 @@ class Replanner:
             svc.planner_name = svc.planner.name
         return ready
 
-    def planning_belief(self) -> Belief:
-        """The map with the images of the committed, unmeasured waypoints predicted (covariance only)."""
-        svc = self.svc
-        belief = svc.record.belief
+    def _predicted(self, belief: Belief, ahead: list[Position]) -> Belief:
+        """``belief`` with the images at the committed, unmeasured waypoints ``ahead`` predicted (covariance)."""
         cov = belief.cov
-        for p in svc.record.waypoints[svc.record.next_waypoint:]:
-            cov = predict_covariance(cov, svc.problem.measurement_model(p))
+        for p in ahead:
+            cov = predict_covariance(cov, self.svc.problem.measurement_model(p))
         return belief if cov is belief.cov else Belief(belief.mean, cov)
 
     def plan_next(self) -> None:
+        """Ask for the next waypoint (not while an image is being fused: the plan must see it)."""
         svc, r = self.svc, self.svc.record
         origin = r.waypoints[-1] if r.waypoints else r.start_m
-        if origin is None or svc.planner.busy or not self.ready():
+        if origin is None or svc.planner.busy or svc.fusion.busy or not self.ready():
             return
         spent, remaining = svc.budget.planning_s()
-        state = PlanningState(self.planning_belief(), origin, remaining, spent, tuple(self.history))
-        self.history.appendleft((state.belief, origin))
+        belief, ahead = r.belief, list(r.waypoints[r.next_waypoint:])
+        history = tuple(self.history)
+        predicted: deque[Belief] = deque(maxlen=1)
+        self.history_out = predicted
+
+        def make() -> PlanningState:
+            # On the planner's sender thread: one covariance prediction per queued image (O(N²k) each).
+            state = PlanningState(self._predicted(belief, ahead), origin, remaining, spent, history)
+            predicted.append(state.belief)
+            return state
+
         self._plan_for = len(r.waypoints)
-        svc.planner.submit(state, (svc.config.planner.seed, len(r.waypoints)))
+        self._origin = origin
+        svc.planner.submit(make, (svc.config.planner.seed, len(r.waypoints)))
 
     def _failed(self, why: str) -> None:
         svc, r = self.svc, self.svc.record
@@ -96,6 +107,8 @@ class Replanner:
             return
         plan, planning_ms = answer
         r = svc.record
+        if self.history_out and self._origin is not None:  # what the plan saw: the next plan's history
+            self.history.appendleft((self.history_out.pop(), self._origin))
         latency_ms = (time.perf_counter() - svc.planner.submitted_s) * 1e3
         if self._plan_for != len(r.waypoints) or svc.state not in ("passive", "active") or (
                 svc.state == "passive" and (svc.flying() or r.budget_start_s is not None)):

@@ -200,6 +200,7 @@ class Service:
         return self.summary()
 
     def close(self) -> None:
+        self.fusion.close()
         self.planner.close()
         self.link.close()
         self.log.close()
@@ -507,7 +508,7 @@ class Service:
                 if self._passed_end_s is None:
                     self._passed_end_s = self.clock()
                 elif self.clock() - self._passed_end_s > self.config.sensing.frame_timeout_s \
-                        and not self.fusion.pending:
+                        and not self.fusion.pending and not self.fusion.busy:
                     self._give_up_waypoints(None)
                     self._begin_end("budget spent", at_last_image=False)
 
@@ -563,6 +564,7 @@ class Service:
         self.fusion.clear()
 
     def _finish_log(self, reason: str) -> None:
+        self.fusion.collect(wait=True)
         self.fusion.checkpoint()
         self.record.finished = True
         self.event("end", reason=reason, summary=self.summary())
