@@ -260,6 +260,7 @@ class PlanningProblem:
         self.lattice = Lattice(config.grid, config.altitudes_m)
         self._models: list[MeasurementModel | None] = [None] * self.lattice.size
         self._footprints: dict[tuple[int, int, int, int, int], MeasurementModel] = {}
+        self._prior: Belief | None = None
 
     @classmethod
     def from_preset(cls, name: str) -> PlanningProblem:
@@ -267,7 +268,11 @@ class PlanningProblem:
 
     # --- states ---------------------------------------------------------------------------------------------
     def prior_belief(self) -> Belief:
-        return Belief.prior(self.grid, self.config.gp)
+        """The prior map, built once (its arrays are read-only, so every caller shares it: at 3,000 cells the
+        kernel matrix takes seconds)."""
+        if self._prior is None:
+            self._prior = Belief.prior(self.grid, self.config.gp)
+        return self._prior
 
     def initial_state(self, belief: Belief | None = None) -> PlanningState:
         """The state at the start of a mission: prior (or the given) belief, start position, full budget."""
