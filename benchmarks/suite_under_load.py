@@ -1,0 +1,71 @@
+"""The test suite N times in a row with a CPU hog on the second core: the record that timing tests do not flake.
+
+A hog process (``while True: pass``) is pinned with ``os.sched_setaffinity`` to the last CPU for the whole run;
+pytest runs ``--runs`` times with the arguments given after ``--`` (default: the suite as README runs it). Each
+run's exit status, counts and wall time are printed as it ends and written to ``--json``; failures are listed
+with their test ids. The machine's load average before and after is printed too (a shared machine: say what
+else was running).
+
+Run: ``python benchmarks/suite_under_load.py --runs 20 [--json FILE] [-- tests/sitl -x]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+_SUMMARY = re.compile(r"(\d+) (passed|failed|skipped|deselected|error|errors)")
+
+
+def _hog(cpu: int) -> subprocess.Popen[bytes]:
+    code = f"import os\nos.sched_setaffinity(0, {{{cpu}}})\nwhile True:\n    pass\n"
+    return subprocess.Popen([sys.executable, "-c", code])
+
+
+def main() -> None:
+    argv = sys.argv[1:]
+    extra: list[str] = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1:]
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--no-hog", action="store_true", help="the same runs without the hog (the baseline)")
+    args = ap.parse_args(argv)
+    root = Path(__file__).resolve().parents[1]
+    cpus = sorted(os.sched_getaffinity(0))
+    hog = None if args.no_hog else _hog(cpus[-1])
+    results = []
+    print(f"load average before: {os.getloadavg()}; hog on CPU {None if hog is None else cpus[-1]}", flush=True)
+    try:
+        for k in range(args.runs):
+            t0 = time.monotonic()
+            p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra], cwd=root,
+                               capture_output=True, text=True)
+            wall = time.monotonic() - t0
+            tail = p.stdout.strip().splitlines()[-1] if p.stdout.strip() else ""
+            counts = {kind: int(n) for n, kind in _SUMMARY.findall(tail)}
+            failed = [line.split(" ")[1] for line in p.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
+            results.append({"run": k + 1, "rc": p.returncode, "wall_s": round(wall, 1), "counts": counts,
+                            "failed": failed})
+            print(f"run {k + 1}/{args.runs}: rc {p.returncode}, {tail} ({wall:.0f} s)", flush=True)
+            for f in failed:
+                print(f"    {f}", flush=True)
+    finally:
+        if hog is not None:
+            hog.kill()
+    green = sum(1 for r in results if r["rc"] == 0)
+    print(f"{green} of {len(results)} runs green; load average after: {os.getloadavg()}")
+    if args.json:
+        args.json.write_text(json.dumps({"runs": results, "hog": hog is not None, "pytest_args": extra}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
