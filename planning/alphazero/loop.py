@@ -1,0 +1,284 @@
+"""The self-play training loop of ``companion train``: one run directory, iteration after iteration.
+
+``DIR`` after iteration ``i`` (every file written atomically, so a kill at any moment loses at most the
+iteration in progress)::
+
+    run.yaml                  the preset and the full resolved recipe (a resumed run reads it back)
+    episodes/iter_000i.npz    the iteration's self-play samples (kept for the replay window)
+    checkpoints/iter_000i.pt  the network after training on iteration i (a model file), with all metric rows
+    model.pt                  the latest network: pass it to the planner (``planner: {alphazero: {model: …}}``)
+    metrics.csv, metrics.json losses, mean return, final ROI trace, episodes/s, … per iteration
+    curves.png                the training curves
+
+A resumed run continues after the newest checkpoint; a finished iteration's episodes are reused, not replayed.
+Results do not depend on ``workers``: every episode's randomness is derived from (seed, iteration, index).
+
+The numerics (schedules, window, loss, SGD) are :mod:`planning.alphazero.train`; the episodes are
+:mod:`planning.alphazero.selfplay`. This module owns the files, the worker processes and the clocks.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from planning.alphazero.train import TrainConfig
+
+EPISODE_KEYS = ("features", "valid", "policy", "value")
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr)
+
+
+def _atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
+    """``write(tmp_path)``, then rename over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _write_text(path: Path, text: str) -> None:
+    _atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def _load_yaml(path: Path) -> Any:
+    import yaml
+
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except OSError as exc:
+        raise ValueError(f"config file {path}: cannot be read ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        raise ValueError(f"config file {path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+
+
+class RunDir:
+    """One training run directory."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+
+    def episodes_path(self, i: int) -> Path:
+        return self.out / "episodes" / f"iter_{i:04d}.npz"
+
+    def checkpoint_path(self, i: int) -> Path:
+        return self.out / "checkpoints" / f"iter_{i:04d}.pt"
+
+    def last_checkpoint(self) -> int | None:
+        folder = self.out / "checkpoints"
+        found = sorted(int(p.stem.split("_")[1]) for p in folder.glob("iter_*.pt")) if folder.is_dir() else []
+        return found[-1] if found else None
+
+
+def save_episodes(path: Path, episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Write one iteration's episodes as one ``.npz``; returns the arrays written."""
+    import numpy as np
+
+    arrays = {k: np.concatenate([e[k] for e in episodes]) for k in EPISODE_KEYS}
+    arrays["lengths"] = np.array([len(e["value"]) for e in episodes], dtype=np.int64)
+    arrays["initial_roi_trace"] = np.array([e["initial_roi_trace"] for e in episodes])
+    arrays["final_roi_trace"] = np.array([e["final_roi_trace"] for e in episodes])
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]  # numpy stubs: ** may reach allow_pickle
+
+    _atomic_write(path, write)
+    return arrays
+
+
+def load_episodes(path: Path) -> dict[str, Any]:
+    import numpy as np
+
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def _plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    it = [r["iteration"] for r in rows]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
+    axes[0, 0].plot(it, [r["loss_value"] for r in rows], label="value (V − v)²/s²")
+    axes[0, 0].plot(it, [r["loss_policy"] for r in rows], label="policy −πᵀ log p")
+    axes[0, 0].set_title("training losses")
+    axes[0, 0].legend()
+    axes[0, 1].plot(it, [r["mean_return"] for r in rows])
+    axes[0, 1].set_title("mean self-play return V(s₀)")
+    axes[1, 0].plot(it, [r["mean_final_roi_trace"] for r in rows])
+    axes[1, 0].set_title("mean final Tr over the true ROI (self-play)")
+    axes[1, 1].plot(it, [r["episodes_per_s"] for r in rows])
+    axes[1, 1].set_title("self-play episodes / s")
+    for ax in axes.flat:
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+    _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    plt.close(fig)
+
+
+def _write_metrics(run: RunDir, rows: list[dict[str, Any]]) -> None:
+    header = list(rows[0])
+
+    def write_csv(tmp: Path) -> None:
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            w = csv.DictWriter(f, fieldnames=header)
+            w.writeheader()
+            w.writerows(rows)
+
+    _atomic_write(run.out / "metrics.csv", write_csv)
+    _write_text(run.out / "metrics.json", json.dumps({"latest": rows[-1], "iterations": rows}, indent=1) + "\n")
+    _plot(rows, run.out / "curves.png")
+
+
+def run_settings(out: Path, preset_name: str, config_file: Path | None, overrides: dict[str, Any],
+                 resume: bool) -> tuple[str, TrainConfig]:
+    """``(preset, TrainConfig)`` of a new run in ``out``, or of the run there being resumed; ``overrides``:
+    ``workers`` and ``seed`` over the config file. Raises ``ValueError`` (or ``ConfigError``) with a one-line
+    message naming the bad value."""
+    from planning.config import from_mapping, replace_from_mapping
+    from planning.problem import preset as get_preset
+
+    stored = out / "run.yaml"
+    if resume:
+        if not stored.is_file():
+            raise ValueError(f"--resume: {stored} does not exist; start the run without --resume")
+        saved = _load_yaml(stored)
+        if config_file is not None:
+            raise ValueError("--resume continues with the run's own run.yaml; drop --config")
+        if preset_name != saved["preset"]:
+            raise ValueError(f"--resume: the run in {out} uses preset {saved['preset']!r}, not {preset_name!r}")
+        if "seed" in overrides and overrides["seed"] != saved["config"]["seed"]:
+            raise ValueError(f"--resume: the run uses seed {saved['config']['seed']}; a new seed is a new run")
+        config = replace_from_mapping(from_mapping(TrainConfig, saved["config"], path="train"),
+                                      {k: v for k, v in overrides.items() if k == "workers"}, path="train")
+        return saved["preset"], config
+    if stored.is_file():
+        raise ValueError(f"{out} already holds a training run; pass --resume to continue it or choose "
+                         f"another --out")
+    get_preset(preset_name)
+    data = _load_yaml(config_file) if config_file is not None else {}
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {config_file}: must be a mapping of TrainConfig keys")
+    return preset_name, replace_from_mapping(TrainConfig(), {**data, **overrides}, path="train")
+
+
+def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, command: str, *,
+          progress: bool = True, log: Callable[[str], None] = _stderr) -> int:
+    """Train the run in ``out`` up to ``iterations`` iterations (see the module docstring); returns how many
+    this call ran (0: the run already had them). ``command`` is recorded in every model file; ``log`` gets one
+    line per iteration. A ``KeyboardInterrupt`` stops the worker processes and propagates; the finished
+    iterations stay on disk."""
+    import numpy as np
+    import yaml
+    from tqdm import tqdm
+
+    from planning.alphazero.inference import onnx_available
+    from planning.alphazero.model import load_model, new_model, save_model
+    from planning.alphazero.onnxmodel import write_sidecar
+    from planning.alphazero.selfplay import EpisodeTask, generate_episodes, task_payload
+    from planning.alphazero.train import Samples, c1_at, delta_at, fit, search_config, window_at
+    from planning.config import to_mapping
+    from planning.problem import PlanningProblem, preset
+
+    run_dir = RunDir(out)
+    problem = PlanningProblem(preset(preset_name))
+    _write_text(out / "run.yaml", yaml.safe_dump({"preset": preset_name, "config": to_mapping(config)},
+                                                 sort_keys=False))
+    last = run_dir.last_checkpoint()
+    if last is None:
+        model, rows, wall_before = new_model(problem, config.network, config.seed), [], 0.0
+        start = 0
+    else:
+        model = load_model(run_dir.checkpoint_path(last))
+        rows = list(model.provenance.get("metrics", []))
+        wall_before = float(model.provenance.get("wall_s", 0.0))
+        start = last + 1
+    if start >= iterations:
+        return 0
+    t_session = time.perf_counter()
+    quiet = not progress
+    pool = None
+    if config.workers > 1:
+        pool = multiprocessing.get_context("spawn").Pool(config.workers)
+    finished = False
+    try:
+        for i in range(start, iterations):
+            t0 = time.perf_counter()
+            episodes_file = run_dir.episodes_path(i)
+            if episodes_file.is_file():
+                data = load_episodes(episodes_file)
+            else:
+                chunk = max(1, math.ceil(config.episodes / (4 * config.workers)))
+                tasks = [task_payload(EpisodeTask(problem.config, config.network, search_config(config, i),
+                                                  config.episode, config.engine, config.seed, i,
+                                                  tuple(range(s, min(s + chunk, config.episodes)))),
+                                      model.net.state_dict())
+                         for s in range(0, config.episodes, chunk)]
+                results = pool.imap(generate_episodes, tasks) if pool else map(generate_episodes, tasks)
+                episodes: list[dict[str, Any]] = []
+                with tqdm(total=config.episodes, desc=f"iter {i} self-play", unit="ep", disable=quiet,
+                          leave=False) as bar:
+                    for part in results:
+                        episodes.extend(part)
+                        bar.update(len(part))
+                data = save_episodes(episodes_file, episodes)
+            t_play = time.perf_counter() - t0
+            window = window_at(config, i)
+            parts = [data] + [load_episodes(run_dir.episodes_path(j)) for j in range(max(0, i - window + 1), i)]
+            samples = Samples.concat([Samples(*(p[k] for k in EPISODE_KEYS)) for p in parts])
+            t1 = time.perf_counter()
+            with tqdm(desc=f"iter {i} training", unit="batch", disable=quiet, leave=False) as bar:
+                def fit_progress(done: int, total: int) -> None:
+                    bar.total = total
+                    bar.update(done - bar.n)
+
+                losses = fit(model.net, samples, config, np.random.default_rng([config.seed, i, 1]),
+                             newest=len(data["value"]), progress=fit_progress)
+            t_fit = time.perf_counter() - t1
+            lengths = data["lengths"]
+            first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+            returns = data["value"][first[lengths > 0]]
+            wall = wall_before + time.perf_counter() - t_session
+            rows.append({
+                "iteration": i, "c1": round(c1_at(config, i), 4), "delta": round(delta_at(config, i), 4),
+                "window": window, "samples": len(samples), "episodes": int(len(lengths)),
+                "mean_steps": float(lengths.mean()), "mean_return": float(returns.mean()) if returns.size else 0.0,
+                "mean_initial_roi_trace": float(data["initial_roi_trace"].mean()),
+                "mean_final_roi_trace": float(data["final_roi_trace"].mean()),
+                "loss": losses.total, "loss_value": losses.value, "loss_policy": losses.policy,
+                "selfplay_s": round(t_play, 2), "train_s": round(t_fit, 2),
+                "episodes_per_s": round(len(lengths) / max(t_play, 1e-9), 3), "wall_s": round(wall, 1)})
+            model = type(model)(model.net, model.geometry, {
+                "preset": preset_name, "iteration": i, "iterations_done": i + 1, "seed": config.seed,
+                "wall_s": wall, "metrics": rows, "command": command})
+            save_model(model, run_dir.checkpoint_path(i))
+            save_model(model, out / "model.pt")
+            if onnx_available():
+                write_sidecar(model, out / "model.pt")  # model.onnx: what the onboard planner runs
+            _write_metrics(run_dir, rows)
+            r = rows[-1]
+            log(f"iter {i}: loss {r['loss']:.3f} (value {r['loss_value']:.3f}, policy {r['loss_policy']:.3f}), "
+                f"return {r['mean_return']:.2f}, final ROI trace {r['mean_final_roi_trace']:.1f}, "
+                f"{r['episodes_per_s']:.2f} episodes/s, {r['wall_s']:.0f} s")
+        finished = True
+    finally:
+        if pool is not None:
+            if finished:
+                pool.close()
+            else:
+                pool.terminate()
+            pool.join()
+    return iterations - start
