@@ -5,13 +5,17 @@ iteration in progress)::
 
     run.yaml                  the preset and the full resolved recipe (a resumed run reads it back)
     episodes/iter_000i.npz    the iteration's self-play samples (kept for the replay window)
-    checkpoints/iter_000i.pt  the network after training on iteration i (a model file), with all metric rows
+    timing/iter_000i.json     the iteration's wall-clock figures, backend and workers
+    checkpoints/iter_000i.pt  the network after training on iteration i (a model file), with the metric rows
     model.pt                  the latest network: pass it to the planner (``planner: {alphazero: {model: …}}``)
     metrics.csv, metrics.json losses, mean return, final ROI trace, episodes/s, … per iteration
     curves.png                the training curves
 
 A resumed run continues after the newest checkpoint; a finished iteration's episodes are reused, not replayed.
-Results do not depend on ``workers``: every episode's randomness is derived from (seed, iteration, index).
+Results do not depend on the backend or on ``workers``: episode ``i`` of iteration ``k`` draws its randomness
+from ``(seed, k, i)`` and results are kept in episode order (:mod:`planning.backends`). The model files hold
+only what is so determined (no wall-clock figure, no output path), so the same arguments give the same
+``model.pt``, byte for byte, on either backend; timings live in ``timing/`` and the metrics files.
 
 The numerics (schedules, window, loss, SGD) are :mod:`planning.alphazero.train`; the episodes are
 :mod:`planning.alphazero.selfplay`. This module owns the files, the worker processes and the clocks.
@@ -33,6 +37,8 @@ from typing import Any
 from planning.alphazero.train import TrainConfig
 
 EPISODE_KEYS = ("features", "valid", "policy", "value")
+TIMING_KEYS = ("selfplay_s", "train_s", "episodes_per_s", "wall_s", "backend", "workers")
+"""Metric columns that depend on the machine, not on the arguments: kept out of the model files."""
 
 
 def _stderr(line: str) -> None:
@@ -73,6 +79,14 @@ class RunDir:
 
     def checkpoint_path(self, i: int) -> Path:
         return self.out / "checkpoints" / f"iter_{i:04d}.pt"
+
+    def timing_path(self, i: int) -> Path:
+        return self.out / "timing" / f"iter_{i:04d}.json"
+
+    def timing(self, i: int) -> dict[str, Any]:
+        """Iteration ``i``'s wall-clock figures (empty when not recorded)."""
+        path = self.timing_path(i)
+        return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
 
     def last_checkpoint(self) -> int | None:
         folder = self.out / "checkpoints"
@@ -176,11 +190,16 @@ def run_settings(out: Path, preset_name: str, config_file: Path | None, override
 
 
 def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, command: str, *,
-          progress: bool = True, log: Callable[[str], None] = _stderr) -> int:
+          backend: str = "local", address: str | None = None, workers: int | None = None, progress: bool = True,
+          log: Callable[[str], None] = _stderr) -> int:
     """Train the run in ``out`` up to ``iterations`` iterations (see the module docstring); returns how many
-    this call ran (0: the run already had them). ``command`` is recorded in every model file; ``log`` gets one
-    line per iteration. A ``KeyboardInterrupt`` stops the worker processes and propagates; the finished
-    iterations stay on disk."""
+    this call ran (0: the run already had them).
+
+    ``backend``, ``address``, ``workers``: where self-play runs (:func:`planning.backends.make_executor`;
+    ``workers`` defaults to ``config.workers`` on this machine and to the cluster's CPUs with an ``address``).
+    ``command`` is recorded in every model file; ``log`` gets one line per iteration. A ``KeyboardInterrupt``
+    stops the workers and propagates; the finished iterations stay on disk. Raises
+    :class:`planning.backends.BackendError` for a backend that cannot start."""
     import numpy as np
     import yaml
     from tqdm import tqdm
@@ -188,8 +207,9 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
     from planning.alphazero.inference import onnx_available
     from planning.alphazero.model import load_model, new_model, save_model
     from planning.alphazero.onnxmodel import write_sidecar
-    from planning.alphazero.selfplay import EpisodeTask, generate_episodes, task_payload
+    from planning.alphazero.selfplay import EpisodeTask, generate_episodes, task_payload, weights_payload
     from planning.alphazero.train import Samples, c1_at, delta_at, fit, search_config, window_at
+    from planning.backends import make_executor
     from planning.config import to_mapping
     from planning.problem import PlanningProblem, preset
 
@@ -199,20 +219,24 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
                                                  sort_keys=False))
     last = run_dir.last_checkpoint()
     if last is None:
-        model, rows, wall_before = new_model(problem, config.network, config.seed), [], 0.0
+        model, results, wall_before = new_model(problem, config.network, config.seed), [], 0.0
         start = 0
     else:
         model = load_model(run_dir.checkpoint_path(last))
-        rows = list(model.provenance.get("metrics", []))
-        wall_before = float(model.provenance.get("wall_s", 0.0))
+        # Checkpoints of earlier versions held the timings in their rows; the timing files take precedence.
+        stored = list(model.provenance.get("metrics", []))
+        results = [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in stored]
+        timings = [{**{k: r[k] for k in TIMING_KEYS if k in r}, **run_dir.timing(r["iteration"])} for r in stored]
+        wall_before = float(timings[-1].get("wall_s", model.provenance.get("wall_s", 0.0))) if timings else 0.0
         start = last + 1
     if start >= iterations:
         return 0
+    rows = [{**r, **t} for r, t in zip(results, timings, strict=True)] if last is not None else []
     t_session = time.perf_counter()
     quiet = not progress
-    pool = None
-    if config.workers > 1:
-        pool = multiprocessing.get_context("spawn").Pool(config.workers)
+    if workers is None and not (backend == "ray" and address is not None):
+        workers = config.workers
+    executor = make_executor(backend, workers, address)
     finished = False
     try:
         for i in range(start, iterations):
@@ -221,17 +245,15 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
             if episodes_file.is_file():
                 data = load_episodes(episodes_file)
             else:
-                chunk = max(1, math.ceil(config.episodes / (4 * config.workers)))
+                chunk = max(1, math.ceil(config.episodes / (4 * executor.workers)))
                 tasks = [task_payload(EpisodeTask(problem.config, config.network, search_config(config, i),
                                                   config.episode, config.engine, config.seed, i,
-                                                  tuple(range(s, min(s + chunk, config.episodes)))),
-                                      model.net.state_dict())
+                                                  tuple(range(s, min(s + chunk, config.episodes)))))
                          for s in range(0, config.episodes, chunk)]
-                results = pool.imap(generate_episodes, tasks) if pool else map(generate_episodes, tasks)
                 episodes: list[dict[str, Any]] = []
                 with tqdm(total=config.episodes, desc=f"iter {i} self-play", unit="ep", disable=quiet,
                           leave=False) as bar:
-                    for part in results:
+                    for part in executor.map(generate_episodes, tasks, weights_payload(model.net.state_dict())):
                         episodes.extend(part)
                         bar.update(len(part))
                 data = save_episodes(episodes_file, episodes)
@@ -252,18 +274,23 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
             first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
             returns = data["value"][first[lengths > 0]]
             wall = wall_before + time.perf_counter() - t_session
-            rows.append({
+            results.append({
                 "iteration": i, "c1": round(c1_at(config, i), 4), "delta": round(delta_at(config, i), 4),
                 "window": window, "samples": len(samples), "episodes": int(len(lengths)),
                 "mean_steps": float(lengths.mean()), "mean_return": float(returns.mean()) if returns.size else 0.0,
                 "mean_initial_roi_trace": float(data["initial_roi_trace"].mean()),
                 "mean_final_roi_trace": float(data["final_roi_trace"].mean()),
-                "loss": losses.total, "loss_value": losses.value, "loss_policy": losses.policy,
-                "selfplay_s": round(t_play, 2), "train_s": round(t_fit, 2),
-                "episodes_per_s": round(len(lengths) / max(t_play, 1e-9), 3), "wall_s": round(wall, 1)})
-            model = type(model)(model.net, model.geometry, {
+                "loss": losses.total, "loss_value": losses.value, "loss_policy": losses.policy})
+            timing = {"selfplay_s": round(t_play, 2), "train_s": round(t_fit, 2),
+                      "episodes_per_s": round(len(lengths) / max(t_play, 1e-9), 3), "wall_s": round(wall, 1),
+                      "backend": executor.backend, "workers": executor.workers}
+            rows.append({**results[-1], **timing})
+            # Through JSON: pickle writes a string once per object, so rows read back from a checkpoint would
+            # be written differently from rows made here; after the round trip both are alike, byte for byte.
+            model = type(model)(model.net, model.geometry, json.loads(json.dumps({
                 "preset": preset_name, "iteration": i, "iterations_done": i + 1, "seed": config.seed,
-                "wall_s": wall, "metrics": rows, "command": command})
+                "metrics": results, "command": command})))
+            _write_text(run_dir.timing_path(i), json.dumps(timing) + "\n")
             save_model(model, run_dir.checkpoint_path(i))
             save_model(model, out / "model.pt")
             if onnx_available():
@@ -275,10 +302,5 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
                 f"{r['episodes_per_s']:.2f} episodes/s, {r['wall_s']:.0f} s")
         finished = True
     finally:
-        if pool is not None:
-            if finished:
-                pool.close()
-            else:
-                pool.terminate()
-            pool.join()
+        executor.close(abort=not finished)
     return iterations - start

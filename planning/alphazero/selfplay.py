@@ -10,7 +10,7 @@ it with the Kalman filter and charges the flight cost. The episode ends when not
 reward (``Architecture.reward``).
 
 :func:`generate_episodes` takes and returns plain data only (numbers, strings, lists, dicts, numpy arrays), so
-any executor can run it: a local process pool (``companion train``) or a cluster engine. Each episode's
+any executor can run it (:mod:`planning.backends`: local worker processes or Ray tasks). Each episode's
 randomness comes from ``numpy.random.default_rng([seed, iteration, index])``: the same episodes whatever the
 number of workers or the order they run in.
 """
@@ -149,13 +149,19 @@ class EpisodeTask:
     """Ground truth ``[N]`` of each index (``None``: a random field); empty: all random."""
 
 
-def task_payload(task: EpisodeTask, state_dict: dict[str, torch.Tensor]) -> dict[str, Any]:
-    """The plain-data form of a task and the network weights it plays with."""
+def weights_payload(state_dict: dict[str, torch.Tensor]) -> dict[str, Any]:
+    """The network weights as plain data: the part of a payload that all tasks of one iteration share."""
+    return {"weights": {k: v.detach().cpu().numpy() for k, v in state_dict.items()}}
+
+
+def task_payload(task: EpisodeTask, state_dict: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
+    """The plain-data form of a task, with the network weights it plays with when ``state_dict`` is given
+    (else they come separately, :func:`weights_payload`)."""
     return {"problem": to_mapping(task.problem), "architecture": to_mapping(task.architecture),
             "search": to_mapping(task.search), "episode": to_mapping(task.episode), "engine": task.engine,
             "seed": task.seed, "iteration": task.iteration, "indices": list(task.indices),
             "truths": list(task.truths) or [None] * len(task.indices),
-            "weights": {k: v.detach().cpu().numpy() for k, v in state_dict.items()}}
+            **(weights_payload(state_dict) if state_dict is not None else {})}
 
 
 _PROBLEMS: dict[str, PlanningProblem] = {}
@@ -183,7 +189,8 @@ def generate_episodes(payload: dict[str, Any]) -> list[dict[str, Any]]:
     search_config = from_mapping(SearchConfig, payload["search"], path="search")
     episode_config = from_mapping(EpisodeConfig, payload["episode"], path="episode")
     net = PolicyValueNet(network_config(problem, architecture))
-    net.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in payload["weights"].items()})
+    # A copy: arrays from a shared-memory object store (Ray) are read-only.
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in payload["weights"].items()})
     encoder = FeatureEncoder(problem, architecture.encoding)
     search = TreeSearch(problem, encoder, make_evaluator(net, encoder.shape, payload["engine"]), search_config,
                         architecture.reward)
