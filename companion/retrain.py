@@ -1,7 +1,8 @@
 """``companion retrain`` at work: read mission logs, make worlds, fine-tune, compare, decide, report.
 
 The numerics live in :mod:`planning.alphazero.logworlds`; this module reads the logs (checking that they are
-mission logs of this format version and of one map geometry), runs self-play in worker processes, writes the
+mission logs of this format version and of one map geometry), runs self-play in worker processes or on Ray
+(:mod:`planning.backends`), writes the
 candidate model, flies the paired before/after comparison on the held-out worlds, keeps the new model only
 when it is not worse (or when forced), and writes ``report.json`` and ``report.png``.
 """
@@ -9,10 +10,9 @@ when it is not worse (or when forced), and writes ``report.json`` and ``report.p
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +39,7 @@ from planning.alphazero.logworlds import (
 from planning.alphazero.model import Model, ModelGeometry, load_model, save_model
 from planning.alphazero.onnxmodel import write_sidecar
 from planning.alphazero.train import TrainConfig
+from planning.backends import make_executor
 from planning.config import to_mapping
 from planning.evaluation import Comparison, EvaluationSettings
 from planning.planner import make_planner
@@ -132,22 +133,6 @@ def evaluation_settings(missions: Sequence[Mission], simulations: int | None) ->
     return settings
 
 
-def pool_runner(workers: int) -> tuple[Callable[[list[dict[str, Any]]], Iterable[list[dict[str, Any]]]],
-                                       Callable[[], None]]:
-    """``(run_tasks, close)``: self-play payloads over ``workers`` spawned processes (in-process for 1)."""
-    from planning.alphazero.selfplay import generate_episodes
-
-    if workers <= 1:
-        return (lambda tasks: map(generate_episodes, tasks)), (lambda: None)
-    pool = multiprocessing.get_context("spawn").Pool(workers)
-
-    def close() -> None:
-        pool.close()
-        pool.join()
-
-    return (lambda tasks: pool.imap(generate_episodes, tasks)), close
-
-
 @dataclass
 class Outcome:
     """What a retraining run produced."""
@@ -159,8 +144,11 @@ class Outcome:
 
 def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | None, recipe: TrainConfig,
             finetune: FinetuneConfig, world_config: WorldConfig, eval_simulations: int | None, force: bool,
-            log: Callable[[str], None] = print) -> Outcome:
-    """The whole run (see the module docstring); ``log`` receives one line per stage."""
+            log: Callable[[str], None] = print, backend: str = "local", address: str | None = None,
+            workers: int | None = None) -> Outcome:
+    """The whole run (see the module docstring); ``log`` receives one line per stage. ``backend``,
+    ``address``, ``workers``: where the self-play episodes and the comparison's missions run
+    (:func:`planning.backends.make_executor`; ``workers`` defaults to ``recipe.workers`` on this machine)."""
     t0 = time.perf_counter()
     missions, warnings = read_missions(paths)
     base = missions[0]
@@ -182,16 +170,21 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
     train_worlds = np.vstack([w.train for w in worlds])
     holdout = np.vstack([w.holdout for w in worlds])
 
-    run_tasks, close = pool_runner(recipe.workers)
-    chunk = max(1, math.ceil(finetune.episodes / (4 * recipe.workers)))
+    if workers is None and not (backend == "ray" and address is not None):
+        workers = recipe.workers
+    executor = make_executor(backend, workers, address)
+    chunk = max(1, math.ceil(finetune.episodes / (4 * executor.workers)))
+    finished = False
     try:
-        tuned, rows = fine_tune(model, problem, train_worlds, recipe, finetune, run_tasks, chunk,
+        tuned, rows = fine_tune(model, problem, train_worlds, recipe, finetune, executor, chunk,
                                 progress=lambda r: log(
                                     f"iteration {r['iteration']}: {r['episodes']} episodes ({r['log_episodes']} on "
                                     f"log worlds), loss {r['loss']:.3f} (value {r['loss_value']:.3f}, policy "
                                     f"{r['loss_policy']:.3f})"))
+        finished = True
     finally:
-        close()
+        if not finished or backend == "local":
+            executor.close(abort=not finished)
     done = int(model.provenance.get("iterations_done", 0)) + finetune.iterations
     tuned = Model(tuned.net, ModelGeometry.of(problem), {
         **model.provenance, "iterations_done": done,
@@ -207,7 +200,9 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
                     for name, path in ((BEFORE, source), (AFTER, candidate))]
         eval_settings = EvaluationSettings(charge_planning_time=False)
         log(f"comparing before/after on {len(holdout)} held-out world(s)")
-        comparison = compare_on_worlds(problem, planners, holdout, recipe.seed, eval_settings, time.perf_counter)
+        # On the local backend the comparison flies here, one mission at a time, as before; on Ray as tasks.
+        comparison = compare_on_worlds(problem, planners, holdout, recipe.seed, eval_settings, time.perf_counter,
+                                       executor=executor if backend == "ray" else None)
         paired = verdict(comparison, BEFORE, AFTER)
         target = out / "model.pt"
         write, decision = decide(paired["not_worse"], force)
@@ -216,6 +211,7 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
             if onnx_available():
                 write_sidecar(tuned, target)  # the graph the onboard planner runs without torch
     finally:
+        executor.close()
         candidate.unlink(missing_ok=True)
     report = _report(missions, worlds, logged_prior, source, target if write else None, decision, recipe,
                      finetune, world_config, rows, comparison, paired, settings, eval_settings, warnings,

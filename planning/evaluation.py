@@ -33,6 +33,7 @@ import numpy as np
 
 from mapping import MapMetrics, evaluate_map, gaussian_random_field, update
 from mapping.grid import FloatArray
+from planning.backends import Executor
 from planning.config import check_fields, setting
 from planning.planner import Planner
 from planning.problem import PlanningProblem, Position
@@ -240,17 +241,57 @@ def _mean_std(values: FloatArray) -> dict[str, float | None]:
 
 def compare(problem: PlanningProblem, planners: Sequence[Planner], seed: int, count: int,
             settings: EvaluationSettings, clock: Clock, field_values: FloatArray | None = None,
-            progress: Callable[[Mission], None] | None = None) -> Comparison:
-    """Fly every planner on every repetition (interleaved, so load changes hit all planners alike)."""
+            progress: Callable[[Mission], None] | None = None, executor: Executor | None = None) -> Comparison:
+    """Fly every planner on every repetition (interleaved, so load changes hit all planners alike); with an
+    ``executor``, in its workers (:func:`fly_all`)."""
     result = Comparison(problem, settings, tuple(p.name for p in planners))
-    for rep in repetitions(problem, seed, count, settings, field_values):
-        result.fields.append(rep.truth)
-        for planner in planners:
-            mission = run_mission(problem, planner, rep, settings, clock)
-            result.missions.append(mission)
-            if progress is not None:
-                progress(mission)
+    reps = list(repetitions(problem, seed, count, settings, field_values))
+    result.fields.extend(rep.truth for rep in reps)
+    for mission in fly_all(problem, planners, reps, settings, clock, executor):
+        result.missions.append(mission)
+        if progress is not None:
+            progress(mission)
     return result
+
+
+def fly_all(problem: PlanningProblem, planners: Sequence[Planner], reps: Sequence[Repetition],
+            settings: EvaluationSettings, clock: Clock, executor: Executor | None = None) -> Iterator[Mission]:
+    """Every planner on every repetition, in that order: here with ``clock``, or as :func:`fly_mission` payloads
+    on ``executor`` (:mod:`planning.backends`), where each worker rebuilds the planner from its ``config``
+    (``make_planner(kind, problem, config)``, ``kind`` defaulting to ``name``) and times it with its own
+    ``time.perf_counter``. Each mission's seeds are in its repetition, so only the planning time charged to
+    the budget depends on where it ran."""
+    if executor is None:
+        return (run_mission(problem, p, rep, settings, clock) for rep in reps for p in planners)
+    from planning.config import to_mapping
+
+    payloads = [{"problem": to_mapping(problem.config), "kind": getattr(p, "kind", p.name), "name": p.name,
+                 "config": p.config, "repetition": rep, "settings": settings}  # type: ignore[attr-defined]
+                for rep in reps for p in planners]
+    return executor.map(fly_mission, payloads)
+
+
+_PLANNERS: dict[str, tuple[PlanningProblem, Planner]] = {}
+
+
+def fly_mission(payload: dict[str, Any]) -> Mission:
+    """Worker entry point of :func:`fly_all`: one mission; the problem and planner are built once per process."""
+    import dataclasses
+    import json
+    import time
+
+    from planning.config import from_mapping, to_mapping
+    from planning.planner import make_planner
+    from planning.problem import ProblemConfig
+
+    key = json.dumps([payload["problem"], payload["kind"], to_mapping(payload["config"])], sort_keys=True,
+                     default=str)
+    if key not in _PLANNERS:
+        problem = PlanningProblem(from_mapping(ProblemConfig, payload["problem"], path="problem"))
+        _PLANNERS[key] = problem, make_planner(payload["kind"], problem, payload["config"])
+    problem, planner = _PLANNERS[key]
+    mission = run_mission(problem, planner, payload["repetition"], payload["settings"], time.perf_counter)
+    return dataclasses.replace(mission, planner=payload["name"])
 
 
 def runs_table(comparison: Comparison) -> tuple[list[str], list[list[Any]]]:

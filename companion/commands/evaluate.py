@@ -2,6 +2,7 @@
 
     companion evaluate --preset benchmark --planners random,lawnmower,greedy,cmaes,mcts \\
         --repetitions 10 --seed 1 --out DIR [--config FILE] [--field FILE]
+        [--backend local|ray] [--address ADDR] [--workers N]
 
 Writes to ``DIR``: ``summary.json`` (per planner: ``roi_trace`` and ``roi_rmse`` at ``33``/``67``/``100`` %
 of the budget as mean and std, initial values, ``replan_ms_p50``/``replan_ms_p95``, ``waypoints``, and the
@@ -27,6 +28,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from companion.commands.train import add_backend_arguments, check_backend
+
 DEFAULT_PLANNERS = "random,lawnmower,greedy,cmaes,mcts"
 _SECTIONS = ("problem", "planners", "evaluation")
 
@@ -42,6 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--field", type=Path,
                         help="ground-truth raster (.npy, grayscale .png, GeoTIFF) instead of random fields")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--workers", type=int,
+                        help="missions flown at once (default 1, here, one after the other; more workers charge "
+                             "planning times measured on a busier machine)")
+    add_backend_arguments(parser)
 
 
 def _fail(message: str) -> int:
@@ -71,6 +78,7 @@ def _read_config(path: Path | None) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from planning.backends import BackendError, make_executor
     from planning.config import ConfigError, from_mapping, replace_from_mapping, to_mapping
     from planning.evaluation import EvaluationSettings, compare, runs_table
     from planning.planner import make_planner
@@ -78,6 +86,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.repetitions < 1:
         return _fail(f"--repetitions must be ≥ 1, got {args.repetitions}")
+    if args.workers is not None and args.workers < 1:
+        return _fail(f"--workers must be ≥ 1, got {args.workers}")
+    try:
+        check_backend(args)
+    except BackendError as exc:
+        return _fail(str(exc))
     names = [n.strip() for n in args.planners.split(",") if n.strip()]
     if not names:
         return _fail("--planners needs at least one planner name")
@@ -121,8 +135,19 @@ def run(args: argparse.Namespace) -> int:
                                 f"ROI Tr {mission.steps[-1].metrics.roi_trace:.1f}")
             bar.update(1)
 
-        comparison = compare(problem, planners, args.seed, args.repetitions, settings, time.perf_counter,
-                             field_values, progress)
+        # One local worker flies here, as before; anything else through planning.backends.
+        executor = None
+        if args.backend == "ray" or (args.workers or 1) > 1:
+            try:
+                executor = make_executor(args.backend, args.workers, args.address)
+            except BackendError as exc:
+                return _fail(str(exc))
+        try:
+            comparison = compare(problem, planners, args.seed, args.repetitions, settings, time.perf_counter,
+                                 field_values, progress, executor)
+        finally:
+            if executor is not None:
+                executor.close()
 
     summary = {
         "planners": comparison.summary(),
@@ -138,6 +163,8 @@ def run(args: argparse.Namespace) -> int:
             "evaluation": to_mapping(settings),
             "readouts": {"33": "1/3 of budget_s", "67": "2/3 of budget_s", "100": "budget_s"},
             "wall_clock_s": round(time.time() - started, 1),
+            "backend": args.backend,
+            "workers": executor.workers if executor is not None else 1,
             "python": platform.python_version(),
             "machine": platform.machine(),
         },

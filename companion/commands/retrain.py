@@ -2,6 +2,7 @@
 
     companion retrain --logs DIR [DIR ...] [--model IN] --out OUT [--iterations N] [--holdout K]
                       [--worlds W] [--mix F] [--episodes E] [--config FILE] [--force]
+                      [--backend local|ray] [--address ADDR] [--workers N]
 
 Each ``DIR`` is a mission directory or a state directory (all its missions are used); all logs must map the
 same grid and altitudes. For each mission: an ML-II refit of the GP hyperparameters on its images (printed and
@@ -13,6 +14,8 @@ the network before and after on the held-out worlds (see :mod:`planning.alphazer
 not worse (mean final ROI uncertainty over the held-out worlds did not grow), or with ``--force``. ``--model``
 defaults to the shipped model. ``--config FILE`` (YAML) holds :class:`planning.alphazero.train.TrainConfig`
 keys (``simulations``, ``learning_rate``, ``episode: {max_steps: …}``, …); ``--workers`` and ``--seed`` override it.
+``--backend ray`` plays the episodes and flies the comparison as Ray tasks (see ``companion train``); model
+files named there must be readable on every node.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ import json
 import sys
 from pathlib import Path
 from typing import Any
+
+from companion.commands.train import add_backend_arguments, check_backend
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,7 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-simulations", type=int,
                         help="search simulations per step in the comparison (default: the missions' setting)")
     parser.add_argument("--config", type=Path, help="YAML with TrainConfig keys")
-    parser.add_argument("--workers", type=int, help="self-play processes (overrides the config)")
+    parser.add_argument("--workers", type=int,
+                        help="self-play processes (overrides the config); with --backend ray and --address, "
+                             "tasks in flight (default: the cluster's CPUs)")
+    add_backend_arguments(parser)
     parser.add_argument("--seed", type=int, help="seed (overrides the config)")
     parser.add_argument("--force", action="store_true", help="write the model even if it is worse")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -76,10 +84,15 @@ def run(args: argparse.Namespace) -> int:
     from companion.replayreport import json_safe
     from companion.retrain import RetrainError, report_figure, retrain
     from planning.alphazero.logworlds import FinetuneConfig, WorldConfig
+    from planning.backends import BackendError
     from planning.config import ConfigError, to_mapping
 
     if args.eval_simulations is not None and args.eval_simulations < 1:
         return _fail(f"--eval-simulations must be ≥ 1, got {args.eval_simulations}")
+    try:
+        check_backend(args)
+    except BackendError as exc:
+        return _fail(str(exc))
     try:
         recipe = _recipe(args)
         finetune = FinetuneConfig(iterations=args.iterations, episodes=args.episodes, log_share=args.mix)
@@ -94,8 +107,9 @@ def run(args: argparse.Namespace) -> int:
     say = (lambda _line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     try:
         outcome = retrain(args.logs, args.out, model_path=args.model, recipe=recipe, finetune=finetune,
-                          world_config=worlds, eval_simulations=args.eval_simulations, force=args.force, log=say)
-    except (LogError, RetrainError, ConfigError) as exc:
+                          world_config=worlds, eval_simulations=args.eval_simulations, force=args.force, log=say,
+                          backend=args.backend, address=args.address, workers=args.workers)
+    except (LogError, RetrainError, ConfigError, BackendError) as exc:
         return _fail(str(exc))
     except OSError as exc:
         return _fail(f"--out {args.out}: {exc.strerror}")

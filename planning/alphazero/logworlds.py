@@ -30,7 +30,7 @@ ROI uncertainty (``Tr_ROI`` at 100 % of the budget) world by world.
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -49,10 +49,11 @@ from mapping import (
 )
 from mapping.grid import FloatArray
 from planning.alphazero.model import Model
-from planning.alphazero.selfplay import EpisodeTask, task_payload
+from planning.alphazero.selfplay import EpisodeTask, generate_episodes, task_payload, weights_payload
 from planning.alphazero.train import Samples, TrainConfig, fit, search_config, window_at
+from planning.backends import Executor
 from planning.config import check_fields, setting
-from planning.evaluation import Clock, Comparison, EvaluationSettings, Repetition, run_mission
+from planning.evaluation import Clock, Comparison, EvaluationSettings, Repetition, fly_all
 from planning.planner import Planner
 from planning.problem import Plan, PlanningProblem, PlanningState
 
@@ -177,16 +178,13 @@ def episode_truths(worlds: FloatArray, config: FinetuneConfig, iteration: int) -
     return [worlds[(iteration * n_log + j) % len(worlds)] if j < n_log else None for j in range(config.episodes)]
 
 
-RunTasks = Callable[[list[dict[str, Any]]], Iterable[list[dict[str, Any]]]]
-"""Plays task payloads (:func:`planning.alphazero.selfplay.generate_episodes` over an executor), in order."""
-
-
 def fine_tune(model: Model, problem: PlanningProblem, worlds: FloatArray, recipe: TrainConfig,
-              config: FinetuneConfig, run_tasks: RunTasks, chunk: int = 1,
+              config: FinetuneConfig, executor: Executor, chunk: int = 1,
               progress: Callable[[dict[str, Any]], None] | None = None) -> tuple[Model, list[dict[str, Any]]]:
     """A fine-tuned copy of ``model`` (the original is left alone) and one metrics row per iteration.
 
-    ``worlds [W, N]``: the training worlds of all missions; ``chunk``: episodes per task payload.
+    ``worlds [W, N]``: the training worlds of all missions; ``executor`` plays the episodes
+    (:mod:`planning.backends`); ``chunk``: episodes per task payload.
     """
     tuned = Model(copy.deepcopy(model.net), model.geometry, dict(model.provenance))
     start = int(model.provenance.get("iterations_done", 0))
@@ -198,9 +196,10 @@ def fine_tune(model: Model, problem: PlanningProblem, worlds: FloatArray, recipe
         tasks = [task_payload(EpisodeTask(problem.config, tuned.config.architecture, search_config(recipe, i),
                                           recipe.episode, recipe.engine, recipe.seed, i,
                                           tuple(range(s, min(s + chunk, config.episodes))),
-                                          tuple(truths[s:s + chunk])), tuned.net.state_dict())
+                                          tuple(truths[s:s + chunk])))
                  for s in range(0, config.episodes, chunk)]
-        episodes = [e for part in run_tasks(tasks) for e in part]
+        episodes = [e for part in executor.map(generate_episodes, tasks, weights_payload(tuned.net.state_dict()))
+                    for e in part]
         newest = Samples(*(np.concatenate([e[k] for e in episodes]) for k in _SAMPLE_KEYS))
         window = [*window, newest][-window_at(recipe, j):]
         losses = fit(tuned.net, Samples.concat(window), recipe, np.random.default_rng([recipe.seed, i, 1]),
@@ -231,6 +230,9 @@ class Renamed:
         self.planner = planner
         self.name = name  # type: ignore[misc]
         self.action_space = planner.action_space  # type: ignore[misc]
+        self.kind = planner.name
+        """The registered planner (so a worker can rebuild it: :func:`planning.evaluation.fly_all`)."""
+        self.config = getattr(planner, "config", None)
 
     def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:
         return self.planner.plan(state, rng)
@@ -238,22 +240,22 @@ class Renamed:
 
 def compare_on_worlds(problem: PlanningProblem, planners: Sequence[Planner], worlds: FloatArray, seed: int,
                       settings: EvaluationSettings, clock: Clock,
-                      progress: Callable[[Any], None] | None = None) -> Comparison:
+                      progress: Callable[[Any], None] | None = None, executor: Executor | None = None) -> Comparison:
     """Every planner on every world ``[K, N]``; world ``r`` gets the noise and planner seeds of repetition
-    ``r`` of ``companion evaluate`` with ``seed``."""
+    ``r`` of ``companion evaluate`` with ``seed``. ``executor``: fly them there (:func:`fly_all`)."""
     result = Comparison(problem, settings, tuple(p.name for p in planners))
     g = problem.grid
+    reps = []
     for r, world in enumerate(worlds):
         _, noise_seed, planner_seed = np.random.SeedSequence([seed, r]).spawn(3)
         truth = np.array(world, dtype=np.float64).reshape(g.rows, g.cols)
         truth.setflags(write=False)
-        repetition = Repetition(r, truth, noise_seed, planner_seed)
+        reps.append(Repetition(r, truth, noise_seed, planner_seed))
         result.fields.append(truth)
-        for planner in planners:
-            mission = run_mission(problem, planner, repetition, settings, clock)
-            result.missions.append(mission)
-            if progress is not None:
-                progress(mission)
+    for mission in fly_all(problem, planners, reps, settings, clock, executor):
+        result.missions.append(mission)
+        if progress is not None:
+            progress(mission)
     return result
 
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import multiprocessing
 import os
 import sys
 import time

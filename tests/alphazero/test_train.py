@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -185,8 +186,26 @@ def test_same_seed_same_trained_weights(tmp_path: Path) -> None:
     weights = []
     for name in ("a", "b"):
         args = argparse.Namespace(preset="ablation", iterations=1, out=tmp_path / name, resume=False,
-                                  config=config, workers=None, seed=None, no_progress=True)
+                                  config=config, workers=None, seed=None, no_progress=True, backend="local",
+                                  address=None)
         assert train_run(args) == 0
         weights.append(load_model(tmp_path / name / "model.pt").net.state_dict())
     for key, value in weights[0].items():
         torch.testing.assert_close(value, weights[1][key], rtol=0, atol=0)
+    # No wall-clock figure and no output path in the model file: the same arguments, the same bytes.
+    assert (tmp_path / "a" / "model.pt").read_bytes() == (tmp_path / "b" / "model.pt").read_bytes()
+    assert json.loads((tmp_path / "a" / "timing" / "iter_0000.json").read_text())["backend"] == "local"
+
+
+def test_backend_ray_without_ray_installed_is_a_one_line_error(tmp_path: Path) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    code = ("import sys; sys.modules['ray'] = None; from companion.cli import main; "
+            f"sys.exit(main(['train', '--iterations', '1', '--out', {str(tmp_path / 'r')!r}, '--backend', 'ray']))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120,
+                            cwd=Path(__file__).resolve().parents[2])
+    assert result.returncode == 2
+    assert result.stderr.strip() == ("companion train: --backend ray needs Ray, which is not installed; install the "
+                                     "extra: pip install -e '.[ray]'")
+    assert not (tmp_path / "r").exists()  # refused before any work
+    local = _companion("train", "--iterations", "1", "--out", str(tmp_path / "r"), "--address", "auto")
+    assert local.returncode == 2 and local.stderr.strip() == "companion train: --address auto needs --backend ray"
