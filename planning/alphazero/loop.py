@@ -143,11 +143,11 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def _write_metrics(run: RunDir, rows: list[dict[str, Any]]) -> None:
-    header = list(rows[0])
+    header = list(dict.fromkeys(k for r in rows for k in r))  # rows of a run begun by an earlier version lack some
 
     def write_csv(tmp: Path) -> None:
         with open(tmp, "w", newline="", encoding="utf-8") as f:
-            w = csv.DictWriter(f, fieldnames=header)
+            w = csv.DictWriter(f, fieldnames=header, restval="")
             w.writeheader()
             w.writerows(rows)
 
@@ -218,7 +218,7 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
                                                  sort_keys=False))
     last = run_dir.last_checkpoint()
     if last is None:
-        model, results, wall_before = new_model(problem, config.network, config.seed), [], 0.0
+        model, results, rows, wall_before = new_model(problem, config.network, config.seed), [], [], 0.0
         start = 0
     else:
         model = load_model(run_dir.checkpoint_path(last))
@@ -226,11 +226,11 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
         stored = list(model.provenance.get("metrics", []))
         results = [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in stored]
         timings = [{**{k: r[k] for k in TIMING_KEYS if k in r}, **run_dir.timing(r["iteration"])} for r in stored]
+        rows = [{**r, **t} for r, t in zip(results, timings, strict=True)]
         wall_before = float(timings[-1].get("wall_s", model.provenance.get("wall_s", 0.0))) if timings else 0.0
         start = last + 1
     if start >= iterations:
         return 0
-    rows = [{**r, **t} for r, t in zip(results, timings, strict=True)] if last is not None else []
     t_session = time.perf_counter()
     quiet = not progress
     if workers is None and not (backend == "ray" and address is not None):
