@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import signal
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Literal, Protocol
 
@@ -102,12 +104,19 @@ class RayExecutor:
         self._ray = ray
         self._owned = False
         if not ray.is_initialized():
+            # ray.init installs a SIGTERM handler that kills the driver on the spot; keep the caller's (the CLI
+            # unwinds, stops the workers and tells how to --resume).
+            previous = signal.getsignal(signal.SIGTERM) if threading.current_thread() is threading.main_thread() \
+                else None
             try:
                 ray.init(address=address, num_cpus=workers if address is None else None, include_dashboard=False,
                          logging_level=logging.WARNING)
             except (ConnectionError, ValueError, RuntimeError) as exc:
                 first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 raise BackendError(f"--address {address}: cannot connect to a Ray cluster ({first})") from None
+            finally:
+                if previous is not None:
+                    signal.signal(signal.SIGTERM, previous)
             self._owned = True
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.workers = workers if workers is not None else max(1, cpus)
