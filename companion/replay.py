@@ -1,9 +1,12 @@
 """A mission rebuilt from its log alone, its summary figures, and the field report (``companion replay``).
 
 :func:`replay` fuses every logged measurement into the logged prior, in order, with the same Kalman update as
-the service: the map after measurement ``k`` is bit for bit the live map after it (checked against every map
-checkpoint in the log; :attr:`Replay.checkpoint_difference` is the largest relative difference found, 0.0 when
-exact). A torn last record or a corrupt line is skipped (it is counted and reported as a warning), never fatal.
+the service, and where a ``prior_refit`` record (:data:`REFIT_KIND`, ``problem.gp.fit``) follows measurement
+``k`` it rebuilds the map under the refitted prior from measurements ``1 … k`` as the service did
+(:func:`mapping.refitted_belief`; the logged values are applied, the fit is not run again): the map after
+measurement ``k`` is bit for bit the live map after it (checked against every map checkpoint in the log;
+:attr:`Replay.checkpoint_difference` is the largest relative difference found, 0.0 when exact). A torn last
+record or a corrupt line is skipped (it is counted and reported as a warning), never fatal.
 
 Metrics after each measurement follow the service: the ROI uncertainty ``Tr_ROI(P)`` over the ground truth's
 ROI (``x ≥ μ_th``) when the log carries the ground truth (SITL and simulated sensing), else over the belief's
@@ -27,7 +30,7 @@ import numpy as np
 
 from companion.missionlog import LOG_NAME, LogError, MissionLog, decode_array, read_log
 from companion.state import restore
-from mapping import Belief, evaluate_map, roi_trace, update
+from mapping import Belief, MeasurementModel, Refit, evaluate_map, refitted_belief, roi_trace, update
 from mapping.grid import FloatArray
 from planning.config import ConfigError, from_mapping
 from planning.problem import PlanningProblem, Position, ProblemConfig
@@ -36,6 +39,10 @@ SUMMARY_KEYS = ("planner", "flavour", "waypoints", "measurements", "budget_s", "
                 "initial_roi_trace", "final_roi_trace", "final_roi_rmse", "replan_ms_p50", "replan_ms_p95",
                 "uploads", "upload_retries", "upload_failures", "log_dir")
 """The keys of ``companion --sitl``'s summary (:data:`companion.commands.dryrun.SUMMARY_KEYS`)."""
+
+REFIT_KIND = "prior_refit"
+"""The record of a refit of the prior (its fields: :meth:`mapping.Refit.record`); written after the
+``measurement`` record of image ``images`` and before any checkpoint of the refitted map."""
 
 
 def mission_dirs(path: str | Path) -> list[Path]:
@@ -116,6 +123,8 @@ class Replay:
     checkpoint_difference: float
     """Largest ``max |Δ| / max |logged|`` over the checkpoints' means and covariances (0.0: bit for bit)."""
     warnings: list[str] = field(default_factory=list)
+    refits: list[Refit] = field(default_factory=list)
+    """The logged refits of the prior, in order (``problem.gp.fit``)."""
 
     @property
     def directory(self) -> Path:
@@ -152,8 +161,16 @@ def replay(log: MissionLog) -> Replay:
     steps = [ReplayStep(0, 0.0, None, trace0, rmse0, None)]
     checkpoints = {int(c["measurements"]): c for c in log.of_kind("checkpoint")}
     belief, worst, compared = prior, 0.0, 0
+    refits = [Refit.from_record(r) for r in log.of_kind(REFIT_KIND)]
+    refit_after = {r.images: r for r in refits if r.error is None}
+    models: list[MeasurementModel] = []
+    values: list[FloatArray] = []
     for k, (model, z, record) in enumerate(log.measurements(), start=1):
         belief = update(belief, model, z)
+        models.append(model)
+        values.append(z)
+        if k in refit_after:
+            belief = refitted_belief(problem.grid, refit_after[k].prior, models, values)
         trace, rmse = roi_metrics(problem, truth, belief)
         pose = record.get("pose_m")
         steps.append(ReplayStep(k, float(record.get("elapsed_s", math.nan)),
@@ -167,7 +184,7 @@ def replay(log: MissionLog) -> Replay:
     if worst > 1e-12:
         warnings.append(f"mission log {log.path}: the rebuilt map differs from the logged checkpoints by up to "
                         f"{worst:.2g} (relative); a measurement record may be missing")
-    return Replay(log, problem, truth, prior, belief, steps, compared, worst, warnings)
+    return Replay(log, problem, truth, prior, belief, steps, compared, worst, warnings, refits)
 
 
 def load(path: str | Path) -> Replay:

@@ -1,11 +1,11 @@
-"""Pure numerical core: grid geometry, GP prior, camera model, Kalman map, ROI metrics, scalar fields.
+"""Pure numerical core: grid geometry, GP prior and its fits, camera model, Kalman map, ROI metrics, scalar fields.
 
 No I/O except :func:`mapping.fields.load_raster`, which decodes a raster file into an array.
 Index order and frames: see :mod:`mapping.grid`.
 """
 
 from mapping.fields import gaussian_random_field, load_raster, normalise, resample_area
-from mapping.gp import FitResult, GPParams, Observations, fit_hyperparameters, matern32, prior_covariance
+from mapping.gp import FitResult, GPParams, Observations, fit_fields, fit_hyperparameters, matern32, prior_covariance
 from mapping.grid import GeoFrame, Grid
 from mapping.kalman import Belief, KalmanMap, predict_covariance, trace_reduction, update
 from mapping.metrics import (
@@ -18,6 +18,7 @@ from mapping.metrics import (
     roi_mask,
     roi_trace,
 )
+from mapping.refit import PriorRefit, Refit, RefitConfig, image_observations, refitted_belief
 from mapping.sensor import CameraModel, MeasurementModel
 
 __all__ = [
@@ -32,16 +33,22 @@ __all__ = [
     "MapMetrics",
     "MeasurementModel",
     "Observations",
+    "PriorRefit",
+    "Refit",
+    "RefitConfig",
     "evaluate_map",
     "evaluation_roi",
+    "fit_fields",
     "fit_hyperparameters",
     "gaussian_random_field",
+    "image_observations",
     "load_raster",
     "matern32",
     "mean_log_loss",
     "normalise",
     "predict_covariance",
     "prior_covariance",
+    "refitted_belief",
     "resample_area",
     "rmse",
     "roi_mask",

@@ -119,6 +119,9 @@ def _convert(key: str, value: Any, tp: Any, default: Any = None) -> Any:
         args = typing.get_args(tp)
         if value is None and type(None) in args:
             return None
+        records = [a for a in args if isinstance(a, type) and dataclasses.is_dataclass(a)]
+        if isinstance(value, Mapping) and len(records) == 1:
+            return _convert(key, value, records[0])  # its own errors name the key inside the record
         for arg in (a for a in args if a is not type(None)):
             try:
                 return _convert(key, value, arg)

@@ -18,6 +18,15 @@ from ``SeedSequence([S, r])``; every planner gets the same three streams, so all
 the same start with the same seeds, and a run is reproducible up to the wall-clock charged for planning
 (inject a constant clock for exact reproducibility).
 
+**Refit** (``problem.gp.fit`` set): after each image the mission's :class:`mapping.PriorRefit` is given it; when
+a refit is due and succeeds, the belief becomes the refitted prior with every image so far fused again (as the
+service does), before the metrics are recorded. The fit's wall-clock is not charged to the budget (the service
+fuses images while the vehicle flies); it is kept in :attr:`Mission.refits`.
+
+**Calibrated prior** (:func:`calibrated_prior`): ML-II of ``σ², ℓ, μ₀`` on ``draws`` fields of the evaluation's
+field source (random fields from their own seed stream, independent of the repetitions' fields, or the one
+given raster), for every planner alike.
+
 Curves are resampled on a common effective-time grid ``t_k = k B / (K − 1)`` as step functions (the map does
 not change between images); read-outs are taken at 33 %, 67 % and 100 % of ``B``.
 """
@@ -31,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from mapping import MapMetrics, evaluate_map, gaussian_random_field, update
+from mapping import FitResult, MapMetrics, PriorRefit, Refit, evaluate_map, fit_fields, gaussian_random_field, update
 from mapping.grid import FloatArray
 from planning.config import check_fields, setting
 from planning.planner import Planner
@@ -95,6 +104,8 @@ class Mission:
     """Wall-clock of every call to the planner, the final one (which ended the mission) included."""
     end_reason: str
     """``"plan empty"``, ``"budget"`` (first waypoint no longer affordable after planning) or ``"limit"``."""
+    refits: tuple[Refit, ...] = ()
+    """The prior refits of the mission (``problem.gp.fit``), in order."""
 
     @property
     def waypoints(self) -> int:
@@ -122,15 +133,37 @@ class Repetition:
 
 def repetitions(problem: PlanningProblem, seed: int, count: int, settings: EvaluationSettings,
                 field_values: FloatArray | None = None) -> Iterator[Repetition]:
-    """The paired inputs of repetitions ``0 … count − 1`` (a given field replaces the random ones)."""
+    """The paired inputs of repetitions ``0 … count − 1``; given fields replace the random ones: one
+    ``(rows, cols)`` for every repetition, or ``(count, rows, cols)``, one each."""
+    given = None if field_values is None else np.asarray(field_values, dtype=np.float64)
+    if given is not None and given.ndim == 3 and len(given) != count:
+        raise ValueError(f"evaluation: {len(given)} fields given for {count} repetitions")
     for r in range(count):
         field_seed, noise_seed, planner_seed = np.random.SeedSequence([seed, r]).spawn(3)
-        if field_values is None:
+        if given is None:
             truth = gaussian_random_field(problem.grid, np.random.default_rng(field_seed), settings.field_alpha)
         else:
-            truth = np.array(field_values, dtype=np.float64)
+            truth = np.array(given[r] if given.ndim == 3 else given)
         truth.setflags(write=False)
         yield Repetition(r, truth, noise_seed, planner_seed)
+
+
+CALIBRATION_STREAM = 0xCA11B
+"""First entropy word of the calibration fields' seeds, so they never coincide with a repetition's field."""
+
+
+def calibrated_prior(problem: PlanningProblem, settings: EvaluationSettings, seed: int, draws: int,
+                     field_values: FloatArray | None = None) -> FitResult:
+    """ML-II fit of the prior (``σ², ℓ, μ₀``) to the evaluation's field source: ``draws`` random fields from
+    ``SeedSequence([CALIBRATION_STREAM, seed])`` (α = ``settings.field_alpha``), or the given raster."""
+    if field_values is not None:
+        fields = np.asarray(field_values, dtype=np.float64)[None]
+    else:
+        if draws < 1:
+            raise ValueError(f"evaluation: the calibration needs ≥ 1 field draw, got {draws}")
+        rng = np.random.default_rng(np.random.SeedSequence([CALIBRATION_STREAM, seed]))
+        fields = np.array([gaussian_random_field(problem.grid, rng, settings.field_alpha) for _ in range(draws)])
+    return fit_fields(problem.grid, fields, rng=np.random.default_rng(seed))
 
 
 def run_mission(problem: PlanningProblem, planner: Planner, repetition: Repetition, settings: EvaluationSettings,
@@ -140,6 +173,9 @@ def run_mission(problem: PlanningProblem, planner: Planner, repetition: Repetiti
     plan_rng = np.random.default_rng(repetition.planner_seed)
     noise_rng = np.random.default_rng(repetition.noise_seed) if settings.measurement_noise else None
     state = problem.initial_state()
+    gp = problem.config.gp
+    refit = PriorRefit(problem.grid, gp.fit, gp.params) if getattr(gp, "fit", None) is not None else None
+    refits: list[Refit] = []
     budget = problem.config.budget_s
     steps = [Step(0, 0.0, 0.0, 0.0, state.position_m, evaluate_map(state.belief.mean, state.belief.cov, truth))]
     planning: list[float] = []
@@ -161,11 +197,16 @@ def run_mission(problem: PlanningProblem, planner: Planner, repetition: Repetiti
             end = "budget"
             break
         model = problem.measurement_model(target)
-        belief = update(state.belief, model, model.simulate(truth, noise_rng))
+        z = model.simulate(truth, noise_rng)
+        belief = update(state.belief, model, z)
+        if refit is not None and (outcome := refit.add(model, z)) is not None:
+            refits.append(outcome)
+            if outcome.error is None:
+                belief = refit.belief()
         state = state.advanced(belief, target, cost)
         steps.append(Step(len(steps), min(state.elapsed_s, budget), charged, cost, target,
                           evaluate_map(belief.mean, belief.cov, truth)))
-    return Mission(planner.name, repetition.index, tuple(steps), tuple(planning), end)
+    return Mission(planner.name, repetition.index, tuple(steps), tuple(planning), end, tuple(refits))
 
 
 def _check_target(problem: PlanningProblem, planner: Planner, target: Position) -> None:
@@ -223,8 +264,21 @@ class Comparison:
                                                        for m in missions])) if missions else None
             entry["end_reasons"] = {r: sum(m.end_reason == r for m in missions)
                                     for r in sorted({m.end_reason for m in missions})}
+            if any(m.refits for m in missions):
+                entry["refits"] = _refit_summary(missions)
             out[name] = entry
         return out
+
+
+def _refit_summary(missions: Sequence[Mission]) -> dict[str, Any]:
+    """Refits per mission, failures, the prior each mission ended with (mean, std) and the fits' wall-clock."""
+    refits = [r for m in missions for r in m.refits]
+    final = [m.refits[-1].prior for m in missions if m.refits]
+    return {"per_mission": len(refits) / len(missions), "failed": sum(r.error is not None for r in refits),
+            "at_bounds": sum(bool(r.at_bounds) for r in refits),
+            "final_variance": _mean_std(np.array([p.variance for p in final])),
+            "final_lengthscale_m": _mean_std(np.array([p.lengthscale_m for p in final])),
+            "fit_ms_p50": _finite(np.percentile([r.fit_s * 1000.0 for r in refits], 50))}
 
 
 def _finite(x: float | np.floating) -> float | None:

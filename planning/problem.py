@@ -36,7 +36,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from mapping import Belief, CameraModel, GPParams, Grid, MeasurementModel, roi_mask, trace_reduction
+from mapping import Belief, CameraModel, GPParams, Grid, MeasurementModel, RefitConfig, roi_mask, trace_reduction
 from mapping.grid import FloatArray
 from planning.config import ConfigError, check_fields, setting
 
@@ -141,6 +141,21 @@ class Lattice:
 
 
 @dataclass(frozen=True)
+class GPConfig(GPParams):
+    """The prior of the map belief (``problem.gp``) and whether a mission refits it from its own images."""
+
+    fit: RefitConfig | None = None
+    """``null``: the prior stays as configured for the whole mission; a mapping (``{}`` for the defaults of
+    :class:`mapping.RefitConfig`): ``σ²`` and ``ℓ`` are refitted by ML-II from the images fused so far, within
+    bounds, after a number of images (:mod:`mapping.refit`)."""
+
+    @property
+    def params(self) -> GPParams:
+        """The prior alone (what a :class:`mapping.PriorRefit` starts from)."""
+        return GPParams(self.variance, self.lengthscale_m, self.mean)
+
+
+@dataclass(frozen=True)
 class ProblemConfig:
     """Everything that defines a planning problem; the presets below are instances."""
 
@@ -148,8 +163,8 @@ class ProblemConfig:
     """Map geometry: ``rows × cols`` cells of side ``resolution_m``."""
     camera: CameraModel = CameraModel()
     """Sensor footprint, noise and resolution."""
-    gp: GPParams = GPParams()
-    """Prior of the map belief (Matérn-3/2)."""
+    gp: GPConfig = GPConfig()
+    """Prior of the map belief (Matérn-3/2) and its onboard refit."""
     altitudes_m: tuple[float, ...] = setting((8.0, 14.0), gt=0.0, min_len=1)
     """Altitude levels of the lattice, metres."""
     flight: FlightModel = FlightModel()

@@ -1,7 +1,13 @@
 """``companion evaluate``: compare planners in paired simulated missions and write the results.
 
     companion evaluate --preset benchmark --planners random,lawnmower,greedy,cmaes,mcts \\
-        --repetitions 10 --seed 1 --out DIR [--config FILE] [--field FILE]
+        --repetitions 10 --seed 1 --out DIR [--config FILE] [--field FILE] [--prior calibrated|paper|config]
+
+``--prior`` (the map's GP prior, the same for every planner): ``calibrated`` (default) fits σ², ℓ and the mean
+by ML-II to the field source (``--prior-draws`` random fields from their own seed stream, or the ``--field``
+raster; :func:`planning.evaluation.calibrated_prior`); ``paper`` is the paper's σ² 1.82, ℓ 3.67 m, mean 0.5;
+``config`` keeps ``problem.gp`` of the preset and ``--config``. ``problem.gp.fit`` (the onboard refit) applies
+with any of them.
 
 Writes to ``DIR``: ``summary.json`` (per planner: ``roi_trace`` and ``roi_rmse`` at ``33``/``67``/``100`` %
 of the budget as mean and std, initial values, ``replan_ms_p50``/``replan_ms_p95``, ``waypoints``, and the
@@ -25,10 +31,20 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from mapping.grid import FloatArray
+    from planning.evaluation import EvaluationSettings
+    from planning.problem import ProblemConfig
 
 DEFAULT_PLANNERS = "random,lawnmower,greedy,cmaes,mcts"
 _SECTIONS = ("problem", "planners", "evaluation")
+PRIORS = ("calibrated", "paper", "config")
+"""Accepted ``--prior`` values."""
+PRIOR_DRAWS = 32
+"""Random fields the calibrated prior is fitted to by default."""
+_PRIOR_KEYS = ("variance", "lengthscale_m", "mean")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="YAML with problem / planners / evaluation sections")
     parser.add_argument("--field", type=Path,
                         help="ground-truth raster (.npy, grayscale .png, GeoTIFF) instead of random fields")
+    parser.add_argument("--prior", default="calibrated",
+                        help="GP prior of the map: calibrated (ML-II fit to the field source, default), paper "
+                             "(σ² 1.82, ℓ 3.67 m) or config (problem.gp as configured)")
+    parser.add_argument("--prior-draws", type=int, default=PRIOR_DRAWS,
+                        help=f"random fields the calibrated prior is fitted to (default {PRIOR_DRAWS})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -78,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.repetitions < 1:
         return _fail(f"--repetitions must be ≥ 1, got {args.repetitions}")
+    if args.prior not in PRIORS:
+        return _fail(f"--prior must be one of {', '.join(PRIORS)}, got {args.prior!r}")
+    if args.prior_draws < 1:
+        return _fail(f"--prior-draws must be ≥ 1, got {args.prior_draws}")
     names = [n.strip() for n in args.planners.split(",") if n.strip()]
     if not names:
         return _fail("--planners needs at least one planner name")
@@ -93,13 +118,15 @@ def run(args: argparse.Namespace) -> int:
         unused = sorted(set(planner_settings) - set(names))
         if unused:
             raise ConfigError(f"planners.{unused[0]}", f"configures a planner not in --planners ({args.planners})")
-        problem = PlanningProblem(problem_config)
-        planners = [make_planner(n, problem, planner_settings.get(n)) for n in names]
         field_values = None
         if args.field is not None:
             from mapping import load_raster
 
-            field_values = load_raster(args.field, problem.grid)
+            field_values = load_raster(args.field, problem_config.grid)
+        problem_config, prior = _prior(args, problem_config, (data.get("problem") or {}).get("gp"), settings,
+                                       field_values)
+        problem = PlanningProblem(problem_config)
+        planners = [make_planner(n, problem, planner_settings.get(n)) for n in names]
     except ConfigError as exc:
         return _fail(str(exc).replace("config: planner.", "config: planners.", 1))
     except ValueError as exc:
@@ -132,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
             "repetitions": args.repetitions,
             "seed": args.seed,
             "field": str(args.field) if args.field is not None else "gaussian_random_field",
+            "prior": prior,
             "config_file": str(args.config) if args.config is not None else None,
             "problem": to_mapping(problem_config),
             "planner_settings": {p.name: to_mapping(p.config) for p in planners},  # type: ignore[attr-defined]
@@ -155,13 +183,49 @@ def run(args: argparse.Namespace) -> int:
     source = f"field {args.field.name}" if args.field is not None else "random fields"
     title = (f"{args.preset}: {problem.grid.rows}×{problem.grid.cols} cells at {problem.grid.resolution_m:g} m, "
              f"budget {problem.config.budget_s:g} s, {args.repetitions} paired repetition(s), {source}, "
-             f"mean ± std")
+             f"{prior['kind']} prior (σ² {prior['variance']:.3g}, ℓ {prior['lengthscale_m']:.3g} m), mean ± std")
     for name, fig in (("metrics.png", metric_curves(comparison, title)), ("runtime.png", runtime_figure(comparison)),
                       ("paths.png", path_figure(comparison, 0))):
         fig.savefig(out / name, dpi=130, bbox_inches="tight")
+    fit = prior.get("fit")
+    print(f"prior: {prior['kind']}, σ² {prior['variance']:.4g}, ℓ {prior['lengthscale_m']:.4g} m, mean "
+          f"{prior['mean']:.4g}" + (f" (ML-II on {fit['draws']} field(s) × {fit['cells']} cells)" if fit else ""))
     _print_table(summary["planners"])
     print(f"wrote {out}/summary.json, runs.csv, metrics.png, runtime.png, paths.png")
     return 0
+
+
+def _prior(args: argparse.Namespace, problem_config: ProblemConfig, configured_gp: Any,
+           settings: EvaluationSettings, field_values: FloatArray | None) -> tuple[ProblemConfig, dict[str, Any]]:
+    """The problem with the ``--prior`` chosen, and how the summary describes that prior."""
+    import dataclasses
+
+    from planning.evaluation import calibrated_prior
+    from planning.problem import GPConfig, PlanningProblem
+
+    gp = problem_config.gp
+    if args.prior == "config":
+        return problem_config, {"kind": "config", "variance": gp.variance, "lengthscale_m": gp.lengthscale_m,
+                                "mean": gp.mean}
+    clash = sorted(set(_PRIOR_KEYS) & set(configured_gp or {})) if isinstance(configured_gp, dict) else []
+    if clash:
+        raise ValueError(f"--prior {args.prior} replaces problem.gp.{clash[0]} of --config {args.config}; "
+                         f"use --prior config to fly the configured prior")
+    if args.prior == "paper":
+        paper = GPConfig(fit=gp.fit)
+        return dataclasses.replace(problem_config, gp=paper), {
+            "kind": "paper", "variance": paper.variance, "lengthscale_m": paper.lengthscale_m, "mean": paper.mean}
+    fit = calibrated_prior(PlanningProblem(problem_config), settings, args.seed, args.prior_draws, field_values)
+    draws = 1 if field_values is not None else args.prior_draws
+    calibrated = GPConfig(fit.variance, fit.lengthscale_m, fit.mean, gp.fit)
+    return dataclasses.replace(problem_config, gp=calibrated), {
+        "kind": "calibrated", "variance": fit.variance, "lengthscale_m": fit.lengthscale_m, "mean": fit.mean,
+        "fit": {"method": "ML-II (type-II maximum likelihood), Matérn-3/2, exact cells, one mean",
+                "source": str(args.field) if args.field is not None else "gaussian_random_field",
+                "draws": draws, "cells": problem_config.grid.n_cells, "observations": fit.n_observations,
+                "field_alpha": None if args.field is not None else settings.field_alpha,
+                "seed": None if args.field is not None else args.seed,
+                "log_marginal_likelihood": fit.log_marginal_likelihood}}
 
 
 def _json_safe(value: Any) -> Any:

@@ -2,7 +2,8 @@
 (DESIGN §9). Pure computation: the mission logs are read by :mod:`companion.retrain`, which passes plain arrays.
 
 **Hyperparameters.** All images of one mission form one dataset ``z = H x + ε`` (the images' rows of ``H``
-stacked over the union of the cells they touch, see :func:`observations`); :func:`mapping.fit_hyperparameters`
+stacked over the union of the cells they touch, :func:`mapping.image_observations`, which the onboard refit of
+:mod:`mapping.refit` uses too); :func:`mapping.fit_hyperparameters`
 maximises its marginal likelihood over the Matérn-3/2 variance ``σ²``, length scale ``ℓ`` and one noise
 variance ``σ_n²`` (the constant mean profiled out).
 
@@ -43,8 +44,8 @@ from mapping import (
     GPParams,
     Grid,
     MeasurementModel,
-    Observations,
     fit_hyperparameters,
+    image_observations,
     update,
 )
 from mapping.grid import FloatArray
@@ -55,6 +56,9 @@ from planning.config import check_fields, setting
 from planning.evaluation import Clock, Comparison, EvaluationSettings, Repetition, run_mission
 from planning.planner import Planner
 from planning.problem import Plan, PlanningProblem, PlanningState
+
+observations = image_observations
+"""All images of a mission as one dataset (the name retraining's callers know)."""
 
 _SAMPLE_KEYS = ("features", "valid", "policy", "value")
 
@@ -105,25 +109,11 @@ class FinetuneConfig:
         check_fields(self)
 
 
-def observations(models: Sequence[MeasurementModel], values: Sequence[FloatArray]) -> Observations:
-    """All images of a mission as one dataset: cells = the union ``[k]`` of the footprints (sorted), ``h``
-    ``[Σ m_i, k]`` with each image's rows placed at its cells' columns, ``z [Σ m_i]``."""
-    if not models:
-        raise ValueError("observations: a mission without images has nothing to fit")
-    cells = np.unique(np.concatenate([m.cells for m in models]))
-    h = np.zeros((sum(m.n_measurements for m in models), cells.size))
-    row = 0
-    for m in models:
-        h[row:row + m.n_measurements, np.searchsorted(cells, m.cells)] = m.h
-        row += m.n_measurements
-    return Observations(cells.astype(np.intp), h, np.concatenate([np.asarray(z, dtype=np.float64) for z in values]))
-
-
 def fit_mission(grid: Grid, mission: LoggedMission, prior: GPParams, restarts: int,
                 rng: np.random.Generator) -> FitResult:
     """ML-II fit of ``(σ², ℓ, σ_n²)`` and the mean on the mission's images, starting from the logged prior."""
     noise = float(np.mean([m.noise_variance for m in mission.models]))
-    return fit_hyperparameters(grid, [observations(mission.models, mission.values)],
+    return fit_hyperparameters(grid, [image_observations(mission.models, mission.values)],
                                initial=(prior.variance, prior.lengthscale_m, noise), rng=rng, restarts=restarts)
 
 
