@@ -125,8 +125,8 @@ class _Design:
 def _designs(grid: Grid, datasets: Sequence[Observations]) -> list[_Design]:
     groups: dict[tuple[bytes, bytes, bytes], list[Observations]] = {}
     for d in datasets:
-        noise = b"" if d.noise_variance is None else np.ascontiguousarray(d.noise_variance, np.float64).tobytes()
-        key = (np.ascontiguousarray(d.cells).tobytes(), np.ascontiguousarray(d.h).tobytes(), noise)
+        known = b"" if d.noise_variance is None else np.ascontiguousarray(d.noise_variance, np.float64).tobytes()
+        key = (np.ascontiguousarray(d.cells).tobytes(), np.ascontiguousarray(d.h).tobytes(), known)
         groups.setdefault(key, []).append(d)
     out = []
     for members in groups.values():
@@ -256,7 +256,7 @@ def fit_hyperparameters(
     _, fitted_mean = _neg_log_ml(best.x, designs, mean)
     variance, lengthscale = (float(v) for v in np.exp(best.x[:2]))
     noise = float(np.exp(best.x[2])) if len(best.x) > 2 else float(np.mean(np.concatenate(
-        [np.asarray(d.noise_variance, dtype=np.float64) for d in used])))  # type: ignore[arg-type]
+        [np.asarray(d.noise_variance, dtype=np.float64) for d in used])))
     return FitResult(variance, lengthscale, noise, fitted_mean, -float(best.fun), n_obs)
 
 

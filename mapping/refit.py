@@ -69,7 +69,7 @@ class RefitConfig:
 
     after_images: int = 10
     """The first refit follows the image that brings the mission to this many (≥ 2)."""
-    every_images: int = 5
+    every_images: int = 10
     """Then one refit every this many images; 0: only the first."""
     variance_bounds: tuple[float, float] = (0.001, 1.0)
     """``[low, high]`` of ``σ²`` (fields are normalised to [0, 1], so their variance is below 0.25)."""

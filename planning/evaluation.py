@@ -174,7 +174,8 @@ def run_mission(problem: PlanningProblem, planner: Planner, repetition: Repetiti
     noise_rng = np.random.default_rng(repetition.noise_seed) if settings.measurement_noise else None
     state = problem.initial_state()
     gp = problem.config.gp
-    refit = PriorRefit(problem.grid, gp.fit, gp.params) if getattr(gp, "fit", None) is not None else None
+    fit = getattr(gp, "fit", None)  # a plain GPParams (no refit) is accepted too
+    refit = PriorRefit(problem.grid, fit, gp.params) if fit is not None else None
     refits: list[Refit] = []
     budget = problem.config.budget_s
     steps = [Step(0, 0.0, 0.0, 0.0, state.position_m, evaluate_map(state.belief.mean, state.belief.cov, truth))]

@@ -51,6 +51,9 @@ problem:                          # the planning problem (the grid comes from `a
     variance: 1.82
     lengthscale_m: 3.67
     mean: 0.5
+    fit: null                     # refit variance and lengthscale_m by ML-II from the mission's images; e.g.
+                                  # {after_images: 10, every_images: 10, variance_bounds: [0.001, 1.0],
+                                  #  lengthscale_bounds_m: null (one cell to twice the map side), restarts: 1}
   flight:                         # the vehicle's speed profile (match WPNAV_SPEED/WPNAV_ACCEL or MPC_XY_CRUISE/MPC_ACC_HOR)
     acceleration_m_s2: 2.0
     max_speed_m_s: 2.0

@@ -57,3 +57,32 @@ def test_ml2_fit_rejects_too_little_data():
         fit_hyperparameters(g, [Observations(np.array([0, 1]), np.eye(2), np.array([0.1, 0.2]))])
     with pytest.raises(ValueError, match="at least one dataset"):
         fit_hyperparameters(g, [])
+
+
+def test_fit_fields_recovers_the_prior_of_exact_draws() -> None:
+    """Twenty exact draws of a known prior, every cell observed without noise: σ², ℓ and μ₀ come back."""
+    from mapping import fit_fields
+
+    g = Grid(12, 12, 2.5)
+    truth = GPParams(variance=0.06, lengthscale_m=6.0, mean=0.4)
+    chol = np.linalg.cholesky(prior_covariance(g, truth) + 1e-10 * np.eye(g.n_cells))
+    rng = np.random.default_rng(4)
+    fields = np.array([truth.mean + chol @ rng.standard_normal(g.n_cells) for _ in range(20)]).reshape(20, 12, 12)
+    fit = fit_fields(g, fields, rng=np.random.default_rng(0))
+    assert fit.variance == pytest.approx(truth.variance, rel=0.25)
+    assert fit.lengthscale_m == pytest.approx(truth.lengthscale_m, rel=0.15)
+    assert fit.mean == pytest.approx(truth.mean, abs=0.1)
+    assert fit.n_observations == 20 * g.n_cells and fit.params == GPParams(fit.variance, fit.lengthscale_m, fit.mean)
+    with pytest.raises(ValueError, match="fields have 143 cells, the grid 144"):
+        fit_fields(g, fields.reshape(20, -1)[:, :143])
+
+
+def test_fit_rejects_mixed_noise_and_bad_bounds() -> None:
+    g = Grid(3, 3, 1.0)
+    cells = np.arange(4)
+    known = Observations(cells, np.eye(4), np.array([0.1, 0.2, 0.3, 0.4]), np.full(4, 0.01))
+    unknown = Observations(cells, np.eye(4), np.array([0.1, 0.2, 0.3, 0.4]))
+    with pytest.raises(ValueError, match="either every dataset gives its noise variances or none does"):
+        fit_hyperparameters(g, [known, unknown])
+    with pytest.raises(ValueError, match=r"variance_bounds must be 0 < low ≤ high, got \[1.0, 0.5\]"):
+        fit_hyperparameters(g, [known], variance_bounds=(1.0, 0.5))
