@@ -3,18 +3,21 @@
 The configured prior is the calibrated one of ``companion evaluate`` (ML-II on ``--draws`` random fields,
 :func:`planning.evaluation.calibrated_prior`). The ground truths are exact draws of a Matérn-3/2 GP with the
 configured ``σ²`` and ``μ₀`` but ``s · ℓ`` for each ``s`` in ``--scales`` (0.5 and 2: the prior's length scale is
-twice / half the truth's; 1: the prior is right). Each planner flies every field twice, with the prior fixed and
-with the refit (the evaluation harness applies :class:`mapping.PriorRefit` after every image), with the same
-noise and planner seeds: the pairs differ only by the refit. Planning time is not charged (a constant clock), so
-load on the machine cannot change a decision; the refit's own wall-clock is reported, never charged.
+twice / half the truth's), min-max normalised to [0, 1] like every field of the product (an affine map per field:
+the length scale stays, the ROI ``x ≥ 0.4`` is never empty); and, as the control where the prior is right, the
+random fields it was calibrated on (``s = field``, fresh draws). Each planner flies every field twice, with the
+prior fixed and with the refit (the evaluation harness applies :class:`mapping.PriorRefit` after every image),
+with the same noise and planner seeds: the pairs differ only by the refit. Planning time is not charged (a
+constant clock), so load on the machine cannot change a decision; the refit's own wall-clock is reported, never
+charged.
 
-Per scale and planner: final (100 % of the budget) ROI uncertainty, ROI RMSE and ROI mean log loss with the
-prior fixed and refitted (mean ± standard error over the repetitions), the paired difference ``refit − fixed``
-(mean ± standard error, and repetitions where the refit is lower), the length scale and variance the missions
-ended with, and the median fit time.
+Per scale and planner: final (100 % of the budget) ROI uncertainty, ROI RMSE, ROI mean log loss and whole-map
+RMSE with the prior fixed and refitted (mean ± standard error over the repetitions), the paired difference
+``refit − fixed`` (mean ± standard error, median, and repetitions where the refit is lower), the length scale
+and variance the missions ended with, and the median fit time; the JSON has every repetition's values.
 
 Run: ``.venv/bin/python benchmarks/prior_refit.py [--planners greedy] [--repetitions 10] [--seed 11]
-[--scales 0.5,1,2] [--budget-s 150] [--json OUT]``.
+[--scales 0.5,field,2] [--budget-s 150] [--json OUT]``.
 """
 
 from __future__ import annotations
@@ -30,21 +33,27 @@ from typing import Any
 import _common  # noqa: F401, I001  (first: pins BLAS threads, un-shadows the mapping package)
 import numpy as np
 
-from mapping import GPParams, RefitConfig, prior_covariance
-from planning.evaluation import EvaluationSettings, calibrated_prior, compare
+from mapping import GPParams, RefitConfig, gaussian_random_field, normalise, prior_covariance
+from planning.evaluation import CALIBRATION_STREAM, EvaluationSettings, calibrated_prior, compare
 from planning.planner import make_planner
 from planning.problem import GPConfig, PlanningProblem, preset
 
-METRICS = ("roi_trace", "roi_rmse", "roi_mll")
+METRICS = ("roi_trace", "roi_rmse", "roi_mll", "rmse")
 
 
 def gp_fields(problem: PlanningProblem, params: GPParams, count: int, seed: int) -> np.ndarray:
-    """``[count, rows, cols]`` exact draws of the GP prior ``params`` (no clipping, no normalisation)."""
+    """``[count, rows, cols]`` exact draws of the GP prior ``params``, each min-max normalised to [0, 1]."""
     g = problem.grid
     chol = np.linalg.cholesky(prior_covariance(g, params) + 1e-10 * params.variance * np.eye(g.n_cells))
     rng = np.random.default_rng(seed)
-    return np.array([params.mean + chol @ rng.standard_normal(g.n_cells) for _ in range(count)]).reshape(
-        count, g.rows, g.cols)
+    return np.array([normalise(params.mean + chol @ rng.standard_normal(g.n_cells)).reshape(g.rows, g.cols)
+                     for _ in range(count)])
+
+
+def source_fields(problem: PlanningProblem, settings: EvaluationSettings, count: int, seed: int) -> np.ndarray:
+    """``[count, rows, cols]`` fresh random fields of the calibration's source (not the ones it was fitted to)."""
+    rng = np.random.default_rng(np.random.SeedSequence([CALIBRATION_STREAM, seed, 1]))
+    return np.array([gaussian_random_field(problem.grid, rng, settings.field_alpha) for _ in range(count)])
 
 
 def finals(comparison: Any, planner: str, metric: str) -> list[float]:
@@ -61,12 +70,13 @@ def main() -> None:
     parser.add_argument("--planners", default="greedy")
     parser.add_argument("--repetitions", type=int, default=10)
     parser.add_argument("--seed", type=int, default=11)
-    parser.add_argument("--scales", default="0.5,1,2")
+    parser.add_argument("--scales", default="0.5,field,2",
+                        help="true length scale over the configured one, per case; 'field': the calibration's source")
     parser.add_argument("--budget-s", type=float, default=150.0)
     parser.add_argument("--draws", type=int, default=32, help="random fields the configured prior is fitted to")
     parser.add_argument("--json")
     args = parser.parse_args()
-    scales = [float(s) for s in args.scales.split(",")]
+    scales = [s.strip() for s in args.scales.split(",") if s.strip()]
     names = [n.strip() for n in args.planners.split(",") if n.strip()]
     settings = EvaluationSettings(charge_planning_time=False)
     base = dataclasses.replace(preset("benchmark"), budget_s=args.budget_s)
@@ -80,22 +90,27 @@ def main() -> None:
           f"ℓ {configured.lengthscale_m:.4g} m, μ₀ {configured.mean:.4g}; refit {dataclasses.asdict(refit_config)}")
     rows: list[dict[str, Any]] = []
     for k, scale in enumerate(scales):
-        truth = dataclasses.replace(configured, lengthscale_m=scale * configured.lengthscale_m)
-        runs = {}
-        for mode, gp in (("fixed", GPConfig(configured.variance, configured.lengthscale_m, configured.mean)),
-                         ("refit", GPConfig(configured.variance, configured.lengthscale_m, configured.mean,
-                                            refit_config))):
-            problem = PlanningProblem(dataclasses.replace(base, gp=gp))
-            fields = gp_fields(problem, truth, args.repetitions, args.seed * 1000 + k)
-            planners = [make_planner(n, problem, None) for n in names]
-            runs[mode] = compare(problem, planners, args.seed, args.repetitions, settings, lambda: 0.0, fields)
+        problems = {mode: PlanningProblem(dataclasses.replace(base, gp=GPConfig(
+            configured.variance, configured.lengthscale_m, configured.mean, fit))) for mode, fit in
+            (("fixed", None), ("refit", refit_config))}
+        if scale == "field":
+            fields = source_fields(problems["fixed"], settings, args.repetitions, args.seed)
+            label = "the calibration's own random fields (the prior fits)"
+        else:
+            truth = dataclasses.replace(configured, lengthscale_m=float(scale) * configured.lengthscale_m)
+            fields = gp_fields(problems["fixed"], truth, args.repetitions, args.seed * 1000 + k)
+            label = f"true ℓ = {scale} × configured = {truth.lengthscale_m:.3g} m"
+        runs = {mode: compare(p, [make_planner(n, p, None) for n in names], args.seed, args.repetitions, settings,
+                              lambda: 0.0, fields) for mode, p in problems.items()}
         for name in names:
-            row: dict[str, Any] = {"scale": scale, "true_lengthscale_m": truth.lengthscale_m, "planner": name}
+            row: dict[str, Any] = {"scale": scale, "planner": name,
+                                   "field_variance": float(np.mean([f.var() for f in fields]))}
             for metric in METRICS:
                 fixed, refit = finals(runs["fixed"], name, metric), finals(runs["refit"], name, metric)
                 d = [b - a for a, b in zip(fixed, refit, strict=True)]
                 row[metric] = {"fixed": mean_se(fixed), "refit": mean_se(refit), "difference": mean_se(d),
-                               "refit_lower": sum(x < 0 for x in d)}
+                               "difference_median": statistics.median(d), "refit_lower": sum(x < 0 for x in d),
+                               "per_repetition": {"fixed": fixed, "refit": refit}}
             missions = runs["refit"].of(name)
             ends = [m.refits[-1].prior for m in missions if m.refits]
             fits = [r.fit_s for m in missions for r in m.refits]
@@ -105,17 +120,17 @@ def main() -> None:
             row["images"] = {mode: statistics.mean(m.waypoints for m in runs[mode].of(name)) for mode in runs}
             row["fit_ms_p50"] = 1000.0 * statistics.median(fits) if fits else None
             rows.append(row)
-            print(f"\ntrue ℓ = {scale:g} × configured = {truth.lengthscale_m:.3g} m, {name}: "
-                  f"{row['refits_per_mission']:.1f} refits per mission ending at ℓ {row['final_lengthscale_m'][0]:.3g}"
-                  f" ± {row['final_lengthscale_m'][1]:.2g} m, σ² {row['final_variance'][0]:.3g} ± "
+            print(f"\n{label}, {name}: field variance {row['field_variance']:.3g}; {row['refits_per_mission']:.1f} "
+                  f"refits per mission ending at ℓ {row['final_lengthscale_m'][0]:.3g} ± "
+                  f"{row['final_lengthscale_m'][1]:.2g} m, σ² {row['final_variance'][0]:.3g} ± "
                   f"{row['final_variance'][1]:.2g}; fit p50 {row['fit_ms_p50']:.0f} ms; images "
                   f"{row['images']['fixed']:.1f} / {row['images']['refit']:.1f}")
-            print(f"  {'metric':9} {'fixed':>17} {'refit':>17} {'refit − fixed':>19} {'refit lower':>11}")
+            print(f"  {'metric':9} {'fixed':>17} {'refit':>17} {'refit − fixed':>19} {'median':>8} {'refit lower':>11}")
             for metric in METRICS:
                 r = row[metric]
                 print(f"  {metric:9} {r['fixed'][0]:9.4f} ± {r['fixed'][1]:5.4f} {r['refit'][0]:9.4f} ± "
                       f"{r['refit'][1]:5.4f} {r['difference'][0]:+11.4f} ± {r['difference'][1]:5.4f} "
-                      f"{r['refit_lower']:>7}/{args.repetitions}")
+                      f"{r['difference_median']:+8.4f} {r['refit_lower']:>7}/{args.repetitions}")
     wall = time.perf_counter() - t0
     print(f"\nwall {wall:.0f} s")
     if args.json:
