@@ -1,7 +1,8 @@
 """Network inputs: a search node (or a planning state) as image planes (paper §IV-E, DESIGN §5).
 
-A :class:`Snapshot` is what one step contributes: covariance ``P [N, N]``, position ``[3]`` m, remaining budget
-``b`` s. The encoder sees the current snapshot and the :data:`~planning.problem.HISTORY_DEPTH` previous ones
+A :class:`Snapshot` is what one step contributes: covariance ``P [N, N]`` (as a
+:class:`~planning.prediction.PredictedCovariance`, ``P₀ − FᵀF``: inside the tree only low-rank factors are
+added, and the spatial planes read only ``diag P``), position ``[3]`` m, remaining budget ``b`` s. The encoder sees the current snapshot and the :data:`~planning.problem.HISTORY_DEPTH` previous ones
 (newest first; a missing one repeats the oldest present, so a mission's first step shows "no change"), the
 belief mean ``μ`` and the planning ROI (fixed from the root's belief for a whole search: only the covariance
 evolves inside the tree), and the valid-action mask ``[A]``. ``L`` altitude levels, ``N = rows · cols`` cells,
@@ -55,6 +56,7 @@ from numpy.typing import NDArray
 
 from mapping.grid import FloatArray
 from planning.alphazero.spec import Encoding
+from planning.prediction import PredictedCovariance
 from planning.problem import HISTORY_DEPTH, BoolArray, PlanningProblem, PlanningState
 
 _COST_CLIP = 4.0
@@ -64,8 +66,8 @@ _COST_CLIP = 4.0
 class Snapshot:
     """One step as the encoder sees it."""
 
-    cov: FloatArray
-    """``[N, N]`` covariance (read-only)."""
+    cov: PredictedCovariance
+    """``[N, N]`` covariance ``P₀ − FᵀF`` (never written; a state's own belief has ``F`` empty)."""
     position_m: FloatArray
     """``[3]`` vehicle position, m."""
     budget_s: float
@@ -90,12 +92,13 @@ def state_snapshots(problem: PlanningProblem, state: PlanningState) -> list[Snap
     A state keeps past beliefs and positions but not past budgets; each is reconstructed as the later budget
     plus the flight cost of the move in between (the planning time spent then is not known here).
     """
-    out = [Snapshot(state.belief.cov, np.asarray(state.position_m, dtype=np.float64), state.budget_s)]
+    out = [Snapshot(PredictedCovariance(state.belief.cov), np.asarray(state.position_m, dtype=np.float64),
+                    state.budget_s)]
     for belief, position in state.history:
         later = out[-1]
         p = np.asarray(position, dtype=np.float64)
         budget = later.budget_s + float(problem.cost_s(p, later.position_m[None, :])[0])
-        out.append(Snapshot(belief.cov, p, budget))
+        out.append(Snapshot(PredictedCovariance(belief.cov), p, budget))
     return out
 
 
@@ -131,15 +134,17 @@ class FeatureEncoder:
                            p.valid_mask(state.position_m, state.budget_s), out)
 
     def encode(self, mean: FloatArray, roi: BoolArray, snapshots: Sequence[Snapshot], valid: BoolArray,
-               out: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
-        """Planes ``[channels, H, W]`` from ``[current, previous, ...]`` snapshots (see the module docstring)."""
+               out: NDArray[np.float32] | None = None, cost_s: FloatArray | None = None) -> NDArray[np.float32]:
+        """Planes ``[channels, H, W]`` from ``[current, previous, ...]`` snapshots (see the module docstring).
+
+        ``cost_s [A]``: the cost of every lattice action from the current position, when the caller has it."""
         if out is None:
             out = np.empty(self.shape, dtype=np.float32)
         history = [snapshots[min(k, len(snapshots) - 1)] for k in range(1, HISTORY_DEPTH + 1)]
         if self.encoding == "spatial":
-            self._spatial(mean, roi, snapshots[0], history, valid, out)
+            self._spatial(mean, roi, snapshots[0], history, valid, out, cost_s)
         else:
-            self._covariance(roi, snapshots[0], history, out)
+            self._covariance(roi, snapshots[0], history, out, cost_s)
         return out
 
     def _altitude(self, s: Snapshot) -> float:
@@ -149,22 +154,25 @@ class FeatureEncoder:
         d2 = ((self._centres - s.position_m[:2]) ** 2).sum(axis=1)
         return np.exp(-d2 * self._splat_scale)
 
+    def _cost(self, now: Snapshot, cost_s: FloatArray | None) -> FloatArray:
+        return self.problem.cost_s(now.position_m, self.problem.lattice.positions) if cost_s is None else cost_s
+
     def _spatial(self, mean: FloatArray, roi: BoolArray, now: Snapshot, history: list[Snapshot],
-                 valid: BoolArray, out: NDArray[np.float32]) -> None:
+                 valid: BoolArray, out: NDArray[np.float32], cost_s: FloatArray | None) -> None:
         L = self.levels
         flat = out.reshape(self.channels, -1)
-        roi_variance = np.where(roi, np.diagonal(now.cov), 0.0) / self._variance_scale
+        roi_variance = np.where(roi, now.cov.variance, 0.0) / self._variance_scale
         flat[0] = roi_variance
         flat[1] = mean
         flat[2] = roi
-        cost = (self.problem.cost_s(now.position_m, self.problem.lattice.positions) / self._cost_scale).reshape(L, -1)
+        cost = (self._cost(now, cost_s) / self._cost_scale).reshape(L, -1)
         flat[3:3 + L] = np.minimum(cost, _COST_CLIP)
         flat[-1] = roi_variance * np.exp(-0.5 * cost.min(axis=0))
         flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)
         c = 3 + 2 * L
         for step, s in enumerate((now, *history)):
             if step > 0:
-                flat[c] = np.where(roi, np.diagonal(s.cov), 0.0) / self._variance_scale
+                flat[c] = np.where(roi, s.cov.variance, 0.0) / self._variance_scale
                 c += 1
             flat[c] = self._splat(s)
             flat[c + 1] = self._altitude(s)
@@ -172,12 +180,12 @@ class FeatureEncoder:
             c += 3
 
     def _covariance(self, roi: BoolArray, now: Snapshot, history: list[Snapshot],
-                    out: NDArray[np.float32]) -> None:
+                    out: NDArray[np.float32], cost_s: FloatArray | None) -> None:
         L, n = self.levels, self.problem.grid.n_cells
         outside = ~roi
         c = 0
         for step, s in enumerate((now, *history)):
-            restricted = np.array(s.cov)
+            restricted = s.cov.dense() if s.cov.n_predicted else np.array(s.cov.base)
             restricted[outside, :] = 0.0
             restricted[:, outside] = 0.0
             out[c] = _min_max(restricted)
@@ -185,6 +193,6 @@ class FeatureEncoder:
             out[c + 2:c + 5] = ((s.position_m - self._lo) / self._span)[:, None, None]
             c += 5
             if step == 0:
-                cost = self.problem.cost_s(now.position_m, self.problem.lattice.positions).reshape(L, n)
+                cost = self._cost(now, cost_s).reshape(L, n)
                 out[c:c + L] = _min_max(cost)[:, :, None]
                 c += L

@@ -46,12 +46,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from mapping import predict_covariance
 from mapping.grid import FloatArray
 from planning.alphazero.features import FeatureEncoder, Snapshot, state_snapshots
 from planning.alphazero.inference import Evaluator
 from planning.alphazero.spec import Reward
 from planning.config import check_fields, setting
+from planning.prediction import PredictedCovariance
 from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
 
 
@@ -94,16 +94,16 @@ class SearchConfig:
 class Node:
     """A state inside the tree; see the module docstring."""
 
-    __slots__ = ("cov", "position_m", "budget_s", "depth", "parent", "actions", "costs_s", "prior", "value",
+    __slots__ = ("cov", "position_m", "budget_s", "depth", "actions", "costs_s", "prior", "value",
                  "child_n", "child_w", "child_r", "children", "features", "history")
 
-    def __init__(self, cov: FloatArray, position_m: FloatArray, budget_s: float, depth: int,
-                 parent: Node | None, actions: IntArray, costs_s: FloatArray) -> None:
-        self.cov = cov                      # [N, N] read-only
+    def __init__(self, cov: PredictedCovariance, position_m: FloatArray, budget_s: float, depth: int,
+                 history: tuple[Snapshot, ...], actions: IntArray, costs_s: FloatArray) -> None:
+        self.cov = cov                      # P = P₀ − FᵀF, F [M, N]: nothing N×N is held per node
         self.position_m = position_m        # [3]
         self.budget_s = budget_s
         self.depth = depth
-        self.parent = parent
+        self.history = history              # up to HISTORY_DEPTH earlier snapshots, newest first
         self.actions = actions              # [K] valid lattice actions, ascending
         self.costs_s = costs_s              # [K] cost of each from here, s
         k = len(actions)
@@ -114,7 +114,6 @@ class Node:
         self.child_r = np.full(k, np.nan)   # [K] reward of each action, known once the child exists
         self.children: list[Node | None] = [None] * k
         self.features: NDArray[np.float32] | None = None
-        self.history: list[Snapshot] = []   # snapshots before this node's parent chain, root only
 
     @property
     def terminal(self) -> bool:
@@ -128,15 +127,8 @@ class Node:
         return Snapshot(self.cov, self.position_m, self.budget_s)
 
     def snapshots(self) -> list[Snapshot]:
-        """``[this, parent, ...]`` up to the history depth, continuing into the root's own history."""
-        out: list[Snapshot] = []
-        node: Node | None = self
-        root = self
-        while node is not None and len(out) <= HISTORY_DEPTH:
-            out.append(node.snapshot())
-            root = node
-            node = node.parent
-        return (out + root.history)[:HISTORY_DEPTH + 1]
+        """``[this, previous, ...]``: this node and the history it was reached through."""
+        return [self.snapshot(), *self.history]
 
     def mean_value(self) -> float:
         """``V̄(s) = (v(s) + Σ_a W(s, a)) / (1 + N(s))``."""
@@ -234,14 +226,14 @@ class TreeSearch:
         self._roi: BoolArray = np.zeros(0, dtype=bool)
 
     # --- nodes ----------------------------------------------------------------------------------------------
-    def _node(self, cov: FloatArray, position_m: FloatArray, budget_s: float, depth: int,
-              parent: Node | None) -> Node:
+    def _node(self, cov: PredictedCovariance, position_m: FloatArray, budget_s: float, depth: int,
+              history: tuple[Snapshot, ...]) -> Node:
         valid = self.problem.valid_mask(position_m, budget_s)
         actions = np.flatnonzero(valid)
-        costs = self.problem.cost_s(position_m, self._positions[actions])
-        node = Node(cov, position_m, budget_s, depth, parent, actions, costs)
+        cost_all = self.problem.cost_s(position_m, self._positions)
+        node = Node(cov, position_m, budget_s, depth, history, actions, cost_all[actions])
         if not node.terminal:
-            node.features = self.encoder.encode(self._mean, self._roi, node.snapshots(), valid)
+            node.features = self.encoder.encode(self._mean, self._roi, node.snapshots(), valid, cost_s=cost_all)
         return node
 
     def root(self, state: PlanningState) -> Node:
@@ -249,24 +241,17 @@ class TreeSearch:
         self._mean = state.belief.mean
         self._roi = self.problem.roi(state.belief)
         snapshots = state_snapshots(self.problem, state)
-        valid = self.problem.valid_mask(state.position_m, state.budget_s)
-        actions = np.flatnonzero(valid)
-        position = snapshots[0].position_m
-        node = Node(state.belief.cov, position, state.budget_s, 0, None, actions,
-                    self.problem.cost_s(position, self._positions[actions]))
-        node.history = snapshots[1:]
-        if not node.terminal:
-            node.features = self.encoder.encode(self._mean, self._roi, snapshots, valid)
-        return node
+        now = snapshots[0]
+        return self._node(now.cov, now.position_m, now.budget_s, 0, tuple(snapshots[1:HISTORY_DEPTH + 1]))
 
     def _expand(self, node: Node, k: int) -> Node:
-        """Create the child of action slot ``k``: predicted covariance, reward, valid actions."""
+        """Create the child of action slot ``k``: predicted covariance (one more low-rank factor), reward,
+        valid actions."""
         a = int(node.actions[k])
-        model = self.problem.action_model(a)
-        cov = predict_covariance(node.cov, model)
-        gain = float(np.diagonal(node.cov)[self._roi].sum() - np.diagonal(cov)[self._roi].sum())
+        cov, gain = node.cov.after(self.problem.action_model(a), self._roi)
         node.child_r[k] = step_reward(self.problem, self.reward, gain, float(node.costs_s[k]))
-        child = self._node(cov, self._positions[a], node.budget_s - float(node.costs_s[k]), node.depth + 1, node)
+        history = (node.snapshot(), *node.history)[:HISTORY_DEPTH]
+        child = self._node(cov, self._positions[a], node.budget_s - float(node.costs_s[k]), node.depth + 1, history)
         node.children[k] = child
         return child
 
