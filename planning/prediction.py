@@ -58,7 +58,9 @@ class PredictedCovariance:
     def gain_factor(self, model: MeasurementModel) -> FloatArray:
         """``W [m, N]`` of one more measurement through ``model``."""
         c, h = model.cells, model.h
-        u = self.base[:, c] @ h.T
+        # P₀ is symmetric: its rows c are contiguous where the columns c are a strided gather (N cache lines
+        # per column; at 40 × 40 cells that gather was most of this function's time).
+        u = (h @ self.base[c]).T
         if self.factor.shape[0]:
             u -= self.factor.T @ (self.factor[:, c] @ h.T)
         w, _ = gain_factor(u, model)

@@ -48,6 +48,7 @@ information gained *where it matters now*. Encoders never write into the arrays 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -57,7 +58,7 @@ from numpy.typing import NDArray
 from mapping.grid import FloatArray
 from planning.alphazero.spec import Encoding
 from planning.prediction import PredictedCovariance
-from planning.problem import HISTORY_DEPTH, BoolArray, PlanningProblem, PlanningState
+from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
 
 _COST_CLIP = 4.0
 
@@ -102,23 +103,44 @@ def state_snapshots(problem: PlanningProblem, state: PlanningState) -> list[Snap
     return out
 
 
+def reach_cells(problem: PlanningProblem) -> int:
+    """Cells a valid move can reach to each side of the vehicle's cell: ``⌊radius / resolution + ½⌋`` (the
+    vehicle may be anywhere inside its cell; a reachable cell's centre is within ``radius``)."""
+    return int(math.floor(problem.config.radius_m / problem.grid.resolution_m + 0.5))
+
+
 def _min_max(a: NDArray[np.floating]) -> NDArray[np.floating]:
     lo, hi = float(a.min()), float(a.max())
     return (a - lo) / (hi - lo) if hi > lo else np.zeros_like(a)
 
 
 class FeatureEncoder:
-    """Turns snapshots into ``float32 [channels, H, W]`` planes for one problem and encoding."""
+    """Turns snapshots into ``float32 [channels, H, W]`` planes for one problem and encoding.
 
-    def __init__(self, problem: PlanningProblem, encoding: Encoding) -> None:
+    ``window = (h, w)`` (``spatial`` only): the planes cover the ``h × w`` cells around the current position
+    instead of the whole map (:meth:`window_origin`), so one network evaluation costs the same on any map
+    size; ``None``, or a window at least the map's size, is the whole map.
+    """
+
+    def __init__(self, problem: PlanningProblem, encoding: Encoding, window: tuple[int, int] | None = None) -> None:
         self.problem = problem
         self.encoding: Encoding = encoding
         self.levels = len(problem.config.altitudes_m)
         self.channels = in_channels(encoding, self.levels)
         grid = problem.grid
         n = grid.n_cells
-        self.shape: tuple[int, int, int] = (
-            (self.channels, grid.rows, grid.cols) if encoding == "spatial" else (self.channels, n, n))
+        if window is not None and encoding != "spatial":
+            raise ValueError(f"features: a window needs the 'spatial' encoding, not {encoding!r}")
+        h, w = (grid.rows, grid.cols) if window is None else (min(window[0], grid.rows), min(window[1], grid.cols))
+        reach = reach_cells(problem)
+        if min(h, w) < 2 * reach + 1:
+            raise ValueError(f"features: a window of {h}×{w} cells cannot hold every valid action; a move of "
+                             f"{problem.config.radius_m:g} m reaches {reach} cells of {grid.resolution_m:g} m to "
+                             f"each side, so it needs at least {2 * reach + 1} cells a side")
+        self.window: tuple[int, int] = (h, w)
+        """``(h, w)`` cells the ``spatial`` planes cover (the whole map: ``(rows, cols)``)."""
+        self.whole_map = (h, w) == (grid.rows, grid.cols)
+        self.shape: tuple[int, int, int] = (self.channels, h, w) if encoding == "spatial" else (self.channels, n, n)
         self._variance_scale = problem.config.gp.variance
         self._cost_scale = float(problem.flight.cost_s(problem.config.radius_m)) + 1e-9
         lo, hi = problem.bounds_m
@@ -126,6 +148,41 @@ class FeatureEncoder:
         self._budget = problem.config.budget_s
         self._centres = grid.centres_m
         self._splat_scale = 1.0 / (2.0 * grid.resolution_m ** 2)
+        self._cells: dict[tuple[int, int], IntArray] = {}
+
+    def window_origin(self, position_m: FloatArray) -> tuple[int, int]:
+        """``(row, col)`` of the window's first cell: centred on the cell under ``position_m``, moved inside
+        the map at its edges. Every lattice point within ``radius_m`` of ``position_m`` lies in it."""
+        grid = self.problem.grid
+        h, w = self.window
+        row = min(int(position_m[1] // grid.resolution_m), grid.rows - 1)
+        col = min(int(position_m[0] // grid.resolution_m), grid.cols - 1)
+        return min(max(row - (h - 1) // 2, 0), grid.rows - h), min(max(col - (w - 1) // 2, 0), grid.cols - w)
+
+    def window_cells(self, position_m: FloatArray) -> IntArray:
+        """``[h · w]`` flat map indices of the window's cells, row-major (:meth:`window_origin`)."""
+        origin = self.window_origin(position_m)
+        cells = self._cells.get(origin)
+        if cells is None:
+            h, w = self.window
+            cells = self.problem.grid.flat_index(origin[0] + np.arange(h)[:, None], origin[1] + np.arange(w)[None, :])
+            cells = cells.ravel()
+            self._cells[origin] = cells
+        return cells
+
+    def logit_index(self, position_m: FloatArray, actions: IntArray) -> IntArray:
+        """``[K]`` where each lattice action's logit is in the network's output for planes encoded at
+        ``position_m``: ``a = level · N + cell`` → ``level · h w + (row − row₀) w + (col − col₀)``."""
+        if self.whole_map or self.encoding != "spatial":
+            return actions
+        grid = self.problem.grid
+        h, w = self.window
+        r0, c0 = self.window_origin(position_m)
+        level, cell = np.divmod(actions, grid.n_cells)
+        row, col = np.divmod(cell, grid.cols)
+        if np.any((row < r0) | (row >= r0 + h) | (col < c0) | (col >= c0 + w)):
+            raise AssertionError("features: a valid action lies outside the window")  # excluded by __init__
+        return level * (h * w) + (row - r0) * w + (col - c0)
 
     def encode_state(self, state: PlanningState, out: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
         """The planes of a planning state (its own ROI and valid actions)."""
@@ -150,8 +207,8 @@ class FeatureEncoder:
     def _altitude(self, s: Snapshot) -> float:
         return float((s.position_m[2] - self._lo[2]) / self._span[2])
 
-    def _splat(self, s: Snapshot) -> FloatArray:
-        d2 = ((self._centres - s.position_m[:2]) ** 2).sum(axis=1)
+    def _splat(self, s: Snapshot, cells: IntArray | slice) -> FloatArray:
+        d2 = ((self._centres[cells] - s.position_m[:2]) ** 2).sum(axis=1)
         return np.exp(-d2 * self._splat_scale)
 
     def _cost(self, now: Snapshot, cost_s: FloatArray | None) -> FloatArray:
@@ -160,21 +217,23 @@ class FeatureEncoder:
     def _spatial(self, mean: FloatArray, roi: BoolArray, now: Snapshot, history: list[Snapshot],
                  valid: BoolArray, out: NDArray[np.float32], cost_s: FloatArray | None) -> None:
         L = self.levels
+        cells: IntArray | slice = slice(None) if self.whole_map else self.window_cells(now.position_m)
         flat = out.reshape(self.channels, -1)
-        roi_variance = np.where(roi, now.cov.variance, 0.0) / self._variance_scale
+        roi_here = roi[cells]
+        roi_variance = np.where(roi_here, now.cov.variance[cells], 0.0) / self._variance_scale
         flat[0] = roi_variance
-        flat[1] = mean
-        flat[2] = roi
-        cost = (self._cost(now, cost_s) / self._cost_scale).reshape(L, -1)
+        flat[1] = mean[cells]
+        flat[2] = roi_here
+        cost = (self._cost(now, cost_s).reshape(L, -1)[:, cells] / self._cost_scale)
         flat[3:3 + L] = np.minimum(cost, _COST_CLIP)
         flat[-1] = roi_variance * np.exp(-0.5 * cost.min(axis=0))
-        flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)
+        flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)[:, cells]
         c = 3 + 2 * L
         for step, s in enumerate((now, *history)):
             if step > 0:
-                flat[c] = np.where(roi, s.cov.variance, 0.0) / self._variance_scale
+                flat[c] = np.where(roi_here, s.cov.variance[cells], 0.0) / self._variance_scale
                 c += 1
-            flat[c] = self._splat(s)
+            flat[c] = self._splat(s, cells)
             flat[c + 1] = self._altitude(s)
             flat[c + 2] = s.budget_s / self._budget
             c += 3

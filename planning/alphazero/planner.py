@@ -1,7 +1,8 @@
 """The learned planner at mission time: PUCT search with the trained network (paper §IV-G).
 
-No root noise, no forced playouts, a small number of simulations, the most visited action. The plan is the
-most-visited chain below the root (at most ``horizon`` waypoints, each within the budget left after the ones
+No root noise, no forced playouts, a small number of simulations, the most visited action (PUCT root) or the
+Gumbel root's pick (``root: gumbel``, no Gumbel noise at mission time). The plan is that action and the
+most-visited chain below it (at most ``horizon`` waypoints, each within the budget left after the ones
 before it). The search is deterministic: ``rng`` is not used.
 """
 
@@ -17,9 +18,9 @@ import numpy as np
 from planning.alphazero.features import FeatureEncoder
 from planning.alphazero.inference import Engine, Evaluator, make_evaluator, resolve_engine
 from planning.alphazero.onnxmodel import ModelInfo, read_sidecar, sidecar_path
-from planning.alphazero.search import SearchConfig, TreeSearch, best_slot, principal_variation
-from planning.alphazero.spec import DEFAULT_MODEL
-from planning.config import check_fields, setting
+from planning.alphazero.search import RootRule, SearchConfig, TreeSearch, principal_variation
+from planning.alphazero.spec import DEFAULT_MODEL, Encoding
+from planning.config import ConfigError, check_fields, setting
 from planning.problem import Plan, PlanningProblem, PlanningState
 
 if TYPE_CHECKING:
@@ -50,6 +51,15 @@ def _mtime_ns(path: Path) -> int:
     return path.stat().st_mtime_ns if path.is_file() else 0
 
 
+def _encoder(problem: PlanningProblem, encoding: Encoding, window: int) -> FeatureEncoder:
+    if window and encoding != "spatial":
+        raise ConfigError("planner.alphazero.window", f"needs a 'spatial' model, this one is '{encoding}'; use 0")
+    try:
+        return FeatureEncoder(problem, encoding, (window, window) if window else None)
+    except ValueError as exc:
+        raise ConfigError("planner.alphazero.window", f"is {window} cells: {str(exc).split('; ', 1)[1]}") from None
+
+
 class AlphaZeroPlanner:
     """``alphazero``: see the module docstring."""
 
@@ -74,6 +84,15 @@ class AlphaZeroPlanner:
         """Deepest node the search expands."""
         horizon: int = setting(5, ge=1)
         """Waypoints returned (the first is flown; the rest is the search's best guess of what follows)."""
+        root: RootRule = "puct"
+        """Root action selection: ``puct`` or ``gumbel`` (sequential halving; :mod:`planning.alphazero.gumbel`)."""
+        gumbel_considered: int = setting(8, ge=1)
+        """Actions the Gumbel root considers (``root: gumbel``)."""
+        gumbel_c_scale: float = setting(0.1, gt=0.0)
+        """``c_scale`` of the Gumbel root's ``σ(q̂)`` (``root: gumbel``)."""
+        window: int = setting(0, ge=0)
+        """Cells a side of the map window the network sees around each node (``spatial`` models; see
+        :class:`~planning.alphazero.features.FeatureEncoder`); 0 = the whole map."""
         engine: Engine = "auto"
         """Network runtime: ``auto`` (ONNX Runtime when installed, else torch), ``torch``, ``torchscript``,
         ``onnx``."""
@@ -90,19 +109,20 @@ class AlphaZeroPlanner:
         exported = _cached_graph(str(path), mtime, _mtime_ns(sidecar_path(path))) if engine == "onnx" else None
         model: Model | ModelInfo = exported[0] if exported else _cached_model(str(path), mtime)
         model.check_fits(problem, source=f"model file {path}")
-        encoder = FeatureEncoder(problem, model.config.architecture.encoding)
+        encoder = _encoder(problem, model.config.architecture.encoding, config.window)
         evaluator = exported[1] if exported else _cached_evaluator(str(path), mtime, encoder.shape, engine)
         self.model = model
         self.torch_free = exported is not None
         """True when the network runs from the exported graph beside the model file, without torch."""
         self.search = TreeSearch(problem, encoder, evaluator, SearchConfig(
             simulations=config.simulations, batch_size=config.batch_size, c1=config.c1, c2=config.c2,
-            max_depth=config.max_depth, training=False), model.config.architecture.reward)
+            max_depth=config.max_depth, training=False, root=config.root, gumbel_considered=config.gumbel_considered,
+            gumbel_c_scale=config.gumbel_c_scale), model.config.architecture.reward)
 
     def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:
         root = self.search.root(state)
         if root.terminal:
             return Plan(())
-        self.search.run(root, rng)
-        actions = principal_variation(root, best_slot(root), self.config.horizon)
+        result = self.search.run(root, rng)
+        actions = principal_variation(root, result.action_slot, self.config.horizon)
         return Plan.of(self.problem.lattice.positions[actions])

@@ -42,17 +42,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mapping.grid import FloatArray
+from planning.alphazero import gumbel
 from planning.alphazero.features import FeatureEncoder, Snapshot, state_snapshots
 from planning.alphazero.inference import Evaluator
 from planning.alphazero.spec import Reward
 from planning.config import check_fields, setting
 from planning.prediction import PredictedCovariance
 from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
+
+
+RootRule = Literal["puct", "gumbel"]
 
 
 def step_reward(problem: PlanningProblem, kind: Reward, gain: float, cost_s: float) -> float:
@@ -86,6 +91,15 @@ class SearchConfig:
     """Forced playouts and target pruning at the root (training only)."""
     forced_k: float = setting(2.0, gt=0.0)
     """``k`` in ``n_forced = √(k P N)`` (KataGo: 2)."""
+    root: RootRule = "puct"
+    """Root action selection: ``puct`` (eq. 7, as below it) or ``gumbel`` (:mod:`planning.alphazero.gumbel`:
+    Gumbel-top-k and sequential halving; in training it replaces root noise and forced playouts)."""
+    gumbel_considered: int = setting(8, ge=1)
+    """``m``: actions the Gumbel root considers (sequential halving starts with them)."""
+    gumbel_c_visit: float = setting(50.0, ge=0.0)
+    """``c_visit`` of ``σ(q̂) = (c_visit + max N) · c_scale · q̂``."""
+    gumbel_c_scale: float = setting(0.1, gt=0.0)
+    """``c_scale`` of ``σ(q̂)``."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -95,7 +109,7 @@ class Node:
     """A state inside the tree; see the module docstring."""
 
     __slots__ = ("cov", "position_m", "budget_s", "depth", "actions", "costs_s", "prior", "value",
-                 "child_n", "child_w", "child_r", "children", "features", "history")
+                 "child_n", "child_w", "child_r", "children", "features", "history", "logit_index")
 
     def __init__(self, cov: PredictedCovariance, position_m: FloatArray, budget_s: float, depth: int,
                  history: tuple[Snapshot, ...], actions: IntArray, costs_s: FloatArray) -> None:
@@ -114,6 +128,7 @@ class Node:
         self.child_r = np.full(k, np.nan)   # [K] reward of each action, known once the child exists
         self.children: list[Node | None] = [None] * k
         self.features: NDArray[np.float32] | None = None
+        self.logit_index: IntArray = actions  # [K] where each action's logit is in the network's output
 
     @property
     def terminal(self) -> bool:
@@ -152,13 +167,16 @@ class SearchResult:
     visits: FloatArray
     """``[K]`` root visit counts ``N(s, a)``."""
     target: FloatArray
-    """``[K]`` policy target: visits with forced playouts pruned (training), else the visits; sums to 1."""
+    """``[K]`` policy target, sums to 1: PUCT root — visits with forced playouts pruned (training), else the
+    visits; Gumbel root — the improved policy ``softmax(ℓ + σ(q̂))``."""
     q: FloatArray
     """``[K]`` mean action values at the root."""
     prior: FloatArray
     """``[K]`` the root prior the search used (noise included in training)."""
     value: float
     """Network value of the root."""
+    action_slot: int
+    """The root slot the search chose: the most visited (PUCT; :func:`best_slot`), or the Gumbel root's pick."""
 
 
 def normalised_q(node: Node) -> FloatArray:
@@ -234,6 +252,7 @@ class TreeSearch:
         node = Node(cov, position_m, budget_s, depth, history, actions, cost_all[actions])
         if not node.terminal:
             node.features = self.encoder.encode(self._mean, self._roi, node.snapshots(), valid, cost_s=cost_all)
+            node.logit_index = self.encoder.logit_index(position_m, actions)
         return node
 
     def root(self, state: PlanningState) -> Node:
@@ -259,7 +278,7 @@ class TreeSearch:
         batch = np.stack([n.features for n in nodes])  # type: ignore[misc]
         logits, values = self.evaluator(batch)
         for node, row, v in zip(nodes, logits, values, strict=True):
-            z = row[node.actions].astype(np.float64)
+            z = row[node.logit_index].astype(np.float64)
             z = np.exp(z - z.max())
             node.prior = z / z.sum()
             node.value = float(v)
@@ -277,12 +296,13 @@ class TreeSearch:
                 scores = np.where(under, scores + 1e9, scores)
         return int(np.argmax(scores))
 
-    def _descend(self, root: Node) -> tuple[list[tuple[Node, int]], Node]:
-        """Path of ``(node, slot)`` edges from the root down to a new, terminal, unevaluated or deepest node."""
+    def _descend(self, root: Node, first: int | None = None) -> tuple[list[tuple[Node, int]], Node]:
+        """Path of ``(node, slot)`` edges from the root down to a new, terminal, unevaluated or deepest node;
+        ``first``: the root slot to take (the Gumbel root's schedule), else PUCT everywhere."""
         path: list[tuple[Node, int]] = []
         node = root
         while not node.terminal and node.value is not None and node.depth < self.config.max_depth:
-            k = self._select(node, node is root)
+            k = first if node is root and first is not None else self._select(node, node is root)
             path.append((node, k))
             child = node.children[k]
             if child is None:
@@ -298,21 +318,14 @@ class TreeSearch:
             node.child_n[k] += 1.0
             node.child_w[k] += g
 
-    def run(self, root: Node, rng: np.random.Generator) -> SearchResult:
-        """``simulations`` simulations from ``root``; ``rng`` draws the root noise (training only)."""
-        cfg = self.config
-        if root.terminal:
-            raise ValueError("alphazero: the root has no valid action to search")
-        if root.value is None:
-            self._evaluate([root])
-        if cfg.training and cfg.dirichlet_epsilon > 0:
-            eta = rng.dirichlet(np.full(len(root.actions), cfg.dirichlet_alpha))
-            root.prior = (1.0 - cfg.dirichlet_epsilon) * root.prior + cfg.dirichlet_epsilon * eta
+    def _simulate(self, root: Node, count: int, firsts: list[int] | None = None) -> None:
+        """``count`` simulations from ``root`` (the ``i``-th through root slot ``firsts[i]`` when given), in
+        batches of up to ``batch_size`` leaves under virtual loss; every batch is evaluated before returning."""
         done = 0
-        while done < cfg.simulations:
+        while done < count:
             pending: list[tuple[list[tuple[Node, int]], Node]] = []
-            while done < cfg.simulations and len(pending) < cfg.batch_size:
-                path, leaf = self._descend(root)
+            while done < count and len(pending) < self.config.batch_size:
+                path, leaf = self._descend(root, None if firsts is None else firsts[done])
                 if leaf.value is not None:
                     self._backup(path, leaf.value)
                     done += 1
@@ -329,6 +342,20 @@ class TreeSearch:
                     for node, k in path:
                         node.child_n[k] -= 1.0
                     self._backup(path, leaf.value)  # type: ignore[arg-type]
+
+    def run(self, root: Node, rng: np.random.Generator) -> SearchResult:
+        """``simulations`` simulations from ``root``; ``rng`` draws the root noise (training only)."""
+        cfg = self.config
+        if root.terminal:
+            raise ValueError("alphazero: the root has no valid action to search")
+        if root.value is None:
+            self._evaluate([root])
+        if cfg.root == "gumbel":
+            return self._run_gumbel(root, rng)
+        if cfg.training and cfg.dirichlet_epsilon > 0:
+            eta = rng.dirichlet(np.full(len(root.actions), cfg.dirichlet_alpha))
+            root.prior = (1.0 - cfg.dirichlet_epsilon) * root.prior + cfg.dirichlet_epsilon * eta
+        self._simulate(root, cfg.simulations)
         visits = root.child_n.copy()
         if cfg.training and cfg.forced_playouts:
             target = pruned_visits(root, cfg.c1, cfg.c2, cfg.forced_k)
@@ -337,7 +364,34 @@ class TreeSearch:
         else:
             target = visits
         return SearchResult(root.actions, visits, target / target.sum(), root.q_values(), root.prior.copy(),
-                            float(root.value))  # type: ignore[arg-type]
+                            float(root.value), best_slot(root))  # type: ignore[arg-type]
+
+    def _gumbel_scores(self, root: Node, noise: FloatArray, logits: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``(g + ℓ + σ(q̂), σ(q̂))`` at the root (:mod:`planning.alphazero.gumbel`)."""
+        cfg = self.config
+        completed = gumbel.completed_q(root.q_values(), root.child_n, root.prior, float(root.value))  # type: ignore[arg-type]
+        sig = gumbel.sigma(completed, root.child_n, cfg.gumbel_c_visit, cfg.gumbel_c_scale)
+        return noise + logits + sig, sig
+
+    def _run_gumbel(self, root: Node, rng: np.random.Generator) -> SearchResult:
+        """Gumbel-top-k at the root, sequential halving over the simulations, the improved policy as target."""
+        cfg = self.config
+        k = len(root.actions)
+        logits = gumbel.log_policy(root.prior)
+        noise = rng.gumbel(size=k) if cfg.training else np.zeros(k)
+        in_play = [int(i) for i in np.argsort(-(noise + logits), kind="stable")[:min(cfg.gumbel_considered, k)]]
+        left = cfg.simulations
+        for size, rounds in gumbel.halving_phases(len(in_play), cfg.simulations):
+            in_play = in_play[:size]
+            order = gumbel.phase_order(in_play, rounds, left)
+            self._simulate(root, len(order), order)
+            left -= len(order)
+            scores, _ = self._gumbel_scores(root, noise, logits)
+            in_play.sort(key=lambda i: (-root.child_n[i], -scores[i]))  # the most visited first, then the best
+        _, sig = self._gumbel_scores(root, noise, logits)
+        target = gumbel.improved_policy(logits, sig)
+        return SearchResult(root.actions, root.child_n.copy(), target, root.q_values(), root.prior.copy(),
+                            float(root.value), in_play[0])  # type: ignore[arg-type]
 
 
 def best_slot(root: Node) -> int:

@@ -6,8 +6,9 @@ at a uniformly random lattice point with the full budget. Each step runs the tra
 forced playouts), records ``(planes, valid mask, policy target π)`` (π: the pruned visits, eq. 6 with τ = 1),
 samples the action from the root visits ``N(s, a)^{1/τ}``, simulates the image through the sensor model, fuses
 it with the Kalman filter and charges the flight cost. The episode ends when nothing valid is left or after
-``max_steps``. Value targets are the simulated returns ``V(s_t) = Σ_{k ≥ t} r_k`` (γ = 1) of the network's
-reward (``Architecture.reward``).
+``max_steps``. With the Gumbel root (``SearchConfig.root = "gumbel"``) the target is the improved policy and
+the action the search's own Gumbel-sampled pick (τ unused). Value targets are the simulated returns
+``V(s_t) = Σ_{k ≥ t} r_k`` (γ = 1) of the network's reward (``Architecture.reward``).
 
 :func:`generate_episodes` takes and returns plain data only (numbers, strings, lists, dicts, numpy arrays), so
 any executor can run it: a local process pool (``companion train``) or a cluster engine. Each episode's
@@ -109,8 +110,11 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         policy[result.actions] = result.target
         valid = np.zeros(problem.lattice.size, dtype=bool)
         valid[result.actions] = True
-        weights = result.visits ** (1.0 / config.temperature)
-        slot = int(rng.choice(len(result.actions), p=weights / weights.sum()))
+        if search.config.root == "gumbel":
+            slot = result.action_slot  # sampled already: Gumbel-top-k with sequential halving
+        else:
+            weights = result.visits ** (1.0 / config.temperature)
+            slot = int(rng.choice(len(result.actions), p=weights / weights.sum()))
         a = int(result.actions[slot])
         feats.append(root.features.astype(np.float16))  # type: ignore[union-attr]
         valids.append(valid)

@@ -1,12 +1,15 @@
-"""The input planes: what each spatial plane holds, the paper's covariance planes, history, no mutation."""
+"""The input planes: what each spatial plane holds, the paper's covariance planes, history, no mutation, windows."""
 
 from __future__ import annotations
 
-import numpy as np
+from dataclasses import replace
 
-from mapping import Belief, update
+import numpy as np
+import pytest
+
+from mapping import Belief, Grid, update
 from planning.alphazero.features import FeatureEncoder, budget_channel
-from planning.problem import PlanningProblem, PlanningState
+from planning.problem import PlanningProblem, PlanningState, preset
 
 
 def _mid_mission(problem: PlanningProblem) -> PlanningState:
@@ -73,3 +76,42 @@ def test_encoding_never_writes_into_the_state(ablation: PlanningProblem) -> None
         FeatureEncoder(ablation, encoding).encode_state(state)  # type: ignore[arg-type]
     np.testing.assert_array_equal(state.belief.cov, cov)
     assert isinstance(state.belief, Belief) and not state.belief.cov.flags.writeable
+
+
+def test_a_window_is_the_whole_map_planes_cut_around_the_vehicle() -> None:
+    problem = PlanningProblem(replace(preset("benchmark"), grid=Grid(24, 20, 2.5)))
+    whole = FeatureEncoder(problem, "spatial")
+    window = FeatureEncoder(problem, "spatial", (11, 11))
+    assert window.shape == (19, 11, 11) and whole.shape == (19, 24, 20)
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(0, 1, problem.grid.n_cells)
+    # Corners, edges and the middle, at both altitudes, and the off-lattice start.
+    for a in (0, 19, 23 * 20, 24 * 20 - 1, 5 * 20 + 9, 480 + 12 * 20 + 10, 480 + 23 * 20 + 2, None):
+        state = problem.initial_state()
+        if a is not None:
+            model = problem.action_model(a)
+            state = state.advanced(update(state.belief, model, model.simulate(truth, rng)),
+                                   problem.lattice.position(a), 4.0)
+        r0, c0 = window.window_origin(np.asarray(state.position_m))
+        assert 0 <= r0 <= 24 - 11 and 0 <= c0 <= 20 - 11
+        full = whole.encode_state(state)
+        np.testing.assert_array_equal(window.encode_state(state), full[:, r0:r0 + 11, c0:c0 + 11])
+        # Every valid action lies in the window, and its logit index points at its own cell and level there.
+        actions = problem.valid_actions(state)
+        index = window.logit_index(np.asarray(state.position_m), actions)
+        level, cell = np.divmod(actions, problem.grid.n_cells)
+        row, col = np.divmod(cell, problem.grid.cols)
+        np.testing.assert_array_equal(index, level * 121 + (row - r0) * 11 + (col - c0))
+        valid_planes = window.encode_state(state)[5:7].ravel()
+        assert valid_planes[index].all() and valid_planes.sum() == len(actions)
+
+
+def test_a_window_too_small_for_a_move_or_larger_than_the_map(ablation: PlanningProblem) -> None:
+    with pytest.raises(ValueError, match="needs at least 7 cells a side"):  # 11 m on 4 m cells: 3 to each side
+        FeatureEncoder(ablation, "spatial", (5, 5))
+    big = FeatureEncoder(ablation, "spatial", (40, 40))
+    assert big.whole_map and big.shape == (19, 10, 10)
+    state = _mid_mission(ablation)
+    np.testing.assert_array_equal(big.encode_state(state), FeatureEncoder(ablation, "spatial").encode_state(state))
+    with pytest.raises(ValueError, match="'spatial' encoding"):
+        FeatureEncoder(ablation, "covariance", (9, 9))

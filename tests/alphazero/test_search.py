@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from mapping import predict_covariance
 from planning.alphazero.features import FeatureEncoder
 from planning.alphazero.inference import make_evaluator
 from planning.alphazero.model import Model
@@ -20,12 +21,13 @@ from planning.alphazero.search import (
     puct_scores,
     step_reward,
 )
+from planning.prediction import PredictedCovariance
 from planning.problem import PlanningProblem, PlanningState
 
 
 def _hand_node(prior: list[float], visits: list[float], q: list[float], value: float) -> Node:
     k = len(prior)
-    node = Node(np.eye(2), np.zeros(3), 100.0, 0, None, np.arange(k), np.ones(k))
+    node = Node(PredictedCovariance(np.eye(2)), np.zeros(3), 100.0, 0, (), np.arange(k), np.ones(k))
     node.prior = np.array(prior)
     node.child_n = np.array(visits, dtype=float)
     node.child_w = np.array(q) * node.child_n
@@ -154,7 +156,8 @@ def test_every_edge_in_the_tree_is_a_valid_action(ablation: PlanningProblem, tin
             cost_s = float(ablation.cost_s(node.position_m, positions[node.actions[k]]))
             assert cost_s <= node.budget_s + 1e-9  # seconds compared with seconds
             assert child.budget_s == pytest.approx(node.budget_s - cost_s)
-            assert child.depth == node.depth + 1 and child.parent is node
+            assert child.depth == node.depth + 1
+            assert child.history[0].position_m is node.position_m  # the history is the path it came by
     if budget_s < 10:
         assert any(n.terminal for n in nodes), "a 9 s budget must run out inside the tree"
 
@@ -175,7 +178,10 @@ def test_only_the_covariance_evolves_and_rewards_are_roi_trace_reductions(ablati
         assert root.child_r[k] == pytest.approx(gain / ablation.config.gp.variance, rel=1e-9)
         assert step_reward(ablation, "ratio", gain, float(root.costs_s[k])) == pytest.approx(
             gain / (float(root.costs_s[k]) + ablation.config.reward_cost_offset_s))
-        assert not child.cov.flags.writeable
+        # The child holds the root's covariance plus one low-rank factor, not a copy: P₀ − FᵀF.
+        assert child.cov.base is state.belief.cov and child.cov.n_predicted == ablation.action_model(a).n_measurements
+        np.testing.assert_allclose(child.cov.dense(), predict_covariance(state.belief.cov, ablation.action_model(a)),
+                                   atol=1e-12)
     assert not state.belief.cov.flags.writeable
 
 
