@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -39,6 +39,17 @@ from planning.problem import PlanningProblem, Position
 
 Clock = Callable[[], float]
 """Returns seconds; only differences are used (``time.perf_counter`` in the CLI)."""
+
+
+class PeakMemory(Protocol):
+    """The process's peak resident memory, restartable (the CLI's: Linux ``VmHWM``, reset through
+    ``/proc/self/clear_refs``); injected like the clock, so this module does no I/O."""
+
+    def reset(self) -> None:
+        """Start a new peak at the current resident size."""
+
+    def peak_mb(self) -> float | None:
+        """Peak resident MB since the last :meth:`reset` (``None``: not measurable here)."""
 
 READOUTS: dict[str, float] = {"33": 1.0 / 3.0, "67": 2.0 / 3.0, "100": 1.0}
 """Read-out keys and their fractions of the budget."""
@@ -95,6 +106,9 @@ class Mission:
     """Wall-clock of every call to the planner, the final one (which ended the mission) included."""
     end_reason: str
     """``"plan empty"``, ``"budget"`` (first waypoint no longer affordable after planning) or ``"limit"``."""
+    peak_rss_mb: float | None = None
+    """Peak resident memory of the whole process during this mission (:class:`PeakMemory`), MB; ``None``
+    when not measured."""
 
     @property
     def waypoints(self) -> int:
@@ -223,6 +237,8 @@ class Comparison:
                                                        for m in missions])) if missions else None
             entry["end_reasons"] = {r: sum(m.end_reason == r for m in missions)
                                     for r in sorted({m.end_reason for m in missions})}
+            peaks = [m.peak_rss_mb for m in missions if m.peak_rss_mb is not None]
+            entry["peak_rss_mb"] = max(peaks) if peaks else None
             out[name] = entry
         return out
 
@@ -240,13 +256,20 @@ def _mean_std(values: FloatArray) -> dict[str, float | None]:
 
 def compare(problem: PlanningProblem, planners: Sequence[Planner], seed: int, count: int,
             settings: EvaluationSettings, clock: Clock, field_values: FloatArray | None = None,
-            progress: Callable[[Mission], None] | None = None) -> Comparison:
-    """Fly every planner on every repetition (interleaved, so load changes hit all planners alike)."""
+            progress: Callable[[Mission], None] | None = None, memory: PeakMemory | None = None) -> Comparison:
+    """Fly every planner on every repetition (interleaved, so load changes hit all planners alike).
+
+    ``memory``: the peak is restarted before each mission and read after it (``Mission.peak_rss_mb``); it is
+    the whole process's, so it includes what every planner holds (models, caches) besides the one flying."""
     result = Comparison(problem, settings, tuple(p.name for p in planners))
     for rep in repetitions(problem, seed, count, settings, field_values):
         result.fields.append(rep.truth)
         for planner in planners:
+            if memory is not None:
+                memory.reset()
             mission = run_mission(problem, planner, rep, settings, clock)
+            if memory is not None:
+                mission = replace(mission, peak_rss_mb=memory.peak_mb())
             result.missions.append(mission)
             if progress is not None:
                 progress(mission)

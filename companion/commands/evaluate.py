@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
             bar.update(1)
 
         comparison = compare(problem, planners, args.seed, args.repetitions, settings, time.perf_counter,
-                             field_values, progress)
+                             field_values, progress, ProcessPeakMemory.if_available())
 
     summary = {
         "planners": comparison.summary(),
@@ -164,6 +164,34 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+class ProcessPeakMemory:
+    """This process's peak resident memory, Linux only: ``VmHWM`` of ``/proc/self/status``, restarted by
+    writing 5 to ``/proc/self/clear_refs`` (:class:`planning.evaluation.PeakMemory`)."""
+
+    @classmethod
+    def if_available(cls) -> ProcessPeakMemory | None:
+        probe = cls()
+        try:
+            probe.reset()
+        except OSError:
+            return None
+        return probe if probe.peak_mb() is not None else None
+
+    def reset(self) -> None:
+        with open("/proc/self/clear_refs", "w", encoding="ascii") as f:
+            f.write("5")
+
+    def peak_mb(self) -> float | None:
+        try:
+            with open("/proc/self/status", encoding="ascii") as f:
+                for line in f:
+                    if line.startswith("VmHWM:"):
+                        return int(line.split()[1]) / 1024.0
+        except OSError:
+            return None
+        return None
+
+
 def _json_safe(value: Any) -> Any:
     """Settings may hold ``inf`` (e.g. an unlimited radius); JSON has no infinity, so it is written as text."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -179,9 +207,11 @@ def _print_table(planners: dict[str, Any]) -> None:
     def cell(entry: dict[str, Any]) -> str:
         return f"{entry['mean']:.3g} ± {entry['std']:.2g}"
 
-    head = f"{'planner':<10} {'ROI Tr 33%':>14} {'67%':>14} {'100%':>14} {'RMSE 100%':>16} {'p50 ms':>9} {'wp':>6}"
+    head = (f"{'planner':<10} {'ROI Tr 33%':>14} {'67%':>14} {'100%':>14} {'RMSE 100%':>16} {'p50 ms':>9} "
+            f"{'wp':>6} {'peak MB':>8}")
     print(head)
     for name, e in planners.items():
+        peak = f"{e['peak_rss_mb']:>8.0f}" if e.get("peak_rss_mb") is not None else f"{'-':>8}"
         print(f"{name:<10} {cell(e['roi_trace']['33']):>14} {cell(e['roi_trace']['67']):>14} "
               f"{cell(e['roi_trace']['100']):>14} {cell(e['roi_rmse']['100']):>16} "
-              f"{e['replan_ms_p50']:>9.3g} {e['waypoints']:>6.1f}")
+              f"{e['replan_ms_p50']:>9.3g} {e['waypoints']:>6.1f} {peak}")

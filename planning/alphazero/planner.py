@@ -15,11 +15,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from planning.alphazero.features import FeatureEncoder
+from planning.alphazero.features import FeatureEncoder, reach_cells
 from planning.alphazero.inference import Engine, Evaluator, make_evaluator, resolve_engine
 from planning.alphazero.onnxmodel import ModelInfo, read_sidecar, sidecar_path
 from planning.alphazero.search import RootRule, SearchConfig, TreeSearch, principal_variation
-from planning.alphazero.spec import DEFAULT_MODEL, Encoding
+from planning.alphazero.spec import DEFAULT_MODEL
 from planning.config import ConfigError, check_fields, setting
 from planning.problem import Plan, PlanningProblem, PlanningState
 
@@ -51,11 +51,19 @@ def _mtime_ns(path: Path) -> int:
     return path.stat().st_mtime_ns if path.is_file() else 0
 
 
-def _encoder(problem: PlanningProblem, encoding: Encoding, window: int) -> FeatureEncoder:
-    if window and encoding != "spatial":
-        raise ConfigError("planner.alphazero.window", f"needs a 'spatial' model, this one is '{encoding}'; use 0")
+def _encoder(problem: PlanningProblem, model: Model | ModelInfo, window: int) -> FeatureEncoder:
+    """The network's input encoder with the window of the ``window`` setting (see ``Config.window``)."""
+    encoding = model.config.architecture.encoding
+    if encoding != "spatial":
+        if window:
+            raise ConfigError("planner.alphazero.window", f"needs a 'spatial' model, this one is '{encoding}'; "
+                                                          "use 0")
+        return FeatureEncoder(problem, encoding)
+    if window == 0:  # the map the model was trained on, at least what one move can reach
+        side = 2 * reach_cells(problem) + 1
+        return FeatureEncoder(problem, encoding, (max(model.geometry.rows, side), max(model.geometry.cols, side)))
     try:
-        return FeatureEncoder(problem, encoding, (window, window) if window else None)
+        return FeatureEncoder(problem, encoding, (window, window))
     except ValueError as exc:
         raise ConfigError("planner.alphazero.window", f"is {window} cells: {str(exc).split('; ', 1)[1]}") from None
 
@@ -92,7 +100,9 @@ class AlphaZeroPlanner:
         """``c_scale`` of the Gumbel root's ``σ(q̂)`` (``root: gumbel``)."""
         window: int = setting(0, ge=0)
         """Cells a side of the map window the network sees around each node (``spatial`` models; see
-        :class:`~planning.alphazero.features.FeatureEncoder`); 0 = the whole map."""
+        :class:`~planning.alphazero.features.FeatureEncoder`). 0: the map size the model was trained on
+        (15 × 15 for the shipped model), so on a larger map every evaluation costs what it cost in training and
+        sees what training showed it; a window at least the map's size (e.g. 100000) is the whole map."""
         engine: Engine = "auto"
         """Network runtime: ``auto`` (ONNX Runtime when installed, else torch), ``torch``, ``torchscript``,
         ``onnx``."""
@@ -109,7 +119,7 @@ class AlphaZeroPlanner:
         exported = _cached_graph(str(path), mtime, _mtime_ns(sidecar_path(path))) if engine == "onnx" else None
         model: Model | ModelInfo = exported[0] if exported else _cached_model(str(path), mtime)
         model.check_fits(problem, source=f"model file {path}")
-        encoder = _encoder(problem, model.config.architecture.encoding, config.window)
+        encoder = _encoder(problem, model, config.window)
         evaluator = exported[1] if exported else _cached_evaluator(str(path), mtime, encoder.shape, engine)
         self.model = model
         self.torch_free = exported is not None

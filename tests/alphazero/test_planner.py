@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,8 +12,10 @@ import pytest
 from planning.alphazero.model import ModelMismatch, new_model, save_model
 from planning.alphazero.network import Architecture
 from planning.config import ConfigError
+from planning.evaluation import EvaluationSettings, repetitions, run_mission
 from planning.planner import make_planner
-from planning.problem import PlanningProblem
+from mapping import Grid
+from planning.problem import PlanningProblem, preset
 from tests.planning.contract import check_mission_within_budget, check_planner_contract
 
 
@@ -75,3 +79,21 @@ def test_the_planner_searches_with_the_reward_its_model_was_trained_on(ablation:
                                                     reward=reward), seed=0), path)  # type: ignore[arg-type]
         planner = make_planner("alphazero", ablation, {"model": str(path), "simulations": 2})
         assert planner.search.reward == reward  # type: ignore[attr-defined]
+
+
+def test_on_a_larger_map_the_network_sees_the_window_it_was_trained_on(tiny_model_file: Path) -> None:
+    big = PlanningProblem(replace(preset("ablation"), grid=Grid(25, 25, 4.0), budget_s=400.0))
+    planner = make_planner("alphazero", big, {"model": str(tiny_model_file), "simulations": 8})
+    assert planner.search.encoder.shape == (19, 10, 10)  # type: ignore[attr-defined]  # the tiny model's 10×10
+    whole = make_planner("alphazero", big, {"model": str(tiny_model_file), "simulations": 8, "window": 100000})
+    assert whole.search.encoder.shape == (19, 25, 25)  # type: ignore[attr-defined]
+    settings = EvaluationSettings(charge_planning_time=False)
+    mission = run_mission(big, planner, next(repetitions(big, 1, 1, settings)), settings, time.perf_counter)
+    assert mission.waypoints > 20 and sum(s.cost_s for s in mission.steps) <= 400.0  # run_mission checks the lattice
+    with pytest.raises(ConfigError, match=r"planner\.alphazero\.window is 5 cells: .*at least 7 cells a side"):
+        make_planner("alphazero", big, {"model": str(tiny_model_file), "window": 5})
+
+
+def test_the_gumbel_root_passes_the_planner_contract(tiny_model_file: Path) -> None:
+    check_planner_contract("alphazero", {"model": str(tiny_model_file), "simulations": 6, "root": "gumbel",
+                                         "gumbel_considered": 4})

@@ -198,3 +198,26 @@ def test_every_simulation_adds_one_root_visit(ablation: PlanningProblem, tiny_mo
             if child is not None and not child.terminal and child.depth < search.config.max_depth:
                 assert node.child_n[k] == child.child_n.sum() + 1
     assert 0 <= best_slot(root) < len(root.actions)
+
+
+def test_nodes_hold_low_rank_factors_and_a_finished_tree_is_freed_without_the_collector(
+        ablation: PlanningProblem, tiny_model: Model) -> None:
+    import gc
+    import weakref
+
+    search = _search(ablation, tiny_model, SearchConfig(simulations=30, batch_size=4))
+    state = ablation.initial_state()
+    root = search.root(state)
+    search.run(root, np.random.default_rng(0))
+    nodes = _walk(root)
+    largest = max(ablation.action_model(a).n_measurements for a in range(ablation.lattice.size))
+    for node in nodes:  # P₀ shared, F grows by one image's rows per level: nothing N×N per node
+        assert node.cov.base is state.belief.cov
+        assert node.cov.n_predicted <= node.depth * largest
+    refs = [weakref.ref(n) for n in nodes]
+    gc.disable()
+    try:
+        del root, nodes, node
+        assert all(r() is None for r in refs)  # no reference cycle (children do not point back at parents)
+    finally:
+        gc.enable()

@@ -101,3 +101,45 @@ def test_summary_schema_and_values(problem: PlanningProblem) -> None:
     header, rows = runs_table(comparison)
     assert len(rows) == sum(m.waypoints + 1 for m in comparison.missions)
     assert header[:3] == ["planner", "repetition", "measurement"]
+
+
+def test_peak_memory_is_restarted_before_and_read_after_every_mission(problem: PlanningProblem) -> None:
+    class Probe:
+        def __init__(self) -> None:
+            self.calls: list[str] = []
+
+        def reset(self) -> None:
+            self.calls.append("reset")
+
+        def peak_mb(self) -> float:
+            self.calls.append("read")
+            return 100.0 + len(self.calls)
+
+    probe = Probe()
+    comparison = compare(problem, [make_planner(n, problem) for n in ("random", "lawnmower")], 4, 2,
+                         EvaluationSettings(), _fake_clock(0.002), memory=probe)
+    assert probe.calls == ["reset", "read"] * 4
+    assert [m.peak_rss_mb for m in comparison.missions] == [102.0, 104.0, 106.0, 108.0]
+    summary = comparison.summary()
+    assert summary["random"]["peak_rss_mb"] == 106.0 and summary["lawnmower"]["peak_rss_mb"] == 108.0
+    unmeasured = compare(problem, [make_planner("random", problem)], 4, 1, EvaluationSettings(), _fake_clock(0.002))
+    assert unmeasured.summary()["random"]["peak_rss_mb"] is None
+
+
+def test_the_cli_probe_reads_and_restarts_this_process_peak() -> None:
+    import sys
+
+    from companion.commands.evaluate import ProcessPeakMemory
+
+    probe = ProcessPeakMemory.if_available()
+    if probe is None:
+        assert not sys.platform.startswith("linux"), "Linux has VmHWM and /proc/self/clear_refs"
+        pytest.skip("no restartable peak RSS on this platform")
+    probe.reset()
+    before = probe.peak_mb()
+    block = np.ones(40_000_000 // 8)  # 40 MB touched
+    grown = probe.peak_mb()
+    del block
+    probe.reset()
+    assert before is not None and grown is not None and grown >= before + 35.0
+    assert probe.peak_mb() < grown - 30.0  # type: ignore[operator]
