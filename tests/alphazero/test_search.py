@@ -214,7 +214,7 @@ def test_nodes_hold_low_rank_factors_and_a_finished_tree_is_freed_without_the_co
     for node in nodes:  # P₀ shared, F grows by one image's rows per level: nothing N×N per node
         assert node.cov.base is state.belief.cov
         assert node.cov.n_predicted <= node.depth * largest
-    refs = [weakref.ref(n) for n in nodes]
+    refs = [weakref.ref(n.cov.factor) for n in nodes]  # (nodes have __slots__ and no weak references)
     gc.disable()
     try:
         del root, nodes, node
