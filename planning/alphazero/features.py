@@ -1,14 +1,16 @@
 """Network inputs: a search node (or a planning state) as image planes (paper §IV-E, DESIGN §5).
 
 A :class:`Snapshot` is what one step contributes: covariance ``P [N, N]`` (as a
-:class:`~planning.prediction.PredictedCovariance`, ``P₀ − FᵀF``: inside the tree only low-rank factors are
-added, and the spatial planes read only ``diag P``), position ``[3]`` m, remaining budget ``b`` s. The encoder sees the current snapshot and the :data:`~planning.problem.HISTORY_DEPTH` previous ones
-(newest first; a missing one repeats the oldest present, so a mission's first step shows "no change"), the
-belief mean ``μ`` and the planning ROI (fixed from the root's belief for a whole search: only the covariance
-evolves inside the tree), and the valid-action mask ``[A]``. ``L`` altitude levels, ``N = rows · cols`` cells,
-``B`` the mission budget, ``σ²`` the configured prior variance, ``c(p, a)`` the cost of measuring at ``a`` next.
+:class:`~planning.prediction.PredictedCovariance`, ``P₀ − FᵀF``: inside the tree only low-rank factors are added,
+and the spatial planes read only ``diag P``), position ``[3]`` m, remaining budget ``b`` s. The encoder sees the
+current snapshot and the :data:`~planning.problem.HISTORY_DEPTH` previous ones (newest first; a missing one
+repeats the oldest present, so a mission's first step shows "no change"), the belief mean ``μ`` and the planning
+ROI (fixed from the root's belief for a whole search: only the covariance evolves inside the tree), and the
+valid-action mask ``[A]``. ``L`` altitude levels, ``N = rows · cols`` cells, ``B`` the mission budget, ``σ²`` the
+configured prior variance, ``c(p, a)`` the cost of measuring at ``a`` next.
 
-``spatial`` — ``[7 + 2L + 4·2, rows, cols]`` (19 planes for two levels); any map size:
+``spatial`` — ``[7 + 2L + 4·2, rows, cols]`` (19 planes for two levels); any map size, or an ``h × w`` window of
+it around the current position (``FeatureEncoder(window=...)``: the same planes, cut):
 
 ====================  ==============================================================================
 planes                content

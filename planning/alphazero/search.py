@@ -56,7 +56,6 @@ from planning.config import check_fields, setting
 from planning.prediction import PredictedCovariance
 from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
 
-
 RootRule = Literal["puct", "gumbel"]
 
 

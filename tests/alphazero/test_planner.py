@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mapping import Grid
 from planning.alphazero.model import ModelMismatch, new_model, save_model
 from planning.alphazero.network import Architecture
 from planning.config import ConfigError
 from planning.evaluation import EvaluationSettings, repetitions, run_mission
 from planning.planner import make_planner
-from mapping import Grid
 from planning.problem import PlanningProblem, preset
 from tests.planning.contract import check_mission_within_budget, check_planner_contract
 
