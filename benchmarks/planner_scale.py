@@ -14,7 +14,10 @@ reports:
 ``--ref REV`` runs the same measurements on git revision ``REV`` (the "before") in a temporary worktree,
 interleaved with this tree's, and prints both side by side.
 
-Run: ``python benchmarks/planner_scale.py [--ref REV] [--missions N] [--maps 15,40] [--json FILE]``.
+``--profile`` also prints, per run, the ``tracemalloc`` peak of one ``plan()`` on a mid-mission state and the
+``cProfile`` top functions of 8 ``plan()`` calls (wall-clock based: on a shared machine, read the ratios).
+
+Run: ``python benchmarks/planner_scale.py [--ref REV] [--missions N] [--maps 15,40] [--json FILE] [--profile]``.
 """
 
 from __future__ import annotations
@@ -64,6 +67,33 @@ settings = EvaluationSettings()
 missions = [run_mission(problem, Timed(), rep, settings, time.perf_counter)
             for rep in repetitions(problem, 1, args["missions"], settings)]
 wall = np.array([t for m in missions for t in m.planning_s]) * 1e3
+if args["profile"]:  # where one replanning step's memory and time go, on states of the first mission
+    import cProfile, io, pstats, tracemalloc
+    from mapping import update
+    rng, truth = np.random.default_rng(0), next(repetitions(problem, 1, 1, settings)).truth.ravel()
+    state, states = problem.initial_state(), []
+    for _ in range(8):
+        target = inner.plan(state, rng).waypoints_m[0]
+        model = problem.measurement_model(target)
+        state = state.advanced(update(state.belief, model, model.simulate(truth, rng)), target,
+                               float(problem.cost_s(state.position_m, np.asarray(target))))
+        states.append(state)
+    tracemalloc.start()
+    inner.plan(states[-1], rng)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    profile = cProfile.Profile()
+    profile.enable()
+    for s in states:
+        inner.plan(s, rng)
+    profile.disable()
+    text = io.StringIO()
+    pstats.Stats(profile, stream=text).sort_stats("tottime").print_stats(8)
+    lines = [l for l in text.getvalue().splitlines() if l.strip()]
+    start = next(i for i, l in enumerate(lines) if l.lstrip().startswith("ncalls"))
+    print(f"tracemalloc peak of one plan(): {peak / 1e6:.1f} MB; cProfile of {len(states)} plan() calls:",
+          file=sys.stderr)
+    print("\n".join(lines[start:]), file=sys.stderr)
 print(json.dumps({"p50_ms": float(np.percentile(wall, 50)), "p90_ms": float(np.percentile(wall, 90)),
                   "cpu_p50_ms": float(np.percentile(np.array(cpu) * 1e3, 50)),
                   "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -72,14 +102,17 @@ print(json.dumps({"p50_ms": float(np.percentile(wall, 50)), "p90_ms": float(np.p
 """
 
 
-def measure(tree: Path, cells: int, planner: str, missions: int) -> dict[str, float]:
+def measure(tree: Path, cells: int, planner: str, missions: int, profile: bool) -> dict[str, float]:
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
            "MKL_NUM_THREADS": "1"}
-    payload = json.dumps({"cells": cells, "budget_s": MAPS[cells], "planner": planner, "missions": missions})
+    payload = json.dumps({"cells": cells, "budget_s": MAPS[cells], "planner": planner, "missions": missions,
+                          "profile": profile})
     done = subprocess.run([sys.executable, "-c", CHILD, payload], env=env, cwd=tree, capture_output=True, text=True,
                           check=False)
     if done.returncode != 0:
         raise SystemExit(f"planner_scale: {planner} at {cells}×{cells} in {tree} failed:\n{done.stderr[-2000:]}")
+    if profile:
+        print(f"--- {planner} {cells}×{cells}, {tree}:\n{done.stderr}", flush=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -97,6 +130,8 @@ def main() -> None:
     parser.add_argument("--missions", type=int, default=2, help="missions per map and planner (default 2)")
     parser.add_argument("--maps", default="15,40", help="cells a side, comma-separated: 15 and/or 40")
     parser.add_argument("--json", help="also write the rows as JSON to this file")
+    parser.add_argument("--profile", action="store_true",
+                        help="also print each run's tracemalloc peak of one plan() and a cProfile of 8 plan() calls")
     args = parser.parse_args()
     maps = [int(m) for m in args.maps.split(",")]
     bad = [m for m in maps if m not in MAPS]
@@ -112,11 +147,12 @@ def main() -> None:
             trees.insert(0, ("ref", ref_tree))
         try:
             rows = []
+            labels = {label: f"{label} {_revision(tree)}" for label, tree in trees}
             for cells in maps:
                 for planner in PLANNERS:
                     for label, tree in trees:
-                        r = measure(tree, cells, planner, args.missions)
-                        rows.append({"code": f"{label} {_revision(tree)}", "map": f"{cells}×{cells}/{MAPS[cells]:g}s",
+                        r = measure(tree, cells, planner, args.missions, args.profile)
+                        rows.append({"code": labels[label], "map": f"{cells}×{cells}/{MAPS[cells]:g}s",
                                      "planner": planner, **{k: round(v, 1) for k, v in r.items()}})
                         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
         finally:
