@@ -1,9 +1,14 @@
-"""PUCT tree search guided by the policy-value network (paper §IV-D, eq. 7; DESIGN §5).
+"""PUCT tree search guided by the policy-value network (paper §IV-D, eq. 7; DESIGN §5), with a PUCT or Gumbel root.
 
 A node is a state reached inside the tree: its covariance ``P`` (the only part of the belief that evolves:
-a predicted measurement changes ``P`` but not the mean), position, remaining budget and parent pointer. Its
-children are explicit :class:`Node` objects, one slot per valid action; per-action statistics live in small
-arrays on the parent (``child_n``, ``child_w``, ``child_r``). The planning ROI is fixed from the root's belief.
+a predicted measurement changes ``P`` but not the mean), position, remaining budget and the snapshots of the
+path it was reached by (its input history). ``P`` is held in low-rank form, ``P = P₀ − FᵀF`` with ``P₀`` the
+root's covariance and ``F`` the stacked whitened gains of the images along the path
+(:class:`~planning.prediction.PredictedCovariance`): a node costs ``O(depth · m · N)`` memory, not ``N²``
+(20 MB at 40 × 40 cells), and nodes point only down, so a finished tree is freed at once, without waiting
+for the cycle collector. Its children are explicit :class:`Node` objects, one slot per valid action;
+per-action statistics live in small arrays on the parent (``child_n``, ``child_w``, ``child_r``). The planning
+ROI is fixed from the root's belief.
 
 Selection at a node with visits ``N(s) = Σ_a N(s, a)``::
 
@@ -32,6 +37,10 @@ Training only (``SearchConfig.training``): Dirichlet noise on the root prior, ``
 ``η ~ Dir(δ)`` (eq. 9); forced playouts at the root, ``n_forced(a) = √(k P_a N(s))`` for actions that already
 have a visit (Wu 2019); and the pruned policy target (:func:`pruned_visits`). At mission time none of them
 run, whatever the other settings say.
+
+Root rule (``SearchConfig.root``): ``puct`` selects at the root by eq. 7 like everywhere else; ``gumbel``
+schedules the root's actions by Gumbel-top-k and sequential halving and plays the best finalist
+(:mod:`planning.alphazero.gumbel`), with PUCT below the root.
 
 Batched leaf evaluation: up to ``batch_size`` leaves are selected one after another with a *virtual loss* (each
 edge on a pending path counts one extra visit that returned 0, so the next selection prefers other paths), then

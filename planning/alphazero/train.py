@@ -33,7 +33,7 @@ import torch
 from numpy.typing import NDArray
 
 from planning.alphazero.network import Architecture, PolicyValueNet, masked_log_softmax
-from planning.alphazero.search import SearchConfig
+from planning.alphazero.search import RootRule, SearchConfig
 from planning.alphazero.selfplay import EpisodeConfig
 from planning.config import check_fields, setting
 
@@ -67,6 +67,9 @@ class TrainConfig:
     forced_playouts: bool = True
     """Forced playouts and policy-target pruning at the root."""
     forced_k: float = setting(2.0, gt=0.0)
+    root: RootRule = "puct"
+    """Self-play root: ``gumbel`` trains on the improved policy and plays the search's Gumbel pick (no
+    Dirichlet noise, forced playouts or τ then); see :mod:`planning.alphazero.gumbel`."""
     window_start: int = setting(1, ge=1)
     window_step: int = setting(2, ge=1)
     window_max: int = setting(10, ge=1)
@@ -115,7 +118,7 @@ def search_config(config: TrainConfig, iteration: int) -> SearchConfig:
     return SearchConfig(simulations=config.simulations, batch_size=config.leaf_batch, c1=c1_at(config, iteration),
                         c2=config.c2, max_depth=config.max_depth, training=True,
                         dirichlet_epsilon=config.dirichlet_epsilon, dirichlet_alpha=delta_at(config, iteration),
-                        forced_playouts=config.forced_playouts, forced_k=config.forced_k)
+                        forced_playouts=config.forced_playouts, forced_k=config.forced_k, root=config.root)
 
 
 @dataclass(frozen=True)

@@ -101,3 +101,17 @@ def test_in_training_the_gumbel_noise_picks_the_considered_actions(ablation: Pla
         considered.append(frozenset(np.flatnonzero(result.visits > 0)))
         np.testing.assert_allclose(result.prior.sum(), 1.0)  # no Dirichlet mixing with the Gumbel root
     assert len(set(considered)) > 1
+
+
+def test_gumbel_self_play_trains_on_the_improved_policy(ablation: PlanningProblem, tiny_model: Model) -> None:
+    from planning.alphazero.selfplay import EpisodeConfig, play_episode
+    from planning.alphazero.train import TrainConfig, search_config
+
+    config = search_config(TrainConfig(root="gumbel", simulations=8), 0)
+    assert config.root == "gumbel" and config.training
+    search = _search(ablation, tiny_model, **{k: getattr(config, k) for k in ("simulations", "training")})
+    episode = play_episode(ablation, search, EpisodeConfig(max_steps=4), np.random.default_rng(0))
+    assert len(episode.actions) == 4
+    for policy, valid in zip(episode.policy, episode.valid, strict=True):
+        np.testing.assert_allclose(policy.sum(), 1.0, rtol=1e-5)
+        assert np.all(policy[valid] > 0) and np.all(policy[~valid] == 0)  # softmax over every valid action
