@@ -35,8 +35,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -49,6 +49,17 @@ from planning.problem import PlanningProblem, Position
 
 Clock = Callable[[], float]
 """Returns seconds; only differences are used (``time.perf_counter`` in the CLI)."""
+
+
+class PeakMemory(Protocol):
+    """The process's peak resident memory, restartable (the CLI's: Linux ``VmHWM``, reset through
+    ``/proc/self/clear_refs``); injected like the clock, so this module does no I/O."""
+
+    def reset(self) -> None:
+        """Start a new peak at the current resident size."""
+
+    def peak_mb(self) -> float | None:
+        """Peak resident MB since the last :meth:`reset` (``None``: not measurable here)."""
 
 READOUTS: dict[str, float] = {"33": 1.0 / 3.0, "67": 2.0 / 3.0, "100": 1.0}
 """Read-out keys and their fractions of the budget."""
@@ -107,6 +118,9 @@ class Mission:
     """``"plan empty"``, ``"budget"`` (first waypoint no longer affordable after planning) or ``"limit"``."""
     refits: tuple[Refit, ...] = ()
     """The prior refits of the mission (``problem.gp.fit``), in order."""
+    peak_rss_mb: float | None = None
+    """Peak resident memory of the whole process during this mission (:class:`PeakMemory`), MB; ``None``
+    when not measured."""
 
     @property
     def waypoints(self) -> int:
@@ -268,6 +282,8 @@ class Comparison:
                                     for r in sorted({m.end_reason for m in missions})}
             if any(m.refits for m in missions):
                 entry["refits"] = _refit_summary(missions)
+            peaks = [m.peak_rss_mb for m in missions if m.peak_rss_mb is not None]
+            entry["peak_rss_mb"] = max(peaks) if peaks else None
             out[name] = entry
         return out
 
@@ -296,13 +312,29 @@ def _mean_std(values: FloatArray) -> dict[str, float | None]:
 
 def compare(problem: PlanningProblem, planners: Sequence[Planner], seed: int, count: int,
             settings: EvaluationSettings, clock: Clock, field_values: FloatArray | None = None,
-            progress: Callable[[Mission], None] | None = None, executor: Executor | None = None) -> Comparison:
+            progress: Callable[[Mission], None] | None = None, executor: Executor | None = None,
+            memory: PeakMemory | None = None) -> Comparison:
     """Fly every planner on every repetition (interleaved, so load changes hit all planners alike); with an
-    ``executor``, in its workers (:func:`fly_all`)."""
+    ``executor``, in its workers (:func:`fly_all`).
+
+    ``memory`` (here only, not with an executor): the peak is restarted before each mission and read after it
+    (``Mission.peak_rss_mb``); it is the whole process's, so it includes what every planner holds (models,
+    caches) besides the one flying."""
     result = Comparison(problem, settings, tuple(p.name for p in planners))
     reps = list(repetitions(problem, seed, count, settings, field_values))
     result.fields.extend(rep.truth for rep in reps)
-    for mission in fly_all(problem, planners, reps, settings, clock, executor):
+    if executor is not None:
+        missions: Iterator[Mission] = fly_all(problem, planners, reps, settings, clock, executor)
+    else:
+        def measured() -> Iterator[Mission]:
+            for rep in reps:
+                for planner in planners:
+                    if memory is not None:
+                        memory.reset()
+                    mission = run_mission(problem, planner, rep, settings, clock)
+                    yield mission if memory is None else replace(mission, peak_rss_mb=memory.peak_mb())
+        missions = measured()
+    for mission in missions:
         result.missions.append(mission)
         if progress is not None:
             progress(mission)

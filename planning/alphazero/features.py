@@ -1,13 +1,16 @@
 """Network inputs: a search node (or a planning state) as image planes (paper §IV-E, DESIGN §5).
 
-A :class:`Snapshot` is what one step contributes: covariance ``P [N, N]``, position ``[3]`` m, remaining budget
-``b`` s. The encoder sees the current snapshot and the :data:`~planning.problem.HISTORY_DEPTH` previous ones
-(newest first; a missing one repeats the oldest present, so a mission's first step shows "no change"), the
-belief mean ``μ`` and the planning ROI (fixed from the root's belief for a whole search: only the covariance
-evolves inside the tree), and the valid-action mask ``[A]``. ``L`` altitude levels, ``N = rows · cols`` cells,
-``B`` the mission budget, ``σ²`` the configured prior variance, ``c(p, a)`` the cost of measuring at ``a`` next.
+A :class:`Snapshot` is what one step contributes: covariance ``P [N, N]`` (as a
+:class:`~planning.prediction.PredictedCovariance`, ``P₀ − FᵀF``: inside the tree only low-rank factors are added,
+and the spatial planes read only ``diag P``), position ``[3]`` m, remaining budget ``b`` s. The encoder sees the
+current snapshot and the :data:`~planning.problem.HISTORY_DEPTH` previous ones (newest first; a missing one
+repeats the oldest present, so a mission's first step shows "no change"), the belief mean ``μ`` and the planning
+ROI (fixed from the root's belief for a whole search: only the covariance evolves inside the tree), and the
+valid-action mask ``[A]``. ``L`` altitude levels, ``N = rows · cols`` cells, ``B`` the mission budget, ``σ²`` the
+configured prior variance, ``c(p, a)`` the cost of measuring at ``a`` next.
 
-``spatial`` — ``[7 + 2L + 4·2, rows, cols]`` (19 planes for two levels); any map size:
+``spatial`` — ``[7 + 2L + 4·2, rows, cols]`` (19 planes for two levels); any map size, or an ``h × w`` window of
+it around the current position (``FeatureEncoder(window=...)``: the same planes, cut):
 
 ====================  ==============================================================================
 planes                content
@@ -47,6 +50,7 @@ information gained *where it matters now*. Encoders never write into the arrays 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -55,7 +59,8 @@ from numpy.typing import NDArray
 
 from mapping.grid import FloatArray
 from planning.alphazero.spec import Encoding
-from planning.problem import HISTORY_DEPTH, BoolArray, PlanningProblem, PlanningState
+from planning.prediction import PredictedCovariance
+from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
 
 _COST_CLIP = 4.0
 
@@ -64,8 +69,8 @@ _COST_CLIP = 4.0
 class Snapshot:
     """One step as the encoder sees it."""
 
-    cov: FloatArray
-    """``[N, N]`` covariance (read-only)."""
+    cov: PredictedCovariance
+    """``[N, N]`` covariance ``P₀ − FᵀF`` (never written; a state's own belief has ``F`` empty)."""
     position_m: FloatArray
     """``[3]`` vehicle position, m."""
     budget_s: float
@@ -90,13 +95,20 @@ def state_snapshots(problem: PlanningProblem, state: PlanningState) -> list[Snap
     A state keeps past beliefs and positions but not past budgets; each is reconstructed as the later budget
     plus the flight cost of the move in between (the planning time spent then is not known here).
     """
-    out = [Snapshot(state.belief.cov, np.asarray(state.position_m, dtype=np.float64), state.budget_s)]
+    out = [Snapshot(PredictedCovariance(state.belief.cov), np.asarray(state.position_m, dtype=np.float64),
+                    state.budget_s)]
     for belief, position in state.history:
         later = out[-1]
         p = np.asarray(position, dtype=np.float64)
         budget = later.budget_s + float(problem.cost_s(p, later.position_m[None, :])[0])
-        out.append(Snapshot(belief.cov, p, budget))
+        out.append(Snapshot(PredictedCovariance(belief.cov), p, budget))
     return out
+
+
+def reach_cells(problem: PlanningProblem) -> int:
+    """Cells a valid move can reach to each side of the vehicle's cell: ``⌊radius / resolution + ½⌋`` (the
+    vehicle may be anywhere inside its cell; a reachable cell's centre is within ``radius``)."""
+    return int(math.floor(problem.config.radius_m / problem.grid.resolution_m + 0.5))
 
 
 def _min_max(a: NDArray[np.floating]) -> NDArray[np.floating]:
@@ -105,17 +117,32 @@ def _min_max(a: NDArray[np.floating]) -> NDArray[np.floating]:
 
 
 class FeatureEncoder:
-    """Turns snapshots into ``float32 [channels, H, W]`` planes for one problem and encoding."""
+    """Turns snapshots into ``float32 [channels, H, W]`` planes for one problem and encoding.
 
-    def __init__(self, problem: PlanningProblem, encoding: Encoding) -> None:
+    ``window = (h, w)`` (``spatial`` only): the planes cover the ``h × w`` cells around the current position
+    instead of the whole map (:meth:`window_origin`), so one network evaluation costs the same on any map
+    size; ``None``, or a window at least the map's size, is the whole map.
+    """
+
+    def __init__(self, problem: PlanningProblem, encoding: Encoding, window: tuple[int, int] | None = None) -> None:
         self.problem = problem
         self.encoding: Encoding = encoding
         self.levels = len(problem.config.altitudes_m)
         self.channels = in_channels(encoding, self.levels)
         grid = problem.grid
         n = grid.n_cells
-        self.shape: tuple[int, int, int] = (
-            (self.channels, grid.rows, grid.cols) if encoding == "spatial" else (self.channels, n, n))
+        if window is not None and encoding != "spatial":
+            raise ValueError(f"features: a window needs the 'spatial' encoding, not {encoding!r}")
+        h, w = (grid.rows, grid.cols) if window is None else (min(window[0], grid.rows), min(window[1], grid.cols))
+        reach = reach_cells(problem)
+        if min(h, w) < 2 * reach + 1:
+            raise ValueError(f"features: a window of {h}×{w} cells cannot hold every valid action; a move of "
+                             f"{problem.config.radius_m:g} m reaches {reach} cells of {grid.resolution_m:g} m to "
+                             f"each side, so it needs at least {2 * reach + 1} cells a side")
+        self.window: tuple[int, int] = (h, w)
+        """``(h, w)`` cells the ``spatial`` planes cover (the whole map: ``(rows, cols)``)."""
+        self.whole_map = (h, w) == (grid.rows, grid.cols)
+        self.shape: tuple[int, int, int] = (self.channels, h, w) if encoding == "spatial" else (self.channels, n, n)
         self._variance_scale = problem.config.gp.variance
         self._cost_scale = float(problem.flight.cost_s(problem.config.radius_m)) + 1e-9
         lo, hi = problem.bounds_m
@@ -123,6 +150,41 @@ class FeatureEncoder:
         self._budget = problem.config.budget_s
         self._centres = grid.centres_m
         self._splat_scale = 1.0 / (2.0 * grid.resolution_m ** 2)
+        self._cells: dict[tuple[int, int], IntArray] = {}
+
+    def window_origin(self, position_m: FloatArray) -> tuple[int, int]:
+        """``(row, col)`` of the window's first cell: centred on the cell under ``position_m``, moved inside
+        the map at its edges. Every lattice point within ``radius_m`` of ``position_m`` lies in it."""
+        grid = self.problem.grid
+        h, w = self.window
+        row = min(int(position_m[1] // grid.resolution_m), grid.rows - 1)
+        col = min(int(position_m[0] // grid.resolution_m), grid.cols - 1)
+        return min(max(row - (h - 1) // 2, 0), grid.rows - h), min(max(col - (w - 1) // 2, 0), grid.cols - w)
+
+    def window_cells(self, position_m: FloatArray) -> IntArray:
+        """``[h · w]`` flat map indices of the window's cells, row-major (:meth:`window_origin`)."""
+        origin = self.window_origin(position_m)
+        cells = self._cells.get(origin)
+        if cells is None:
+            h, w = self.window
+            cells = self.problem.grid.flat_index(origin[0] + np.arange(h)[:, None], origin[1] + np.arange(w)[None, :])
+            cells = cells.ravel()
+            self._cells[origin] = cells
+        return cells
+
+    def logit_index(self, position_m: FloatArray, actions: IntArray) -> IntArray:
+        """``[K]`` where each lattice action's logit is in the network's output for planes encoded at
+        ``position_m``: ``a = level · N + cell`` → ``level · h w + (row − row₀) w + (col − col₀)``."""
+        if self.whole_map or self.encoding != "spatial":
+            return actions
+        grid = self.problem.grid
+        h, w = self.window
+        r0, c0 = self.window_origin(position_m)
+        level, cell = np.divmod(actions, grid.n_cells)
+        row, col = np.divmod(cell, grid.cols)
+        if np.any((row < r0) | (row >= r0 + h) | (col < c0) | (col >= c0 + w)):
+            raise AssertionError("features: a valid action lies outside the window")  # excluded by __init__
+        return level * (h * w) + (row - r0) * w + (col - c0)
 
     def encode_state(self, state: PlanningState, out: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
         """The planes of a planning state (its own ROI and valid actions)."""
@@ -131,53 +193,60 @@ class FeatureEncoder:
                            p.valid_mask(state.position_m, state.budget_s), out)
 
     def encode(self, mean: FloatArray, roi: BoolArray, snapshots: Sequence[Snapshot], valid: BoolArray,
-               out: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
-        """Planes ``[channels, H, W]`` from ``[current, previous, ...]`` snapshots (see the module docstring)."""
+               out: NDArray[np.float32] | None = None, cost_s: FloatArray | None = None) -> NDArray[np.float32]:
+        """Planes ``[channels, H, W]`` from ``[current, previous, ...]`` snapshots (see the module docstring).
+
+        ``cost_s [A]``: the cost of every lattice action from the current position, when the caller has it."""
         if out is None:
             out = np.empty(self.shape, dtype=np.float32)
         history = [snapshots[min(k, len(snapshots) - 1)] for k in range(1, HISTORY_DEPTH + 1)]
         if self.encoding == "spatial":
-            self._spatial(mean, roi, snapshots[0], history, valid, out)
+            self._spatial(mean, roi, snapshots[0], history, valid, out, cost_s)
         else:
-            self._covariance(roi, snapshots[0], history, out)
+            self._covariance(roi, snapshots[0], history, out, cost_s)
         return out
 
     def _altitude(self, s: Snapshot) -> float:
         return float((s.position_m[2] - self._lo[2]) / self._span[2])
 
-    def _splat(self, s: Snapshot) -> FloatArray:
-        d2 = ((self._centres - s.position_m[:2]) ** 2).sum(axis=1)
+    def _splat(self, s: Snapshot, cells: IntArray | slice) -> FloatArray:
+        d2 = ((self._centres[cells] - s.position_m[:2]) ** 2).sum(axis=1)
         return np.exp(-d2 * self._splat_scale)
 
+    def _cost(self, now: Snapshot, cost_s: FloatArray | None) -> FloatArray:
+        return self.problem.cost_s(now.position_m, self.problem.lattice.positions) if cost_s is None else cost_s
+
     def _spatial(self, mean: FloatArray, roi: BoolArray, now: Snapshot, history: list[Snapshot],
-                 valid: BoolArray, out: NDArray[np.float32]) -> None:
+                 valid: BoolArray, out: NDArray[np.float32], cost_s: FloatArray | None) -> None:
         L = self.levels
+        cells: IntArray | slice = slice(None) if self.whole_map else self.window_cells(now.position_m)
         flat = out.reshape(self.channels, -1)
-        roi_variance = np.where(roi, np.diagonal(now.cov), 0.0) / self._variance_scale
+        roi_here = roi[cells]
+        roi_variance = np.where(roi_here, now.cov.variance[cells], 0.0) / self._variance_scale
         flat[0] = roi_variance
-        flat[1] = mean
-        flat[2] = roi
-        cost = (self.problem.cost_s(now.position_m, self.problem.lattice.positions) / self._cost_scale).reshape(L, -1)
+        flat[1] = mean[cells]
+        flat[2] = roi_here
+        cost = (self._cost(now, cost_s).reshape(L, -1)[:, cells] / self._cost_scale)
         flat[3:3 + L] = np.minimum(cost, _COST_CLIP)
         flat[-1] = roi_variance * np.exp(-0.5 * cost.min(axis=0))
-        flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)
+        flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)[:, cells]
         c = 3 + 2 * L
         for step, s in enumerate((now, *history)):
             if step > 0:
-                flat[c] = np.where(roi, np.diagonal(s.cov), 0.0) / self._variance_scale
+                flat[c] = np.where(roi_here, s.cov.variance[cells], 0.0) / self._variance_scale
                 c += 1
-            flat[c] = self._splat(s)
+            flat[c] = self._splat(s, cells)
             flat[c + 1] = self._altitude(s)
             flat[c + 2] = s.budget_s / self._budget
             c += 3
 
     def _covariance(self, roi: BoolArray, now: Snapshot, history: list[Snapshot],
-                    out: NDArray[np.float32]) -> None:
+                    out: NDArray[np.float32], cost_s: FloatArray | None) -> None:
         L, n = self.levels, self.problem.grid.n_cells
         outside = ~roi
         c = 0
         for step, s in enumerate((now, *history)):
-            restricted = np.array(s.cov)
+            restricted = s.cov.dense() if s.cov.n_predicted else np.array(s.cov.base)
             restricted[outside, :] = 0.0
             restricted[:, outside] = 0.0
             out[c] = _min_max(restricted)
@@ -185,6 +254,6 @@ class FeatureEncoder:
             out[c + 2:c + 5] = ((s.position_m - self._lo) / self._span)[:, None, None]
             c += 5
             if step == 0:
-                cost = self.problem.cost_s(now.position_m, self.problem.lattice.positions).reshape(L, n)
+                cost = self._cost(now, cost_s).reshape(L, n)
                 out[c:c + L] = _min_max(cost)[:, :, None]
                 c += L
