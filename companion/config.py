@@ -26,6 +26,7 @@ from typing import Any, Literal
 import yaml
 
 from companion.profiles import ARDUPILOT, PX4
+from companion.status.address import parse_listen, read_token
 from mapping import GeoFrame, Grid, load_raster
 from planning.config import ConfigError, check_fields, from_mapping, setting, to_mapping
 from planning.planner import available_planners, make_planner, planner_config
@@ -330,6 +331,31 @@ class LimitsConfig:
 
 
 @dataclass(frozen=True)
+class StatusConfig:
+    """The operator's read-only status page (map, ROI, path, budget, state), served while the service runs."""
+
+    listen: str | None = "127.0.0.1:8080"
+    """``HOST:PORT`` (or ``[IPV6]:PORT``) to serve the page on; ``null``: no page. Loopback (the companion computer
+    only) by default; any other address, e.g. ``0.0.0.0:8080`` for the vehicle's network, needs ``token_file``."""
+    token_file: str | None = None
+    """A file holding the token every request must carry (``?token=...`` or ``Authorization: Bearer ...``), read
+    at start; required when ``listen`` is not a loopback address, and checked there too when set."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        if self.listen is None:
+            return
+        try:
+            address = parse_listen(self.listen)
+        except ValueError as exc:
+            raise ConfigError("listen", str(exc)) from None
+        if not address.loopback and self.token_file is None:
+            raise ConfigError("token_file", f"is required when listen ({self.listen}) is not a loopback address "
+                                            f"(anyone on that network could read the page); accepted: a file "
+                                            f"holding the token, or listen on 127.0.0.1:PORT")
+
+
+@dataclass(frozen=True)
 class CompanionConfig:
     """The whole configuration file."""
 
@@ -342,6 +368,7 @@ class CompanionConfig:
     sensing: SensingConfig = SensingConfig()
     log: LogConfig = LogConfig()
     limits: LimitsConfig = LimitsConfig()
+    status: StatusConfig = StatusConfig()
 
     @property
     def planning_problem(self) -> PlanningProblem:
@@ -459,6 +486,11 @@ def config_from_mapping(data: Mapping[str, Any] | None, check_files: bool = True
     planner_name = config.planner.name
     if check_files:
         _check_file("link.signing_key_file", config.link.signing_key_file, "a key file")
+        if config.status.listen is not None and config.status.token_file is not None:
+            try:
+                read_token(config.status.token_file)
+            except ValueError as exc:
+                raise ConfigError("status.token_file", str(exc)) from None
         if config.sensing.source == "frames":
             assert config.sensing.frames_dir is not None
             _check_dir("sensing.frames_dir", config.sensing.frames_dir, "the frames directory")

@@ -55,6 +55,7 @@ from companion.safety import flight_gate, preflight_gate
 from companion.sdnotify import Notifier
 from companion.sensing import SensingSource
 from companion.state import MISSION_RESTART_TEXT, MissionRecord, belief_digest, find_resumable, new_mission_dir
+from companion.status.snapshot import StatusPublisher
 from companion.timesync import ClockMap
 from companion.vehicle import Capture, VehicleState
 from mapping import Belief, evaluate_map, predict_covariance, roi_trace, update
@@ -164,6 +165,8 @@ class Service:
         flight."""
         self._landed = False
         """The vehicle was seen down and disarmed after this mission was done."""
+        self.status_page = StatusPublisher()
+        """What the operator's status page shows (companion.status); idle until a server attaches to it."""
 
     def _open_new_log(self) -> None:
         c = self.config
@@ -246,6 +249,7 @@ class Service:
         self._poll_protocol(now)
         self._poll_planner()
         self._process_captures(now)
+        self.status_page.maybe_publish(self, now)
 
     # ---------------------------------------------------------------------------------------------------------
     # time

@@ -7,6 +7,11 @@ anchored at the SITL's default location, with home at the preset's start positio
 flight profile are the planning problem's. Measurements come from the SITL camera's frames (``--sensing
 frames``, default) or from the ground truth through the sensor model (``--sensing simulated``); the summary's
 errors are against the SITL's ground truth.
+
+``--config FILE`` dry-runs the user's own config instead of a preset: its area, problem, planner, mission,
+hand-over and sensing, against the built-in SITL with the vehicle's home at the config's start (the map's centre,
+where the planning problem starts before a hand-over); what cannot be dry-run is replaced, one line each on
+stderr (:func:`build_from_config`). ``--status HOST:PORT`` serves the operator's status page during the flight.
 """
 
 from __future__ import annotations
@@ -29,15 +34,21 @@ SUMMARY_KEYS = ("planner", "flavour", "waypoints", "measurements", "budget_s", "
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot")
-    parser.add_argument("--planner", default="auto",
-                        help="planner name (default auto: alphazero when installed, else greedy)")
-    parser.add_argument("--preset", default="benchmark", help="planning problem preset (benchmark, ablation)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="dry-run this companion config (area, problem, planner, mission, sensing) instead of "
+                             "a preset, home at its start; what cannot be dry-run is replaced and said so")
+    parser.add_argument("--planner", default=None,
+                        help="planner name (default auto: alphazero when installed, else greedy; with --config, "
+                             "the config's)")
+    parser.add_argument("--preset", default=None,
+                        help="planning problem preset (benchmark, ablation; default benchmark)")
     parser.add_argument("--speedup", type=float, default=None,
                         help="simulation speed-up (default 10; with --connect, the vehicle's own, default 1)")
     parser.add_argument("--seed", type=int, default=0, help="seeds the ground truth, noise and planner")
     parser.add_argument("--field", help="ground-truth raster (.npy, .png, .tif) instead of a random field")
-    parser.add_argument("--sensing", choices=("frames", "simulated"), default="frames",
-                        help="measurements from the SITL camera's frames (default) or the sensor model")
+    parser.add_argument("--sensing", choices=("frames", "simulated"), default=None,
+                        help="measurements from the SITL camera's frames (default; with --config, the config's "
+                             "source) or the sensor model")
     parser.add_argument("--summary-json", help="also write the summary to this JSON file")
     parser.add_argument("--log-dir", help="state directory for the mission log (default: a new temp dir)")
     parser.add_argument("--fault", action="append", default=[],
@@ -53,6 +64,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --connect: the built-in operator starts the mission over this second "
                              "connection (ArduPilot: its second serial port, PX4: its GCS link); without it, "
                              "start the mission from your own ground station")
+    parser.add_argument("--status", metavar="HOST:PORT",
+                        help="serve the operator's status page here during the dry run (port 0: a free port; "
+                             "the address is printed); an address other than loopback needs --status-token-file")
+    parser.add_argument("--status-token-file", metavar="FILE",
+                        help="the status page's token (status.token_file)")
 
 
 def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: int, field: str | None,
@@ -94,10 +110,95 @@ def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: in
                     **({"frames_dir": str(frames_dir)} if sensing == "frames" else {"field": field,
                                                                                     "noise_seed": seed + 1})},
         "log": {"state_dir": str(log_dir), "resume": False, "statustext_interval_s": 1.0 * s},
+        "status": {"listen": None},  # served only when asked (--status): tests fly many missions at once
     }
     for section, values in (overrides or {}).items():
         config[section] = {**config.get(section, {}), **values}
     return sitl_config, config
+
+_SCALED = {"link": ("heartbeat_timeout_s", "mission_timeout_s", "command_timeout_s", "reconnect_interval_s"),
+           "mission": ("end_timeout_s",), "sensing": ("frame_timeout_s",), "log": ("statustext_interval_s",)}
+"""The companion's real-time constants, divided by the speed-up in a dry run (see :func:`build`)."""
+
+
+def build_from_config(path: str, flavour: str, speedup: float, seed: int, log_dir: Path, *,
+                      planner: str | None = None, sensing: str | None = None, field: str | None = None,
+                      faults: list[str] | None = None, status_listen: str | None = None,
+                      status_token_file: str | None = None) -> tuple[Any, dict[str, Any], list[str]]:
+    """The SITL's config, the companion's config (a mapping) and one line per replaced key, for a dry run of the
+    config file at ``path`` against the built-in SITL.
+
+    Flown as written: ``area`` (its origin, rotation, grid, altitude limits, geofence), ``problem`` (budget,
+    lattice, camera, GP, flight profile: the SITL flies and images with the same), ``planner``, ``mission``,
+    ``handover``, ``limits``, the sensing source. The vehicle's home is the config's start, the map's centre.
+    Replaced, and said so: the link (a serial port or the vehicle's address: the SITL on UDP loopback), the
+    camera's frames directory (the SITL camera writes its own), the state directory (the dry run's own, never
+    resumed), a signing key that cannot be read here, a hand-over the built-in operator cannot give (it starts
+    the mission in AUTO), the status page (served at ``status_listen`` when given, with ``status_token_file`` or
+    else the config's token file; not at all without it); the real-time constants are divided by the speed-up.
+    ``planner``, ``sensing``, ``field``: the command line's overrides.
+    """
+    from companion.config import connection_problem, load_config
+    from companion.link import load_signing_key
+    from sitl import FaultConfig, SitlConfig
+
+    config = load_config(path, check_files=False, build_planner=False)  # types and bounds; files once replaced
+    data = config.as_mapping()
+    notes: list[str] = []
+    link, sens, log, handover = data["link"], data["sensing"], data["log"], data["handover"]
+    kind = "a serial port" if connection_problem(link["connection"]) is None and \
+        link["connection"].startswith("/") else "the vehicle's link"
+    notes.append(f"link.connection {link['connection']}: {kind} cannot be dry-run; the built-in {flavour} SITL on "
+                 f"UDP loopback instead")
+    key = None
+    if link["signing_key_file"] is not None:
+        try:
+            key = load_signing_key(link["signing_key_file"])
+        except (OSError, ValueError) as exc:
+            notes.append(f"link.signing_key_file {link['signing_key_file']}: cannot be read here "
+                         f"({getattr(exc, 'strerror', None) or exc}); the dry run is unsigned")
+            link["signing_key_file"] = None
+    if planner is not None:
+        data["planner"]["name"] = planner
+    if sensing is not None:
+        sens["source"] = sensing
+    if field is not None:
+        sens["field"] = field
+    log_dir.mkdir(parents=True, exist_ok=True)
+    frames_dir = None
+    if sens["source"] == "frames":
+        frames_dir = Path(tempfile.mkdtemp(prefix="frames-", dir=log_dir))
+        notes.append(f"sensing.frames_dir {sens['frames_dir']}: frames from a real camera cannot be dry-run; the "
+                     f"SITL camera's frames in {frames_dir} instead")
+        sens["frames_dir"] = str(frames_dir)
+    else:
+        sens["frames_dir"] = None
+    notes.append(f"log.state_dir {log['state_dir']}: the dry run logs to {log_dir} instead and never resumes")
+    log.update({"state_dir": str(log_dir), "resume": False})
+    if handover["trigger"] == "user_command" or handover["mode"] != "AUTO":
+        notes.append(f"handover.trigger {handover['trigger']}, mode {handover['mode']}: the built-in operator "
+                     f"starts the mission in AUTO; the dry run hands over in AUTO (trigger either)")
+        handover.update({"trigger": "either", "mode": "AUTO"})
+    if status_listen is None and data["status"]["listen"] is not None:
+        notes.append(f"status.listen {data['status']['listen']}: the dry run serves the status page only with "
+                     f"--status HOST:PORT")
+    data["status"] = {"listen": status_listen, "token_file": status_token_file or data["status"]["token_file"]}
+    for section, keys in _SCALED.items():
+        for k in keys:
+            data[section][k] = data[section][k] / speedup
+    if speedup != 1.0:
+        notes.append(f"{', '.join(f'{s}.{k}' for s, ks in _SCALED.items() for k in ks)}: divided by the "
+                     f"speed-up ({speedup:g}), as simulated time runs {speedup:g}x faster")
+    area, problem = config.area, config.problem
+    home_lat, home_lon = area.frame.to_geodetic(problem.start_m[0], problem.start_m[1])
+    sitl_config = SitlConfig(
+        flavour=flavour, speedup=speedup, seed=seed, home=(home_lat, home_lon, _HOME_ALT_M),
+        map_origin=(area.origin_lat_deg, area.origin_lon_deg), map_rotation_deg=area.rotation_deg,
+        grid_rows=area.rows, grid_cols=area.cols, resolution_m=area.resolution_m, field_path=sens["field"],
+        frames_dir=str(frames_dir) if frames_dir is not None else None, camera=problem.camera,
+        speed_m_s=problem.flight.max_speed_m_s, acceleration_m_s2=problem.flight.acceleration_m_s2,
+        faults=FaultConfig.parse(faults or []), signing_key=key)
+    return sitl_config, data, notes
 
 
 def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
@@ -120,9 +221,11 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
     endpoint = sim.start()
     operator = None
     bar = None
+    status = None
     try:
         config_map = {**config_map, "link": {**config_map.get("link", {}), "connection": endpoint}}
         config = config_from_mapping(config_map, build_planner=False)  # the planner worker builds it
+        status = _open_status(config)
         grid, camera = config.area.grid, config.problem.camera
         truth = np.asarray(sim.truth, dtype=np.float64)
         if config.sensing.source == "frames":
@@ -146,6 +249,8 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
         service = Service(config, source, on_progress=show, notifier=notifier,
                           header_extra={"sitl": {"flavour": sitl_config.flavour, "seed": sitl_config.seed,
                                                  "speedup": sitl_config.speedup}})
+        if status is not None:
+            status.attach(service.status_page)
         operator = Operator(endpoint, sitl_config.speedup)
         started = False
         limit = timeout_s if timeout_s is not None else 3 * config.problem.budget_s / sitl_config.speedup + 60
@@ -171,7 +276,19 @@ def fly(sitl_config: Any, config_map: dict[str, Any], *, progress: bool = False,
             bar.close()
         if operator is not None:
             operator.close()
+        if status is not None:
+            status.close()
         sim.stop()
+
+
+def _open_status(config: Any) -> Any:
+    """The status page's server when the config asks for one (``--status``), its address on stderr."""
+    from companion.status.server import open_server
+
+    status = open_server(config.status.listen, config.status.token_file)
+    if status is not None:
+        print(f"companion --sitl: status page at {status.url}", file=sys.stderr, flush=True)
+    return status
 
 
 def vehicle_home(connection: str, timeout_s: float = 60.0) -> tuple[float, float]:
@@ -234,8 +351,11 @@ def fly_external(config_map: dict[str, Any], operator_url: str | None, *, progre
     s = config.sensing
     source = SimulatedSource.from_settings(config.area.grid, config.problem.camera, s.field, s.field_seed,
                                            s.noise_seed)
+    status = _open_status(config)
     service = Service(config, source, header_extra={"sitl": {"external": config.link.connection,
                                                              "speedup": speedup}})
+    if status is not None:
+        status.attach(service.status_page)
     operator = Operator(operator_url, speedup) if operator_url is not None else None
     if operator is None:
         print("companion --sitl: start the mission from your ground station once the companion has uploaded it "
@@ -258,6 +378,8 @@ def fly_external(config_map: dict[str, Any], operator_url: str | None, *, progre
     finally:
         if operator is not None:
             operator.close()
+        if status is not None:
+            status.close()
     if service.fatal_error is not None:
         raise ValueError(service.fatal_error)
     if service.stop_reason is not None:
@@ -277,17 +399,33 @@ def run(args: argparse.Namespace) -> int:
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     # The built-in SITL runs 10× by default; an external vehicle at its own speed, 1× unless told.
     speedup = args.speedup if args.speedup is not None else (1.0 if args.connect is not None else 10.0)
+    preset, planner = args.preset or "benchmark", args.planner or "auto"
+    status = {"listen": args.status, "token_file": args.status_token_file}
     try:
         t0 = time.monotonic()
         if args.connect is not None:
-            config_map = build_external(args.connect, args.preset, args.planner, speedup, args.seed, args.field,
+            if args.config is not None:
+                raise ValueError("--config goes with the built-in SITL, not --connect")
+            config_map = build_external(args.connect, preset, planner, speedup, args.seed, args.field,
                                         log_dir, vehicle_home(args.connect))
+            config_map["status"] = status
             summary, _ = fly_external(config_map, args.operator, timeout_s=args.timeout, speedup=speedup)
         else:
             if args.operator is not None:
                 raise ValueError("--operator goes with --connect (the built-in SITL has its own operator)")
-            sitl_config, config_map = build(args.flavour, args.preset, args.planner, speedup, args.seed,
-                                            args.field, args.sensing, log_dir, args.fault)
+            if args.config is not None:
+                if args.preset is not None:
+                    raise ValueError("--preset and --config: the config's area and problem are flown, choose one")
+                sitl_config, config_map, notes = build_from_config(
+                    args.config, args.flavour, speedup, args.seed, log_dir, planner=args.planner,
+                    sensing=args.sensing, field=args.field, faults=args.fault, status_listen=args.status,
+                    status_token_file=args.status_token_file)
+                for note in notes:
+                    print(f"companion --sitl: {note}", file=sys.stderr)
+            else:
+                sitl_config, config_map = build(args.flavour, preset, planner, speedup, args.seed, args.field,
+                                                args.sensing or "frames", log_dir, args.fault)
+                config_map["status"] = status
             summary, _ = fly(sitl_config, config_map, progress=not args.quiet, timeout_s=args.timeout)
     except (ConfigError, ValueError) as exc:
         print(f"companion --sitl: {exc}", file=sys.stderr)

@@ -2,8 +2,10 @@
 
 It validates the config (exit 2 with a one-line message naming the key on bad input), resumes an unfinished
 mission found in the state directory, tells systemd it is ready once the link is up (``Type=notify``) and feeds
-the watchdog from its loop. SIGTERM or SIGINT stop it cleanly (exit 0): the planner worker is stopped, the
-mission log and the ``.tlog`` are closed; the mission stays resumable.
+the watchdog from its loop. It serves the operator's status page (``status.listen``, :mod:`companion.status`),
+bound before the service starts so that a taken port is an error on the ground. SIGTERM or SIGINT stop it
+cleanly (exit 0): the planner worker is stopped, the mission log and the ``.tlog`` are closed; the mission stays
+resumable.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ def run(args: argparse.Namespace) -> int:
     from companion.config import config_warnings, load_config
     from companion.sensing import FramesSource, SimulatedSource
     from companion.service import Service
+    from companion.status.server import open_server
     from planning.config import ConfigError
 
     try:
@@ -42,11 +45,18 @@ def run(args: argparse.Namespace) -> int:
     else:
         assert s.frames_dir is not None
         source = FramesSource(s.frames_dir, grid, config.area.frame, camera)
+    status = None
     try:
+        status = open_server(config.status.listen, config.status.token_file)  # a taken port: an error on the ground
         service = Service(config, source)
     except (OSError, ValueError) as exc:
+        if status is not None:
+            status.close()
         print(f"companion run: {exc}", file=sys.stderr)
         return 2
+    if status is not None:
+        status.attach(service.status_page)
+        print(f"companion: status page at {status.url}", file=sys.stderr, flush=True)
     stopping = {"now": False}
 
     def stop(signum: int, _frame: FrameType | None) -> None:
@@ -55,7 +65,11 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     print(f"companion: mission log {service.log_dir}", file=sys.stderr, flush=True)
-    summary = service.run(until_done=args.until_done, until_landed=True, stop=lambda: stopping["now"])
+    try:
+        summary = service.run(until_done=args.until_done, until_landed=True, stop=lambda: stopping["now"])
+    finally:
+        if status is not None:
+            status.close()
     if service.fatal_error is not None:
         print(f"companion run: {service.fatal_error}", file=sys.stderr)
         return 2

@@ -1,0 +1,148 @@
+"""A :class:`~companion.status.snapshot.Snapshot` as the page's JSON and as the map picture (server side).
+
+The picture (``/api/map.png``) is the map's mean and its uncertainty (per-cell variance) side by side, north up,
+with the planning ROI's contour (cells where ``μ + β σ² ≥ μ_th``, eq. 4) drawn in white on both. The path,
+images and waypoints are drawn by the page over it from the JSON, in the picture's pixel coordinates::
+
+    x_px = panel.x_px + x_m · px_per_m        y_px = (height_m − y_m) · px_per_m
+
+Colour scales change as little as possible, so that a change of colour is a change of the map: the mean from 0
+to 1, widened only when the mean leaves that range (``min(0, μ)`` to ``max(1, μ)``), the variance from 0 to the
+prior's ``σ²``. The PNG is encoded here (filter 0
+rows, zlib) rather than with an imaging library: it is a few kB, and the server thread stays light.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import struct
+import zlib
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.status.snapshot import Snapshot
+
+_VIRIDIS = ((0x44, 0x01, 0x54), (0x3B, 0x52, 0x8B), (0x21, 0x91, 0x8C), (0x5E, 0xC9, 0x62), (0xFD, 0xE7, 0x25))
+_INFERNO = ((0x00, 0x00, 0x04), (0x57, 0x10, 0x6E), (0xBC, 0x37, 0x54), (0xF9, 0x8E, 0x09), (0xFC, 0xFF, 0xA4))
+"""Colour maps as five evenly spaced anchors (matplotlib's viridis and inferno at 0, ¼, ½, ¾, 1)."""
+PANEL_PX = 240
+"""A panel's longer side is about this many pixels (whole pixels per cell, 1 to 24)."""
+GAP_PX = 8
+_ROI_RGB = (255, 255, 255)
+_GAP_RGB = (255, 255, 255)
+
+
+def _lut(anchors: tuple[tuple[int, int, int], ...]) -> NDArray[np.uint8]:
+    """``[256, 3]`` colours interpolated linearly between the anchors."""
+    a = np.asarray(anchors, dtype=np.float64)
+    t = np.linspace(0.0, 1.0, 256)
+    at = np.linspace(0.0, 1.0, len(a))
+    return np.stack([np.interp(t, at, a[:, c]) for c in range(3)], axis=1).round().astype(np.uint8)
+
+
+MEAN_LUT = _lut(_VIRIDIS)
+VARIANCE_LUT = _lut(_INFERNO)
+
+
+def encode_png(rgb: NDArray[np.uint8]) -> bytes:
+    """An 8-bit RGB PNG of ``rgb [H, W, 3]``."""
+    h, w, _ = rgb.shape
+    raw = np.concatenate([np.zeros((h, 1), np.uint8), np.ascontiguousarray(rgb).reshape(h, w * 3)], axis=1)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + \
+        chunk(b"IEND", b"")
+
+
+def geometry(snapshot: Snapshot) -> dict[str, Any]:
+    """The picture's layout and colour scales (what the page needs to draw over it)."""
+    grid = snapshot.area.grid
+    cell_px = max(1, min(24, PANEL_PX // max(grid.rows, grid.cols)))
+    w, h = grid.cols * cell_px, grid.rows * cell_px
+    mean = snapshot.belief.mean
+    return {
+        "version": snapshot.map_version, "width_px": 2 * w + GAP_PX, "height_px": h, "cell_px": cell_px,
+        "px_per_m": cell_px / grid.resolution_m, "width_m": grid.width_m, "height_m": grid.height_m,
+        "panels": [
+            {"name": "mean", "x_px": 0, "min": min(0.0, float(mean.min())), "max": max(1.0, float(mean.max()))},
+            {"name": "variance", "x_px": w + GAP_PX, "min": 0.0, "max": float(snapshot.problem.config.gp.variance)},
+        ],
+    }
+
+
+def roi_mask(snapshot: Snapshot) -> NDArray[np.bool_]:
+    """``[rows, cols]`` planning ROI of the snapshot's map (row 0 south)."""
+    grid = snapshot.area.grid
+    return np.asarray(snapshot.problem.roi(snapshot.belief), dtype=bool).reshape(grid.rows, grid.cols)
+
+
+def map_png(snapshot: Snapshot) -> bytes:
+    """Mean | variance, north up, the ROI contour in white on both (see the module docstring)."""
+    g = geometry(snapshot)
+    grid = snapshot.area.grid
+    s = g["cell_px"]
+    roi = roi_mask(snapshot)[::-1]
+    edge = np.zeros((grid.rows * s, grid.cols * s), dtype=bool)
+    big = roi.repeat(s, axis=0).repeat(s, axis=1)
+    # A pixel lies on the contour when its neighbour to the east or north is on the other side of it.
+    edge[:, :-1] |= big[:, :-1] != big[:, 1:]
+    edge[:, 1:] |= big[:, :-1] != big[:, 1:]
+    edge[:-1, :] |= big[:-1, :] != big[1:, :]
+    edge[1:, :] |= big[:-1, :] != big[1:, :]
+    panels = []
+    for panel, values, lut in ((g["panels"][0], snapshot.belief.mean, MEAN_LUT),
+                               (g["panels"][1], snapshot.belief.variance, VARIANCE_LUT)):
+        span = max(panel["max"] - panel["min"], 1e-12)
+        level = np.clip((np.asarray(values) - panel["min"]) / span, 0.0, 1.0)
+        rgb = lut[(level * 255).round().astype(np.intp)].reshape(grid.rows, grid.cols, 3)[::-1]
+        rgb = rgb.repeat(s, axis=0).repeat(s, axis=1)
+        rgb[edge] = _ROI_RGB
+        panels.append(rgb)
+    gap = np.empty((grid.rows * s, GAP_PX, 3), dtype=np.uint8)
+    gap[:] = _GAP_RGB
+    return encode_png(np.concatenate([panels[0], gap, panels[1]], axis=1))
+
+
+def _xyz(p: Any) -> list[float]:
+    return [round(float(v), 2) for v in p]
+
+
+def state(snapshot: Snapshot) -> dict[str, Any]:
+    """The ``/api/state`` document (docs/companion.md, "Status page"), without ``age_s``."""
+    s = snapshot
+    wp = s.waypoints
+    used = min(s.elapsed_s, s.budget_s)
+    committed = max(0.0, min(s.committed_s, s.budget_s - used))
+    fix = s.position
+    return {
+        "version": s.version, "time_unix_s": round(s.wall_time_s, 3),
+        "state": s.state, "reason": s.reason, "mode": s.mode, "armed": s.armed, "flavour": s.flavour,
+        "planner": s.planner, "last_statustext": s.last_statustext,
+        "measurements": s.measurements, "elapsed_s": round(s.elapsed_s, 2), "budget_s": s.budget_s,
+        "budget": {"used_s": round(used, 2), "committed_s": round(committed, 2), "reserve_s": s.reserve_s,
+                   "left_s": round(max(0.0, s.budget_s - s.reserve_s - used - committed), 2)},
+        "roi_trace": round(s.roi_trace, 4),
+        "roi_cells": int(roi_mask(s).sum()),
+        "replan_ms_p50": round(statistics.median(s.replan_ms), 2) if s.replan_ms else None,
+        "replans": len(s.replan_ms),
+        "position": None if fix is None or s.position_m is None else {
+            "lat_deg": fix.lat_deg, "lon_deg": fix.lon_deg, "relative_alt_m": round(fix.relative_alt_m, 2),
+            "x_m": round(s.position_m[0], 2), "y_m": round(s.position_m[1], 2)},
+        "waypoints": {"flown": [_xyz(p) for p in wp[:s.next_waypoint]],
+                      "queued": [_xyz(p) for p in wp[s.next_waypoint:max(s.next_waypoint, s.uploaded_waypoints)]],
+                      "planned": [_xyz(p) for p in wp[max(s.next_waypoint, s.uploaded_waypoints):]]},
+        "images": [_xyz(wp[k]) for k in s.images if k < len(wp)],
+        "track": [[round(x, 2), round(y, 2)] for x, y in s.track],
+        "map": {**geometry(s), "png": f"api/map.png?v={s.map_version}"},
+        "error": s.error,
+    }
+
+
+def state_json(snapshot: Snapshot) -> bytes:
+    return json.dumps(state(snapshot), separators=(",", ":"), allow_nan=False).encode()
