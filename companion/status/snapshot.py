@@ -181,8 +181,7 @@ class StatusPublisher:
             self._roi_trace = float(service.roi_trace(r.belief))
         fix = v.position
         local = None if fix is None else service.area.to_local(fix.lat_deg, fix.lon_deg, fix.relative_alt_m)
-        if local is not None and fix is not self._last_fix and (
-                not self._track or abs(local[0] - self._track[-1][0]) + abs(local[1] - self._track[-1][1]) >= TRACK_STEP_M):
+        if local is not None and fix is not self._last_fix and self._moved(local):
             self._last_fix = fix
             self._fixes += 1
             if self._fixes % self._track_stride == 0:
@@ -206,6 +205,13 @@ class StatusPublisher:
             waypoints=tuple(r.waypoints), next_waypoint=r.next_waypoint, uploaded_waypoints=r.uploaded_waypoints,
             images=tuple(self._images), track=tuple(self._track), replan_ms=tuple(r.replan_ms),
             area=service.area, problem=service.problem)
+
+
+    def _moved(self, local: Position) -> bool:
+        if not self._track:
+            return True
+        x, y = self._track[-1]
+        return abs(local[0] - x) + abs(local[1] - y) >= TRACK_STEP_M
 
 
 def _replace_error(snapshot: Snapshot, version: int, error: str) -> Snapshot:
