@@ -102,3 +102,10 @@ log:
 
 limits:
   memory_mb: 300.0                # the map's dense covariance (N^2 float64, 4 copies at peak) must fit in this
+
+status:                           # the operator's read-only status page: map and uncertainty, ROI, path, waypoints,
+                                  # budget, state (docs/companion.md, "Status page"); null listen = no page
+  listen: 127.0.0.1:8080          # HOST:PORT or [IPV6]:PORT; loopback = this computer only (reach it by ssh -L);
+                                  # 0.0.0.0:8080 = the vehicle's network, which needs token_file
+  token_file: null                # a file with the token (?token=... or Authorization: Bearer ...), read at start;
+                                  # required off loopback: missing or empty is a config error before take-off

@@ -1,15 +1,16 @@
 """A :class:`~companion.status.snapshot.Snapshot` as the page's JSON and as the map picture (server side).
 
 The picture (``/api/map.png``) is the map's mean and its uncertainty (per-cell variance) side by side, north up,
-with the planning ROI's contour (cells where ``μ + β σ² ≥ μ_th``, eq. 4) drawn in white on both. The path,
-images and waypoints are drawn by the page over it from the JSON, in the picture's pixel coordinates::
+``cell_px`` pixels per cell (at most 4: the page scales it up with crisp edges, so it stays a few hundred bytes
+to encode and send). Everything else is drawn by the page over it as vector graphics, from the JSON: the
+planning ROI's contour (``roi_contour_m``: the cell edges between ROI cells, where ``μ + β σ² ≥ μ_th`` (eq. 4),
+and the others), the path flown, the images and the waypoints, all in map metres; in picture pixels::
 
     x_px = panel.x_px + x_m · px_per_m        y_px = (height_m − y_m) · px_per_m
 
 Colour scales change as little as possible, so that a change of colour is a change of the map: the mean from 0
 to 1, widened only when the mean leaves that range (``min(0, μ)`` to ``max(1, μ)``), the variance from 0 to the
-prior's ``σ²``. The PNG is encoded here (filter 0
-rows, zlib) rather than with an imaging library: it is a few kB, and the server thread stays light.
+prior's ``σ²``. The PNG is encoded here (filter 0 rows, zlib) rather than with an imaging library.
 """
 
 from __future__ import annotations
@@ -28,10 +29,9 @@ from companion.status.snapshot import Snapshot
 _VIRIDIS = ((0x44, 0x01, 0x54), (0x3B, 0x52, 0x8B), (0x21, 0x91, 0x8C), (0x5E, 0xC9, 0x62), (0xFD, 0xE7, 0x25))
 _INFERNO = ((0x00, 0x00, 0x04), (0x57, 0x10, 0x6E), (0xBC, 0x37, 0x54), (0xF9, 0x8E, 0x09), (0xFC, 0xFF, 0xA4))
 """Colour maps as five evenly spaced anchors (matplotlib's viridis and inferno at 0, ¼, ½, ¾, 1)."""
+MAX_CELL_PX = 4
 PANEL_PX = 240
-"""A panel's longer side is about this many pixels (whole pixels per cell, 1 to 24)."""
-GAP_PX = 8
-_ROI_RGB = (255, 255, 255)
+"""A panel's longer side is at most this many pixels (whole pixels per cell, 1 to ``MAX_CELL_PX``)."""
 _GAP_RGB = (255, 255, 255)
 
 
@@ -63,15 +63,16 @@ def encode_png(rgb: NDArray[np.uint8]) -> bytes:
 def geometry(snapshot: Snapshot) -> dict[str, Any]:
     """The picture's layout and colour scales (what the page needs to draw over it)."""
     grid = snapshot.area.grid
-    cell_px = max(1, min(24, PANEL_PX // max(grid.rows, grid.cols)))
+    cell_px = max(1, min(MAX_CELL_PX, PANEL_PX // max(grid.rows, grid.cols)))
     w, h = grid.cols * cell_px, grid.rows * cell_px
     mean = snapshot.belief.mean
     return {
-        "version": snapshot.map_version, "width_px": 2 * w + GAP_PX, "height_px": h, "cell_px": cell_px,
+        "version": snapshot.map_version, "width_px": 2 * w + cell_px, "height_px": h, "cell_px": cell_px,
         "px_per_m": cell_px / grid.resolution_m, "width_m": grid.width_m, "height_m": grid.height_m,
         "panels": [
             {"name": "mean", "x_px": 0, "min": min(0.0, float(mean.min())), "max": max(1.0, float(mean.max()))},
-            {"name": "variance", "x_px": w + GAP_PX, "min": 0.0, "max": float(snapshot.problem.config.gp.variance)},
+            {"name": "variance", "x_px": w + cell_px, "min": 0.0,
+             "max": float(snapshot.problem.config.gp.variance)},
         ],
     }
 
@@ -82,29 +83,32 @@ def roi_mask(snapshot: Snapshot) -> NDArray[np.bool_]:
     return np.asarray(snapshot.problem.roi(snapshot.belief), dtype=bool).reshape(grid.rows, grid.cols)
 
 
+def roi_contour_m(snapshot: Snapshot) -> list[list[float]]:
+    """``[x0, y0, x1, y1]`` map-metre segments: every cell edge with an ROI cell on one side only."""
+    roi = roi_mask(snapshot)
+    r = snapshot.area.grid.resolution_m
+    segments = []
+    # Between columns c and c + 1 of a row (a vertical edge at x = (c + 1) r), and between rows (horizontal).
+    for row, col in zip(*np.nonzero(roi[:, :-1] != roi[:, 1:]), strict=True):
+        segments.append([(col + 1) * r, row * r, (col + 1) * r, (row + 1) * r])
+    for row, col in zip(*np.nonzero(roi[:-1, :] != roi[1:, :]), strict=True):
+        segments.append([col * r, (row + 1) * r, (col + 1) * r, (row + 1) * r])
+    return [[round(float(v), 3) for v in seg] for seg in segments]
+
+
 def map_png(snapshot: Snapshot) -> bytes:
-    """Mean | variance, north up, the ROI contour in white on both (see the module docstring)."""
+    """Mean | variance, north up, ``cell_px`` pixels per cell (see the module docstring)."""
     g = geometry(snapshot)
     grid = snapshot.area.grid
     s = g["cell_px"]
-    roi = roi_mask(snapshot)[::-1]
-    edge = np.zeros((grid.rows * s, grid.cols * s), dtype=bool)
-    big = roi.repeat(s, axis=0).repeat(s, axis=1)
-    # A pixel lies on the contour when its neighbour to the east or north is on the other side of it.
-    edge[:, :-1] |= big[:, :-1] != big[:, 1:]
-    edge[:, 1:] |= big[:, :-1] != big[:, 1:]
-    edge[:-1, :] |= big[:-1, :] != big[1:, :]
-    edge[1:, :] |= big[:-1, :] != big[1:, :]
     panels = []
     for panel, values, lut in ((g["panels"][0], snapshot.belief.mean, MEAN_LUT),
                                (g["panels"][1], snapshot.belief.variance, VARIANCE_LUT)):
         span = max(panel["max"] - panel["min"], 1e-12)
         level = np.clip((np.asarray(values) - panel["min"]) / span, 0.0, 1.0)
         rgb = lut[(level * 255).round().astype(np.intp)].reshape(grid.rows, grid.cols, 3)[::-1]
-        rgb = rgb.repeat(s, axis=0).repeat(s, axis=1)
-        rgb[edge] = _ROI_RGB
-        panels.append(rgb)
-    gap = np.empty((grid.rows * s, GAP_PX, 3), dtype=np.uint8)
+        panels.append(rgb.repeat(s, axis=0).repeat(s, axis=1))
+    gap = np.empty((grid.rows * s, s, 3), dtype=np.uint8)
     gap[:] = _GAP_RGB
     return encode_png(np.concatenate([panels[0], gap, panels[1]], axis=1))
 
@@ -129,6 +133,7 @@ def state(snapshot: Snapshot) -> dict[str, Any]:
                    "left_s": round(max(0.0, s.budget_s - s.reserve_s - used - committed), 2)},
         "roi_trace": round(s.roi_trace, 4),
         "roi_cells": int(roi_mask(s).sum()),
+        "roi_contour_m": roi_contour_m(s),
         "replan_ms_p50": round(statistics.median(s.replan_ms), 2) if s.replan_ms else None,
         "replans": len(s.replan_ms),
         "position": None if fix is None or s.position_m is None else {
@@ -138,7 +143,7 @@ def state(snapshot: Snapshot) -> dict[str, Any]:
                       "queued": [_xyz(p) for p in wp[s.next_waypoint:max(s.next_waypoint, s.uploaded_waypoints)]],
                       "planned": [_xyz(p) for p in wp[max(s.next_waypoint, s.uploaded_waypoints):]]},
         "images": [_xyz(wp[k]) for k in s.images if k < len(wp)],
-        "track": [[round(x, 2), round(y, 2)] for x, y in s.track],
+        "track": s.track,
         "map": {**geometry(s), "png": f"api/map.png?v={s.map_version}"},
         "error": s.error,
     }

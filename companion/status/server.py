@@ -1,28 +1,31 @@
-"""The status page's HTTP server: standard library only, in daemon threads beside the MAVLink loop.
+"""The status page's HTTP server: standard library only, in two daemon threads beside the MAVLink loop.
 
 Routes (all ``GET``/``HEAD``; anything else is refused, the page is read-only)::
 
     /               the page (one HTML file: works on a phone, redraws on every snapshot)
     /api/state      the latest snapshot as JSON (docs/companion.md, "Status page"), with its age_s
-    /api/map.png    mean | variance with the ROI contour (companion.status.render)
+    /api/map.png    mean | variance, one colour block per cell (companion.status.render)
     /api/events     server-sent events: one ``data: <the /api/state JSON>`` per snapshot, as it is published
 
 With a token (``status.token_file``; required on any non-loopback address) every route needs it, as
 ``?token=...`` or ``Authorization: Bearer ...``; without it the answer is 401. The comparison is constant-time.
 
-Each snapshot is rendered once, however many clients ask (the JSON and PNG are cached by version), in the
-thread of the first request that needs it; the loop only publishes (companion.status.snapshot).
+The server shares the interpreter (and its lock) with the loop, so it is built to hold that lock as little as
+possible: one thread answers requests one after the other (no thread per request; each is a few cached bytes,
+and a client that stalls is dropped after ``REQUEST_TIMEOUT_S``), one more pushes each new snapshot to every
+event stream with non-blocking sends (a stream that cannot take it is closed; browsers reconnect by themselves).
+Each snapshot is rendered once, however many clients ask (the JSON and PNG are cached by version).
 """
 
 from __future__ import annotations
 
 import hmac
+import socket
 import threading
 import time
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler, HTTPServer
 from importlib import resources
-from socket import AF_INET6
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
@@ -30,10 +33,12 @@ from companion.status import render
 from companion.status.address import parse_listen, read_token
 from companion.status.snapshot import Snapshot, StatusPublisher
 
-MAX_STREAMS = 8
-"""Server-sent event streams open at once (each holds a thread); more are answered 503."""
+MAX_STREAMS = 16
+"""Server-sent event streams open at once; more are answered 503."""
 KEEPALIVE_S = 15.0
 """An idle event stream gets a comment line this often (proxies and phones drop silent connections)."""
+REQUEST_TIMEOUT_S = 2.0
+"""A client that sends its request no faster than this is dropped (requests are answered one at a time)."""
 _PAGE = resources.files("companion.status").joinpath("page.html").read_bytes()
 _HEADERS = {
     "Cache-Control": "no-store",
@@ -73,14 +78,17 @@ class StatusServer:
         self.url = address.url(self.port)
         self.publisher: StatusPublisher | None = None
         self.closing = False
-        self.streams = 0
         self.requests = 0
+        self.streams: list[socket.socket] = []
+        """Open event streams (sockets handed over by the request thread, written by the pusher)."""
         self._lock = threading.Lock()
         self._state_cache: tuple[int, bytes] = (-1, b"")
         self._png_cache: tuple[int, bytes] = (-1, b"")
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.5},
-                                        name="status-http", daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.5},
+                                          name="status-http", daemon=True),
+                         threading.Thread(target=self._push, name="status-events", daemon=True)]
+        for t in self._threads:
+            t.start()
 
     def attach(self, publisher: StatusPublisher) -> None:
         """Serve ``publisher``'s snapshots (the loop starts publishing them)."""
@@ -90,11 +98,12 @@ class StatusServer:
     def close(self) -> None:
         self.closing = True
         if self.publisher is not None:
+            self.publisher.url = None
             with self.publisher.changed:
                 self.publisher.changed.notify_all()
-            self.publisher.url = None
         self._httpd.shutdown()
         self._httpd.server_close()
+        self._threads[1].join(timeout=2)
 
     def authorised(self, query: dict[str, list[str]], authorization: str | None) -> bool:
         if self.token is None:
@@ -116,20 +125,72 @@ class StatusServer:
                 self._png_cache = (snapshot.map_version, render.map_png(snapshot))
             return self._png_cache[1]
 
+    def adopt_stream(self, sock: socket.socket) -> bool:
+        """Take over an event stream whose headers are sent; ``False`` when there are too many already."""
+        with self._lock:
+            if len(self.streams) >= MAX_STREAMS:
+                return False
+            sock.setblocking(False)
+            self.streams.append(sock)
+            return True
+
+    def _push(self) -> None:
+        """The event thread: each new snapshot to every stream, a keep-alive comment when there is none."""
+        seen = -1
+        while not self.closing:
+            publisher = self.publisher
+            if publisher is None:
+                time.sleep(0.1)
+                continue
+            with publisher.changed:
+                latest = publisher.latest
+                if not self.closing and (latest is None or latest.version == seen):
+                    publisher.changed.wait(KEEPALIVE_S)  # notified by each publish, and by close
+            snapshot = publisher.latest
+            if self.closing:
+                break
+            if snapshot is None or snapshot.version == seen:
+                message = b": keepalive\n\n"
+            else:
+                seen = snapshot.version
+                message = b"data: " + _with_age(self.state_body(snapshot), snapshot, time.time()) + b"\n\n"
+            with self._lock:
+                streams = list(self.streams)
+            for sock in streams:
+                try:
+                    complete = sock.send(message) == len(message)
+                except OSError:
+                    complete = False
+                if not complete:  # gone, or so far behind that its buffer is full: the browser reconnects
+                    self._drop(sock)
+        with self._lock:
+            streams, self.streams = self.streams, []
+        for sock in streams:
+            sock.close()
+
+    def _drop(self, sock: socket.socket) -> None:
+        with self._lock:
+            if sock in self.streams:
+                self.streams.remove(sock)
+        sock.close()
+
 
 def open_server(listen: str | None, token_file: str | None) -> StatusServer | None:
     """The server for the ``status`` section (``None`` when ``listen`` is null); see :class:`StatusServer`."""
     return None if listen is None else StatusServer(listen, token_file)
 
 
-class _Server(ThreadingHTTPServer):
-    daemon_threads = True
-    block_on_close = False
+class _Server(HTTPServer):
     status: StatusServer
+
+    def shutdown_request(self, request: Any) -> None:
+        if request in self.status.streams:
+            return  # an event stream lives on in the pusher thread
+        super().shutdown_request(request)
 
 
 class _Server6(_Server):
-    address_family = AF_INET6
+    address_family = socket.AF_INET6
 
 
 def _with_age(body: bytes, snapshot: Snapshot, now_s: float) -> bytes:
@@ -139,8 +200,7 @@ def _with_age(body: bytes, snapshot: Snapshot, now_s: float) -> bytes:
 
 class _Handler(BaseHTTPRequestHandler):
     server: _Server
-    timeout = 10.0
-    """A client that stops reading or sending is dropped after this long (it cannot hold a thread)."""
+    timeout = REQUEST_TIMEOUT_S
     server_version = "companion-status"
 
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
@@ -192,38 +252,18 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _events(self, head: bool) -> None:
         status = self.server.status
-        with status._lock:
-            full = status.streams >= MAX_STREAMS
-            if not full:
-                status.streams += 1
-        if full:
+        if len(status.streams) >= MAX_STREAMS:
             self._reply(HTTPStatus.SERVICE_UNAVAILABLE, "text/plain; charset=utf-8",
                         b"503: too many open event streams; poll /api/state instead\n", head)
             return
-        try:
-            self.send_response(HTTPStatus.OK)
-            for key, value in _HEADERS.items():
-                self.send_header(key, value)
-            self.send_header("Content-Type", "text/event-stream")
-            self.end_headers()
-            if head:
-                return
-            publisher = status.publisher
-            seen = -1
-            while not status.closing and publisher is not None:
-                with publisher.changed:
-                    publisher.changed.wait_for(lambda seen=seen: status.closing or (  # type: ignore[misc]
-                        publisher.latest is not None and publisher.latest.version != seen), timeout=KEEPALIVE_S)
-                snapshot = publisher.latest
-                if status.closing:
-                    break
-                if snapshot is None or snapshot.version == seen:
-                    self.wfile.write(b": keepalive\n\n")
-                    continue
-                seen = snapshot.version
-                self.wfile.write(b"data: " + _with_age(status.state_body(snapshot), snapshot, time.time()) + b"\n\n")
-        except OSError:
-            pass  # the client went away
-        finally:
-            with status._lock:
-                status.streams -= 1
+        self.send_response(HTTPStatus.OK)
+        for key, value in _HEADERS.items():
+            self.send_header(key, value)
+        self.send_header("Content-Type", "text/event-stream")
+        self.end_headers()
+        if head:
+            return
+        snapshot = status.publisher.latest if status.publisher is not None else None
+        if snapshot is not None:  # the page draws at once, not at the next publish
+            self.wfile.write(b"data: " + _with_age(status.state_body(snapshot), snapshot, time.time()) + b"\n\n")
+        status.adopt_stream(self.connection)

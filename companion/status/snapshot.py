@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from mapping import Belief
     from planning.problem import PlanningProblem, Position
 
-TRACK_POINTS = 2000
+TRACK_POINTS = 1000
 """The flown path keeps at most this many positions; when full, every other one is dropped (and the rest of the
 flight is sampled at the same, halved density), so a long flight costs the same as a short one."""
 TRACK_STEP_M = 0.25
@@ -185,7 +185,7 @@ class StatusPublisher:
             self._last_fix = fix
             self._fixes += 1
             if self._fixes % self._track_stride == 0:
-                self._track.append((local[0], local[1]))
+                self._track.append((round(local[0], 2), round(local[1], 2)))
                 if len(self._track) >= TRACK_POINTS:
                     self._track = self._track[::2]
                     self._track_stride *= 2

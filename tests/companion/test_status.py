@@ -193,25 +193,24 @@ def test_the_map_picture_is_mean_and_variance_with_the_roi_contour(tmp_path) -> 
                         config.area.grid, config.area.frame, 5.0, 30.0, ()), problem=problem)
     g = render.geometry(snap)
     image = np.asarray(Image.open(io.BytesIO(render.map_png(snap))).convert("RGB"))
-    assert image.shape == (g["height_px"], g["width_px"], 3) == (6 * 24, 2 * 10 * 24 + render.GAP_PX, 3)
     s = g["cell_px"]
+    assert image.shape == (g["height_px"], g["width_px"], 3) == (6 * s, 2 * 10 * s + s, 3) and s == 4
 
-    def cell(panel: int, row: int, col: int) -> np.ndarray:  # centre pixel, row counted from the south
+    def cell(panel: int, row: int, col: int) -> np.ndarray:  # row counted from the south: the picture is north up
         x0 = g["panels"][panel]["x_px"]
-        return image[(5 - row) * s + s // 2, x0 + col * s + s // 2]
+        block = image[(5 - row) * s:(6 - row) * s, x0 + col * s:x0 + (col + 1) * s]
+        assert (block == block[0, 0]).all()  # one colour per cell
+        return block[0, 0]
 
     assert tuple(cell(0, 3, 4)) == tuple(render.MEAN_LUT[255])  # mean 1 = the top of the mean scale
     assert tuple(cell(0, 0, 0)) == tuple(render.MEAN_LUT[0])
     assert tuple(cell(1, 0, 0)) == tuple(render.VARIANCE_LUT[255])  # prior variance = the top of its scale
-    white = np.all(image == 255, axis=2)
-    for panel in (0, 1):  # the contour: around the ROI cell on both panels, nowhere else
-        x0 = g["panels"][panel]["x_px"]
-        box = white[:, x0:x0 + 10 * s]
-        rows, cols = np.nonzero(box)
-        assert rows.min() == (5 - 3) * s - 1 and rows.max() == (5 - 3 + 1) * s
-        assert cols.min() == 4 * s - 1 and cols.max() == 5 * s
+    assert (image[:, 10 * s:11 * s] == 255).all()  # the gap between the panels
     doc = render.state(snap)
     assert doc["roi_cells"] == 1 and doc["map"]["px_per_m"] == s / 2.0
+    # The contour: the four edges of the one ROI cell (x 8-10 m, y 6-8 m), nothing else.
+    assert sorted(doc["roi_contour_m"]) == sorted([[8.0, 6.0, 8.0, 8.0], [10.0, 6.0, 10.0, 8.0],
+                                                   [8.0, 6.0, 10.0, 6.0], [8.0, 8.0, 10.0, 8.0]])
 
 
 def test_dry_run_of_ones_own_config_replaces_only_what_cannot_be_flown(tmp_path) -> None:

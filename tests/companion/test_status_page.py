@@ -82,11 +82,7 @@ const ctx = canvas.getContext('2d');
 ctx.drawImage(img, 0, 0);
 const px = ctx.getImageData(0, 0, canvas.width, canvas.height).data;
 const colours = new Set();
-let white = 0;
-for (let i = 0; i < px.length; i += 4) {
-  colours.add((px[i] << 16) | (px[i + 1] << 8) | px[i + 2]);
-  if (px[i] === 255 && px[i + 1] === 255 && px[i + 2] === 255) white++;
-}
+for (let i = 0; i < px.length; i += 4) colours.add((px[i] << 16) | (px[i + 1] << 8) | px[i + 2]);
 const bar = document.getElementById('budget').getBoundingClientRect().width;
 const width = (id) => document.getElementById(id).getBoundingClientRect().width / bar;
 const vehicle = document.querySelector('#panel-mean .vehicle');
@@ -98,11 +94,12 @@ return {
   statustext: document.getElementById('statustext').textContent,
   age_text: document.getElementById('age').textContent,
   image_markers: n('#panel-mean .image'), image_markers_variance: n('#panel-variance .image'),
+  roi_segments: (document.querySelector('#panel-mean .roi')?.getAttribute('d') || '').split('M').length - 1,
   queued_markers: n('#panel-mean .queued'), planned_markers: n('#panel-mean .planned'),
   track_points: (document.querySelector('#panel-mean .track')?.getAttribute('points') || '').split(' ').length,
   vehicle: vehicle ? [+vehicle.getAttribute('cx'), +vehicle.getAttribute('cy')] : null,
   viewbox: document.getElementById('overlay').getAttribute('viewBox'),
-  img: [img.naturalWidth, img.naturalHeight, img.complete], colours: colours.size, white: white,
+  img: [img.naturalWidth, img.naturalHeight, img.complete], colours: colours.size,
   used: width('b-used'), committed: width('b-committed'), left: width('b-left'),
   budget_s: {...document.getElementById('budget').dataset},
   scroll_width: document.documentElement.scrollWidth, inner_width: window.innerWidth,
@@ -146,7 +143,8 @@ def test_the_page_draws_the_mission_in_a_real_browser(tmp_path) -> None:
         m = state["map"]
         assert drawn["img"] == [m["width_px"], m["height_px"], True]
         assert drawn["viewbox"] == f"0 0 {m['width_px']} {m['height_px']}"
-        assert drawn["colours"] > 20 and drawn["white"] > 0  # a map, not a blank, with its ROI contour
+        assert drawn["colours"] > 20  # a map, not a blank
+        assert drawn["roi_segments"] > 0 and state["roi_cells"] > 0  # with its ROI contour
         # The budget bar: its three parts as wide as the seconds printed under it (reserve 0 in the example).
         seconds = {k: float(v) for k, v in drawn["budget_s"].items()}
         assert 0.0 < seconds["used"] <= state["elapsed_s"] and seconds["total"] == state["budget_s"]
