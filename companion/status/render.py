@@ -87,13 +87,13 @@ def roi_contour_m(snapshot: Snapshot) -> list[list[float]]:
     """``[x0, y0, x1, y1]`` map-metre segments: every cell edge with an ROI cell on one side only."""
     roi = roi_mask(snapshot)
     r = snapshot.area.grid.resolution_m
-    segments = []
-    # Between columns c and c + 1 of a row (a vertical edge at x = (c + 1) r), and between rows (horizontal).
-    for row, col in zip(*np.nonzero(roi[:, :-1] != roi[:, 1:]), strict=True):
-        segments.append([(col + 1) * r, row * r, (col + 1) * r, (row + 1) * r])
-    for row, col in zip(*np.nonzero(roi[:-1, :] != roi[1:, :]), strict=True):
-        segments.append([col * r, (row + 1) * r, (col + 1) * r, (row + 1) * r])
-    return [[round(float(v), 3) for v in seg] for seg in segments]
+    # Between columns c and c + 1 of a row: a vertical edge at x = (c + 1) r; between rows: a horizontal one.
+    rows, cols = np.nonzero(roi[:, :-1] != roi[:, 1:])
+    vertical = np.stack([cols + 1, rows, cols + 1, rows + 1], axis=1)
+    rows, cols = np.nonzero(roi[:-1, :] != roi[1:, :])
+    horizontal = np.stack([cols, rows + 1, cols + 1, rows + 1], axis=1)
+    segments: list[list[float]] = (np.concatenate([vertical, horizontal]) * r).round(3).tolist()
+    return segments
 
 
 def map_png(snapshot: Snapshot) -> bytes:
@@ -113,8 +113,10 @@ def map_png(snapshot: Snapshot) -> bytes:
     return encode_png(np.concatenate([panels[0], gap, panels[1]], axis=1))
 
 
-def _xyz(p: Any) -> list[float]:
-    return [round(float(v), 2) for v in p]
+def _xyz(points: Any) -> list[list[float]]:
+    """Positions ``[n, 3]`` as lists of centimetre-rounded metres."""
+    rounded: list[list[float]] = np.asarray(points, dtype=np.float64).reshape(-1, 3).round(2).tolist()
+    return rounded
 
 
 def state(snapshot: Snapshot) -> dict[str, Any]:
@@ -132,17 +134,17 @@ def state(snapshot: Snapshot) -> dict[str, Any]:
         "budget": {"used_s": round(used, 2), "committed_s": round(committed, 2), "reserve_s": s.reserve_s,
                    "left_s": round(max(0.0, s.budget_s - s.reserve_s - used - committed), 2)},
         "roi_trace": round(s.roi_trace, 4),
-        "roi_cells": int(roi_mask(s).sum()),
+        "roi_cells": int(np.count_nonzero(roi_mask(s))),
         "roi_contour_m": roi_contour_m(s),
         "replan_ms_p50": round(statistics.median(s.replan_ms), 2) if s.replan_ms else None,
         "replans": len(s.replan_ms),
         "position": None if fix is None or s.position_m is None else {
             "lat_deg": fix.lat_deg, "lon_deg": fix.lon_deg, "relative_alt_m": round(fix.relative_alt_m, 2),
             "x_m": round(s.position_m[0], 2), "y_m": round(s.position_m[1], 2)},
-        "waypoints": {"flown": [_xyz(p) for p in wp[:s.next_waypoint]],
-                      "queued": [_xyz(p) for p in wp[s.next_waypoint:max(s.next_waypoint, s.uploaded_waypoints)]],
-                      "planned": [_xyz(p) for p in wp[max(s.next_waypoint, s.uploaded_waypoints):]]},
-        "images": [_xyz(wp[k]) for k in s.images if k < len(wp)],
+        "waypoints": {"flown": _xyz(wp[:s.next_waypoint]),
+                      "queued": _xyz(wp[s.next_waypoint:max(s.next_waypoint, s.uploaded_waypoints)]),
+                      "planned": _xyz(wp[max(s.next_waypoint, s.uploaded_waypoints):])},
+        "images": _xyz([wp[k] for k in s.images if k < len(wp)]),
         "track": s.track,
         "map": {**geometry(s), "png": f"api/map.png?v={s.map_version}"},
         "error": s.error,
