@@ -72,13 +72,15 @@ def _fetch(host: str, port: int, path: str) -> int:
 
 def _clients(url: str, on: Any, stop: Any, clients: int, hz: float, ok: Any, failed: Any) -> None:
     """The client process: ``clients`` pollers, each ``GET /api/state`` and ``GET /api/map.png`` ``hz`` times a
-    second while ``on`` is set."""
+    second while ``on`` is set; the counts are written once all have stopped (no lock shared across processes
+    that a thread could die holding)."""
     os.nice(19 - os.nice(0))  # phones elsewhere, in the field: this machine's cores go to the companion first
     address = urlsplit(url)
     host, port = address.hostname or "127.0.0.1", address.port or 80
+    counts = [[0, 0] for _ in range(clients)]
 
-    def poller(offset_s: float) -> None:
-        time.sleep(offset_s)
+    def poller(i: int) -> None:
+        time.sleep(i / (clients * hz))
         next_s = time.monotonic()
         while not stop.is_set():
             if not on.is_set():
@@ -90,16 +92,16 @@ def _clients(url: str, on: Any, stop: Any, clients: int, hz: float, ok: Any, fai
                     good = _fetch(host, port, path) == 200
                 except OSError:
                     good = False
-                counter = ok if good else failed
-                with counter.get_lock():
-                    counter.value += 1
+                counts[i][0 if good else 1] += 1
             next_s += 1.0 / hz
             time.sleep(max(0.0, next_s - time.monotonic()))
 
-    threads = [threading.Thread(target=poller, args=(i / (clients * hz),), daemon=True) for i in range(clients)]
+    threads = [threading.Thread(target=poller, args=(i,)) for i in range(clients)]
     for t in threads:
         t.start()
-    stop.wait()
+    for t in threads:
+        t.join()
+    ok.value, failed.value = sum(c[0] for c in counts), sum(c[1] for c in counts)
 
 
 def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_s: float,
@@ -134,7 +136,7 @@ def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_
     Service.step = timed_step  # type: ignore[method-assign]
     ctx = multiprocessing.get_context("spawn")
     on, stop = ctx.Event(), ctx.Event()
-    ok, failed = ctx.Value("i", 0), ctx.Value("i", 0)
+    ok, failed = ctx.RawValue("i", 0), ctx.RawValue("i", 0)
     procs: list[Any] = []
 
     def toggle() -> None:
@@ -159,7 +161,7 @@ def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_
     summary, _ = fly(sitl_config, config, during=during)
     stop.set()
     for p in procs:
-        p.join(timeout=10)
+        p.join(timeout=30)
     result: dict[str, Any] = {"mode": mode, "seed": seed, "state": summary["state"],
                               "measurements": summary["measurements"], "passes": len(passes),
                               "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

@@ -17,7 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -215,6 +215,4 @@ class StatusPublisher:
 
 
 def _replace_error(snapshot: Snapshot, version: int, error: str) -> Snapshot:
-    from dataclasses import replace
-
     return replace(snapshot, version=version, wall_time_s=time.time(), error=error)

@@ -162,7 +162,7 @@ def test_a_dry_run_publishes_what_the_mission_did(tmp_path) -> None:
     assert final["replan_ms_p50"] == pytest.approx(summary["replan_ms_p50"], abs=0.01)
     assert final["roi_trace"] == pytest.approx(summary["final_roi_trace"], abs=1e-3)
     assert final["last_statustext"].startswith("IPP: done: ") and final["reason"].startswith("end action")
-    assert len(final["track"]) >= summary["measurements"]
+    assert len(final["track"]) >= 3  # sampled at each publish (2 Hz wall, every 5 simulated s here)
     # What a client saw on the way: every state, time moving on, the queue ahead of the vehicle, fresh answers.
     states = [s["state"] for s in seen]
     assert {"passive", "active"} <= set(states)
