@@ -38,6 +38,10 @@ class Announcer:
         self._queue: deque[tuple[int, str]] = deque()
         self._next_s = 0.0
         self._last_replan_note_s = -math.inf
+        self.recent: deque[str] = deque(maxlen=64)
+        """The latest texts announced (queued, whether sent yet or not), oldest first."""
+        self.count = 0
+        """Texts announced so far (a reader compares it with the count it saw last)."""
 
     @property
     def pending(self) -> list[str]:
@@ -53,6 +57,8 @@ class Announcer:
             self._last_replan_note_s = now
             self._queue = deque(s for s in self._queue if not s[1].startswith(_REPLAN_PREFIX))
         self._queue.append((SEVERITY[severity], f"IPP: {text}"))
+        self.recent.append(f"IPP: {text}")
+        self.count += 1
 
     def poll(self, now: float, may_send: bool) -> None:
         """Send the oldest queued text when its turn has come and ``may_send`` (there is someone to tell)."""

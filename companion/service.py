@@ -59,6 +59,7 @@ from companion.safety import Safety
 from companion.sdnotify import Notifier
 from companion.sensing import SensingSource
 from companion.state import MISSION_RESTART_TEXT, MissionRecord, belief_digest, find_resumable, new_mission_dir
+from companion.status.snapshot import StatusPublisher
 from companion.uploads import Uploads
 from companion.vehicle import VehicleState
 from planning.problem import PlanningProblem, Position
@@ -139,6 +140,8 @@ class Service:
         flight."""
         self._landed = False
         """The vehicle was seen down and disarmed after this mission was done."""
+        self.status_page = StatusPublisher()
+        """What the operator's status page shows (companion.status); idle until a server attaches to it."""
 
     def _open_new_log(self) -> None:
         c = self.config
@@ -223,6 +226,7 @@ class Service:
         self.protocol.poll(now)
         self.replanner.poll()
         self.fusion.poll(now)
+        self.status_page.maybe_publish(self, now)
 
     # ---------------------------------------------------------------------------------------------------------
     # what the parts share
