@@ -5,7 +5,8 @@ One :class:`Link` owns one pymavlink connection (serial ``DEVICE:BAUD``, ``udpin
 descriptor, then the transport's ``recv``) and parses with pymavlink, so a stream socket that reaches EOF or a
 serial port that errors is noticed at once; the connection is then closed and reopened every
 ``reconnect_interval_s`` until it works. Bytes that do not parse (garbage, truncated packets, bad CRC, a bad
-signature) become pymavlink's ``BAD_DATA`` and are counted and dropped, never raised.
+signature, an unknown message id) are counted in :attr:`Link.bad_packets` and dropped, never raised. Over UDP
+each datagram is parsed on its own: a truncated packet in one cannot swallow the start of the next.
 
 The companion identifies as an onboard computer: :meth:`Link.heartbeat` sends ``MAV_TYPE_ONBOARD_CONTROLLER``
 (18) / ``MAV_AUTOPILOT_INVALID`` from component 191 with the vehicle's system id (never ``MAV_TYPE_GCS``).
@@ -23,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import os
 import select
+import socket
 import struct
 import time
 from collections.abc import Callable
@@ -94,6 +96,7 @@ class Link:
         self._conn: Any = None
         self._next_open_s = 0.0
         self._stream = connection.startswith(("tcp:", "tcpin:"))
+        self._datagrams = connection.startswith(("udp", "mcast:"))
         self.opens = 0
         """How many times the connection was (re)opened."""
         self.bad_packets = 0
@@ -137,6 +140,19 @@ class Link:
             except Exception:  # noqa: BLE001 - closing a broken port may fail in many ways; it is gone anyway
                 pass
         self._conn = None
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """``(host, port)`` this end of a UDP or TCP link is bound to (``None`` while closed, before a UDP client's
+        first send, or for a serial port): where a test sends traffic that should reach the companion."""
+        sock = getattr(self._conn, "port", None)
+        if not isinstance(sock, socket.socket):
+            return None
+        try:
+            host, port = sock.getsockname()[:2]
+        except OSError:
+            return None
+        return None if port == 0 else (host, port)
 
     def reopen(self) -> None:
         """Close the connection now; :meth:`poll` opens it again (e.g. after a silent link)."""
@@ -195,9 +211,18 @@ class Link:
 
     def _parse(self, conn: Any, data: bytes) -> list[Any]:
         out = []
-        msgs = conn.mav.parse_buffer(data) or []
+        mav = conn.mav
+        msgs = mav.parse_buffer(data) or []
+        if self._datagrams and mav.buf_len() > 0:
+            # A UDP datagram carries whole packets: bytes left over are a truncated packet (or junk that looked
+            # like a header). Kept, they would swallow the start of the next datagram, another sender's too, and
+            # a good packet from the vehicle would be lost behind a stranger's broken one.
+            self.bad_packets += 1
+            mav.buf, mav.buf_index = bytearray(), 0
+            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
         for m in msgs:
-            if m.get_type() == "BAD_DATA":
+            if m.get_type() == "BAD_DATA" or isinstance(m, mavlink.MAVLink_unknown):
+                # (an unknown message id is not checked against a CRC extra: random bytes pass as one)
                 self.bad_packets += 1
                 continue
             if self.tlog is not None:
