@@ -713,6 +713,9 @@ class Service:
                 r.waiting_since_s = since
                 self._event("hover_start", since_s=since)
         if r.budget_start_s is not None and self.budget_left_s() <= 0:
+            # An image already received counts first: it often comes in the same read as the telemetry that
+            # shows the budget spent (the vehicle reached its waypoint just in time).
+            self._process_captures(self.clock())
             # Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now.
             for missed in range(r.next_waypoint, len(r.waypoints)):
                 self._event("waypoint_missed", index=missed, reason="budget spent")
