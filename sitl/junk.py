@@ -227,9 +227,9 @@ class JunkSender:
             while sent < due_junk:
                 self._send(self.junk.next())
                 sent += 1
-            waits = [(sent / self.rate_hz) if self.rate_hz > 0 else math.inf,
-                     (beats / self.heartbeat_hz) if self.heartbeat_hz > 0 else math.inf]
-            self._stop.wait(max(0.0, min(min(waits), 1.0) - (time.monotonic() - start)))
+            next_due = min(sent / self.rate_hz if self.rate_hz > 0 else math.inf,
+                           beats / self.heartbeat_hz if self.heartbeat_hz > 0 else math.inf)
+            self._stop.wait(min(max(0.0, next_due - (time.monotonic() - start)), 1.0))
 
     def _send(self, data: bytes) -> None:
         try:
