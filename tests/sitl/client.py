@@ -72,6 +72,8 @@ class Client:
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True)
         self.log: list[mavlink.MAVLink_message] = []
+        self.arrivals_s: list[float] = []
+        """Monotonic wall time at which each message in :attr:`log` was read."""
         self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         hb = self.wait("HEARTBEAT", 5.0)
         assert hb is not None, "no heartbeat from the SITL"
@@ -88,6 +90,7 @@ class Client:
         msg = self.conn.recv_match(blocking=True, timeout=max(timeout_s, 0.0))
         if msg is not None and msg.get_type() != "BAD_DATA":
             self.log.append(msg)
+            self.arrivals_s.append(time.monotonic())
             return msg
         return None
 
@@ -154,25 +157,59 @@ class Client:
             result = self.command(M.MAV_CMD_MISSION_START, 0, 0)
         return result
 
-    def upload(self, items: Sequence[Item], timeout_s: float = 5.0, answer: bool = True) -> int | None:
-        """Upload; answers both request kinds; returns the final MISSION_ACK type (``None`` if none arrived)."""
+    def upload(self, items: Sequence[Item], timeout_s: float = 5.0, answer: bool = True,
+               as_float: bool = False, stop: Callable[[], bool] | None = None) -> int | None:
+        """Upload; answers both request kinds (with legacy float MISSION_ITEMs when ``as_float``); returns the
+        final MISSION_ACK type (``None`` if none arrived within ``timeout_s``, or once ``stop()`` is true).
+
+        Like a ground station on a busy machine: what has arrived is read first and only the vehicle's latest
+        request is answered (at a high speed-up the vehicle asks again every few wall milliseconds; answering
+        each stale request would put items out of order). ArduPilot's INVALID_SEQUENCE is not final (an item
+        answered twice) and the vehicle goes on asking; when the vehicle gives up waiting (OPERATION_CANCELLED:
+        at speed-up 50 its timeout is 0.1 wall seconds) the upload starts again."""
+        recoverable = self.heartbeat.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+        kinds = ("MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK")
+        self.drain()  # requests left from an earlier transfer are not for this one
         self.mav.mission_count_send(1, 1, len(items), 0)
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            msg = self.wait(("MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK"), deadline - time.monotonic())
+        while time.monotonic() < deadline and (stop is None or not stop()):
+            msg = self.wait(kinds, min(deadline - time.monotonic(), 0.1))
             if msg is None:
-                return None
-            if msg.get_type() == "MISSION_ACK":
-                return int(msg.type)
-            if answer:
-                self.send_item(msg.seq, items[msg.seq])
+                continue
+            batch = [msg, *(m for m in self.drain() if m.get_type() in kinds)]
+            acks = [m for m in batch if m.get_type() == "MISSION_ACK"
+                    and not (recoverable and m.type == M.MAV_MISSION_INVALID_SEQUENCE)]
+            if acks and not (answer and acks[-1].type == M.MAV_MISSION_OPERATION_CANCELLED):
+                return int(acks[-1].type)
+            if acks:
+                self.mav.mission_count_send(1, 1, len(items), 0)
+                continue
+            requests = [m for m in batch if m.get_type() != "MISSION_ACK"]
+            if answer and requests and 0 <= requests[-1].seq < len(items):
+                self.send_item(requests[-1].seq, items[requests[-1].seq], as_float)
         return None
 
-    def send_item(self, seq: int, it: Item) -> None:
-        self.mav.mission_item_int_send(1, 1, seq, it.frame, it.command, it.current, 1, *it.params, it.x, it.y,
-                                       it.z, 0)
+    def drain(self) -> list[mavlink.MAVLink_message]:
+        """Every message already received and not yet read (logged as usual)."""
+        start = len(self.log)
+        while self.next(0.0) is not None:
+            pass
+        return self.log[start:]
+
+    def send_item(self, seq: int, it: Item, as_float: bool = False) -> None:
+        if not as_float:
+            self.mav.mission_item_int_send(1, 1, seq, it.frame, it.command, it.current, 1, *it.params, it.x, it.y,
+                                           it.z, 0)
+            return
+        # MISSION_ITEM: degrees as floats for positional frames (params 5-6 as they are otherwise), and the
+        # frame without its _INT suffix.
+        scale = 1e-7 if it.frame != M.MAV_FRAME_MISSION else 1.0
+        frame = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT}.get(it.frame, it.frame)
+        self.mav.mission_item_send(1, 1, seq, frame, it.command, it.current, 1, *it.params, it.x * scale,
+                                   it.y * scale, it.z, 0)
 
     def download(self, as_int: bool = True, timeout_s: float = 5.0) -> list[mavlink.MAVLink_message] | None:
+        self.drain()  # (what an earlier transfer left is not an answer to this one)
         self.mav.mission_request_list_send(1, 1, 0)
         count = self.wait("MISSION_COUNT", timeout_s)
         if count is None:

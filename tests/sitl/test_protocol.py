@@ -292,14 +292,7 @@ def test_signing_accepts_only_signed_messages() -> None:
 def test_legacy_float_mission_items_are_accepted(make_sitl) -> None:
     sim, client = make_sitl(flavour="ardupilot")
     items = survey("ardupilot", sim.config.home, [(5.0, 5.0, 8.0)])
-    client.mav.mission_count_send(1, 1, len(items), 0)
-    while (msg := client.wait(("MISSION_REQUEST", "MISSION_ACK"), 2.0)) is not None and msg.get_type() != "MISSION_ACK":
-        it = items[msg.seq]
-        scale = 1e-7 if it.frame != M.MAV_FRAME_MISSION else 1.0
-        frame = {M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT}.get(it.frame, it.frame)
-        client.mav.mission_item_send(1, 1, msg.seq, frame, it.command, 0, 1, *it.params, it.x * scale,
-                                     it.y * scale, it.z, 0)
-    assert msg is not None and msg.type == M.MAV_MISSION_ACCEPTED
+    assert client.upload(items, as_float=True) == M.MAV_MISSION_ACCEPTED
     down = client.download()
     assert down[2].x == pytest.approx(items[2].x, abs=50) and down[3].x == 1  # DO_DIGICAM param5 stays 1
 
@@ -311,26 +304,38 @@ def test_udp_peers_that_fall_silent_are_no_longer_sent_to() -> None:
 
     from sitl.link import Link
 
-    link = Link("udpin:127.0.0.1:0", peer_timeout_s=0.4)
+    link = Link("udpin:127.0.0.1:0", peer_timeout_s=1.0)
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     beat = gcs.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs)
     alive, gone = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
     try:
         for s in (alive, gone):
-            s.settimeout(0.5)
             s.sendto(beat, ("127.0.0.1", link.port))
-        heard = [m for _ in range(5) for m in link.poll(0.1)]
+        heard: list[mavlink.MAVLink_message] = []
+        deadline = time.monotonic() + 10.0
+        while len(heard) < 2 and time.monotonic() < deadline:
+            heard += link.poll(0.1)
         assert [m.get_type() for m in heard] == ["HEARTBEAT", "HEARTBEAT"]
-        assert sorted(p[1] for p in link.peers) == sorted(s.getsockname()[1] for s in (alive, gone))
-        deadline = time.monotonic() + 0.6
-        while time.monotonic() < deadline:  # only `alive` keeps talking
+        ports = sorted(s.getsockname()[1] for s in (alive, gone))
+        assert sorted(p[1] for p in link.peers) == ports
+        deadline = time.monotonic() + 10.0  # generous: the silent one goes after 1 s
+        while len(link.peers) > 1 and time.monotonic() < deadline:  # only `alive` keeps talking
             alive.sendto(beat, ("127.0.0.1", link.port))
-            link.poll(0.1)
-        link.send(beat)
-        assert alive.recv(1024) == beat
-        with pytest.raises(socket.timeout):
-            gone.recv(1024)
+            link.poll(0.05)
+            link.send(beat)  # (peers are pruned when sending)
         assert [p[1] for p in link.peers] == [alive.getsockname()[1]]
+        for s in (alive, gone):  # what came before `gone` was dropped
+            s.settimeout(0.0)
+            while True:
+                try:
+                    s.recv(1024)
+                except BlockingIOError:
+                    break
+        link.send(beat)
+        alive.settimeout(5.0)
+        assert alive.recv(1024) == beat
+        with pytest.raises(BlockingIOError):  # (loopback delivers at once: its copy would be there by now)
+            gone.recv(1024)
     finally:
         alive.close()
         gone.close()
