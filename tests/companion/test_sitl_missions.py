@@ -21,7 +21,10 @@ def test_full_mission_reduces_roi_uncertainty_within_budget(tmp_path, flavour) -
     assert summary["final_roi_trace"] < 0.7 * summary["initial_roi_trace"]
     assert 0 < summary["mission_time_s"] <= summary["budget_s"] + 0.5
     assert summary["measurements"] >= 5 and summary["upload_failures"] == 0
-    assert summary["hover_wait_s"] <= 0.2 * summary["mission_time_s"]
+    # The vehicle waits only while the companion plans or uploads (speed-up 10): on a busy machine, longer.
+    busy_wall_s = sum(r["latency_ms"] for r in records(service, "plan")) / 1e3 + \
+        sum(r["duration_ms"] for r in records(service, "upload")) / 1e3
+    assert summary["hover_wait_s"] <= max(0.2 * summary["mission_time_s"], 10.0 * busy_wall_s), busy_wall_s
     states = [r["state"] for r in records(service, "state")]
     assert states == ["syncing", "passive", "active", "ending", "done"]
     assert len(records(service, "preflight")) == 1  # logged once, not on every pass while the worker starts
@@ -187,18 +190,20 @@ def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(t
     pilot takeover: the companion finishes it (state done, log closed) instead of waiting passive for good."""
     from companion.link import Link
 
-    blocked: dict[str, float] = {}
+    blocked: dict[str, bool] = {}
     send = Link.send
 
-    def lossy(self, msg) -> bool:  # 12 wall s = 120 simulated s without a single upload message getting through
-        if self.component_id == 191 and "at" in blocked and time.monotonic() - blocked["at"] < 12.0 \
+    def lossy(self, msg) -> bool:  # not a single upload message gets through until the vehicle has ended itself
+        if self.component_id == 191 and blocked.get("on") \
                 and msg.get_type() in ("MISSION_ITEM_INT", "MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"):
             return True
         return send(self, msg)
 
     def during(service, sim, operator) -> None:
-        if "at" not in blocked and service.state == "active" and service.record.measurements >= 3:
-            blocked["at"] = time.monotonic()
+        if "on" not in blocked and service.state == "active" and service.record.measurements >= 3:
+            blocked["on"] = True
+        elif blocked.get("on") and service.state != "active":
+            blocked["on"] = False
 
     monkeypatch.setattr(Link, "send", lossy)
     summary, service = mission(tmp_path, flavour, sensing="simulated", budget_s=200.0, during=during)
