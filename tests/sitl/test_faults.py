@@ -152,9 +152,9 @@ def test_lost_final_ack_but_mission_stored(make_sitl, flavour: str) -> None:
     stored = sim.autopilot.server.uploads_completed + 1
     # No ACK comes: the upload is over once the vehicle has stored it (a generous deadline, not a fixed wait).
     assert client.upload(items, timeout_s=30.0, stop=lambda: sim.autopilot.server.uploads_completed >= stored) is None
-    down = client.download()
+    down = client.download(timeout_s=30.0)
     assert down is not None and [d.x for d in down[1:]] == [it.x for it in items[1:]]
-    assert client.upload(items) == M.MAV_MISSION_ACCEPTED  # only one ACK was swallowed
+    assert client.upload(items, timeout_s=30.0) == M.MAV_MISSION_ACCEPTED  # only one ACK was swallowed
 
 
 def test_gps_glitch_moves_the_reported_position_only(make_sitl) -> None:

@@ -66,19 +66,21 @@ def test_request_data_stream_on_ardupilot(make_sitl) -> None:
 @pytest.mark.parametrize("flavour", FLAVOURS)
 def test_autopilot_version_timesync_and_unsupported_commands(make_sitl, flavour: str) -> None:
     sim, client = make_sitl(flavour=flavour)
+    asked = len(client.log)  # (the answer may come before the ACK, while the client waits for that)
     assert client.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == 0
-    version = client.wait("AUTOPILOT_VERSION", 2.0)
+    version = client.wait("AUTOPILOT_VERSION", 10.0, since=asked)
     assert version is not None
     needed = (M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
               | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
     assert version.capabilities & needed == needed
     client.mav.timesync_send(0, 123456789)
-    reply = client.wait("TIMESYNC", 2.0, lambda m: m.ts1 == 123456789)
+    reply = client.wait("TIMESYNC", 10.0, lambda m: m.ts1 == 123456789)
     assert reply is not None and 0 < reply.tc1 <= sim.time_s * 1e9 + 1
     assert client.command(M.MAV_CMD_DO_FENCE_ENABLE, 1) == M.MAV_RESULT_UNSUPPORTED
-    assert client.wait("STATUSTEXT", 2.0, lambda m: "GPS" in m.text, since=0) is not None  # position ready
+    assert client.wait("STATUSTEXT", 10.0, lambda m: "GPS" in m.text, since=0) is not None  # position ready
+    asked = len(client.log)
     assert client.command(M.MAV_CMD_GET_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
-    home = client.wait("HOME_POSITION", 2.0)
+    home = client.wait("HOME_POSITION", 10.0, since=asked)
     assert home.latitude == round(sim.config.home[0] * 1e7)
 
 
@@ -87,8 +89,7 @@ def test_arming_needs_a_position_estimate(make_sitl, flavour: str) -> None:
     _, client = make_sitl(flavour=flavour, gps_fix_delay_s=30.0, speedup=5.0)
     refused = client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert refused in (M.MAV_RESULT_FAILED, M.MAV_RESULT_DENIED)
-    client.collect(0.2)
-    assert any("position" in m.text.lower() for m in client.of_type("STATUSTEXT"))
+    assert client.wait("STATUSTEXT", 10.0, lambda m: "position" in m.text.lower(), since=0) is not None
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
