@@ -498,6 +498,10 @@ class Service:
         if self.flying_to() >= r.uploaded_waypoints and r.waypoints and not r.planning_done:
             self.budget.hover_start(self.autopilot_clock.now())
         if r.budget_start_s is not None and self.budget.left_s() <= 0:
+            # An image already received counts first: it often comes in the same read as the telemetry that
+            # shows the budget spent (the vehicle reached its waypoint just in time).
+            self.fusion.poll(self.clock())
+            self.fusion.collect(wait=True)
             # Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now.
             self._give_up_waypoints("budget spent")
             if not r.planning_done:
