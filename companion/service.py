@@ -500,8 +500,9 @@ class Service:
         if r.budget_start_s is not None and self.budget.left_s() <= 0:
             # An image already received counts first: it often comes in the same read as the telemetry that
             # shows the budget spent (the vehicle reached its waypoint just in time).
-            self.fusion.poll(self.clock())
-            self.fusion.collect(wait=True)
+            for _ in range(len(self.fusion.pending)):
+                self.fusion.poll(self.clock())
+                self.fusion.collect(wait=True)
             # Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now.
             self._give_up_waypoints("budget spent")
             if not r.planning_done:
