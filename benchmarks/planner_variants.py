@@ -1,15 +1,19 @@
-"""The Gumbel root against the PUCT root of the learned planner: paired missions on the benchmark map.
+"""Paired missions of planner variants: the Gumbel root against the PUCT root, map windows, any settings.
 
-Variants are ``alphazero`` planner settings under a label; the defaults are the mission settings with each root
-(``puct``: 16 simulations, leaf batch 4; ``gumbel``: the same with ``root: gumbel``), and ``--variant
-LABEL=JSON`` adds one (e.g. ``gumbel-m4='{"root": "gumbel", "gumbel_considered": 4}'``). All variants fly the
-same missions (:func:`planning.evaluation.compare`: interleaved, same fields, noise and start; planning time
-charged to the budget). Printed: per variant the replanning p50 / p95 (to check that the wall time per replan is
-equal), the final ROI trace and ROI RMSE (mean ± std); then every variant minus the first at 33 / 67 / 100 % of
-the budget, mean ± standard error over the repetitions and the repetitions it wins (lower is better), the form
-of ``benchmarks/paired_differences.py`` (which gives the same table from the ``runs.csv`` written by ``--out``).
+A variant is a label and planner settings (JSON; ``"planner"`` names the planner, default ``alphazero``). The
+defaults are the learned planner's mission settings with each root (``puct``: 16 simulations, leaf batch 4;
+``gumbel``: the same with ``root: gumbel``); ``--variant LABEL=JSON`` adds one (e.g.
+``gumbel-m4='{"root": "gumbel", "gumbel_considered": 4}'``, ``greedy='{"planner": "greedy"}'``), ``--only``
+drops the defaults. All variants fly the same missions (:func:`planning.evaluation.compare`: interleaved, same
+fields, noise and start; planning time charged to the budget unless ``--no-charge``) on the benchmark preset,
+or on ``--cells`` × ``--cells`` cells of 2.5 m with ``--budget-s``. Printed: per variant the replanning p50 /
+p95 (to check that the wall time per replan is equal), the final ROI trace and ROI RMSE (mean ± std); then
+every variant minus the first at 33 / 67 / 100 % of the budget, mean ± standard error over the repetitions and
+the repetitions it wins (lower is better), the form of ``benchmarks/paired_differences.py`` (which gives the
+same table from the ``runs.csv`` written by ``--out``).
 
-Run: ``python benchmarks/gumbel_root.py [--repetitions 10] [--seed 1] [--variant LABEL=JSON ...] [--out DIR]``.
+Run: ``python benchmarks/planner_variants.py [--repetitions 10] [--seed 1] [--variant LABEL=JSON ...] [--only]
+[--cells 40 --budget-s 600] [--no-charge] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -17,16 +21,19 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import _common  # noqa: F401  (first: pins BLAS threads, un-shadows the packages)
 import numpy as np
 
+from mapping import Grid
 from planning.evaluation import READOUTS, EvaluationSettings, compare, runs_table
 from planning.planner import make_planner
-from planning.problem import PlanningProblem
+from planning.problem import PlanningProblem, preset
 
 DEFAULT_VARIANTS = {"puct": {}, "gumbel": {"root": "gumbel"}}
 
@@ -49,30 +56,45 @@ def main() -> None:
     parser.add_argument("--variant", type=_variant, action="append", default=[],
                         help="LABEL=JSON alphazero settings (repeatable); the first variant is the reference")
     parser.add_argument("--only", action="store_true", help="only the --variant ones, not puct and gumbel")
+    parser.add_argument("--cells", type=int, help="a square map of this many 2.5 m cells a side (default: 15)")
+    parser.add_argument("--budget-s", type=float, help="mission budget, s (default: the preset's 150)")
+    parser.add_argument("--no-charge", action="store_true", help="do not charge planning time to the budget")
     parser.add_argument("--out", type=Path, help="write runs.csv and summary.json here")
     args = parser.parse_args()
     if args.repetitions < 2:
-        raise SystemExit(f"gumbel_root: --repetitions must be ≥ 2 for standard errors, got {args.repetitions}")
+        raise SystemExit(f"planner_variants: --repetitions must be ≥ 2 for standard errors, got {args.repetitions}")
     variants = {} if args.only else dict(DEFAULT_VARIANTS)
     variants.update(dict(args.variant))
-    problem = PlanningProblem.from_preset("benchmark")
+    if not variants:
+        raise SystemExit("planner_variants: --only needs at least one --variant")
+    config = preset("benchmark")
+    if args.cells is not None:
+        config = replace(config, grid=Grid(args.cells, args.cells, 2.5))
+    if args.budget_s is not None:
+        config = replace(config, budget_s=args.budget_s)
+    problem = PlanningProblem(config)
     planners = []
     for label, settings in variants.items():
-        planner = make_planner("alphazero", problem, settings)
+        settings = dict(settings)
+        planner = make_planner(str(settings.pop("planner", "alphazero")), problem, settings)
         planner.name = label  # type: ignore[misc]  # missions are grouped by this name
         planners.append(planner)
     started = time.time()
-    comparison = compare(problem, planners, args.seed, args.repetitions, EvaluationSettings(), time.perf_counter)
+    evaluation = EvaluationSettings(charge_planning_time=not args.no_charge)
+    comparison = compare(problem, planners, args.seed, args.repetitions, evaluation, time.perf_counter)
     summary = comparison.summary()
     budget = problem.config.budget_s
-    print(f"benchmark map, {args.repetitions} paired repetitions, seed {args.seed}, "
-          f"{time.time() - started:.0f} s wall")
-    print(f"{'variant':<14} {'settings':<44} {'p50 ms':>7} {'p95 ms':>7} {'ROI Tr 100%':>14} {'RMSE 100%':>16}")
+    grid = problem.grid
+    print(f"{grid.rows}×{grid.cols} cells, budget {config.budget_s:g} s, {args.repetitions} paired repetitions, "
+          f"seed {args.seed}, planning time {'not ' if args.no_charge else ''}charged, "
+          f"{time.time() - started:.0f} s wall, load average {os.getloadavg()[0]:.1f}")
+    print(f"{'variant':<14} {'settings':<44} {'p50 ms':>7} {'p95 ms':>7} {'ROI Tr 100%':>15} {'RMSE 100%':>16} "
+          f" {'images':>6}")
     for label, settings in variants.items():
         e = summary[label]
         tr, rm = e["roi_trace"]["100"], e["roi_rmse"]["100"]
         print(f"{label:<14} {json.dumps(settings):<44} {e['replan_ms_p50']:>7.1f} {e['replan_ms_p95']:>7.1f} "
-              f"{tr['mean']:>7.2f} ± {tr['std']:<4.2f} {rm['mean']:>8.4f} ± {rm['std']:.4f}")
+              f"{tr['mean']:>7.2f} ± {tr['std']:<5.2f} {rm['mean']:>8.4f} ± {rm['std']:.4f} {e['waypoints']:>6.1f}")
     reference = next(iter(variants))
     print(f"\nvariant − {reference}, mean ± standard error over {args.repetitions} paired repetitions "
           "(negative: the variant lower)")
