@@ -27,7 +27,6 @@ def run(args: argparse.Namespace) -> int:
     from companion.config import config_warnings, load_config
     from companion.sensing import FramesSource, SimulatedSource
     from companion.service import Service
-    from companion.status.server import open_server
     from planning.config import ConfigError
 
     try:
@@ -47,7 +46,10 @@ def run(args: argparse.Namespace) -> int:
         source = FramesSource(s.frames_dir, grid, config.area.frame, camera)
     status = None
     try:
-        status = open_server(config.status.listen, config.status.token_file)  # a taken port: an error on the ground
+        if config.status.listen is not None:  # bound first: a taken port is an error on the ground
+            from companion.status.server import StatusServer
+
+            status = StatusServer(config.status.listen, config.status.token_file)
         service = Service(config, source)
     except (OSError, ValueError) as exc:
         if status is not None:
