@@ -77,7 +77,8 @@ def test_autopilot_version_timesync_and_unsupported_commands(make_sitl, flavour:
     reply = client.wait("TIMESYNC", 10.0, lambda m: m.ts1 == 123456789)
     assert reply is not None and 0 < reply.tc1 <= sim.time_s * 1e9 + 1
     assert client.command(M.MAV_CMD_DO_FENCE_ENABLE, 1) == M.MAV_RESULT_UNSUPPORTED
-    assert client.wait("STATUSTEXT", 10.0, lambda m: "GPS" in m.text, since=0) is not None  # position ready
+    # Position ready (its one-shot "GPS" text may have gone out before this client was a peer, on a busy machine).
+    assert client.wait("HEARTBEAT", 10.0, lambda m: sim.time_s > sim.config.gps_fix_delay_s) is not None
     asked = len(client.log)
     assert client.command(M.MAV_CMD_GET_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
     home = client.wait("HOME_POSITION", 10.0, since=asked)
