@@ -26,8 +26,11 @@ import math
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
+from companion.missionlog import MissionLog
+from companion.replay import REFIT_KIND
 from companion.vehicle import Capture
-from mapping import Belief, MeasurementModel, evaluate_map, roi_trace, update
+from mapping import Belief, GPParams, MeasurementModel, evaluate_map, roi_trace, update
+from mapping.refit import PriorRefit, Refit
 
 if TYPE_CHECKING:
     from companion.service import Service
@@ -47,16 +50,39 @@ class Fusion:
         self.pending: list[tuple[Capture, float]] = []
         """Captures seen (with the local time they were first seen) and not fused or given up yet."""
         self._executor: ThreadPoolExecutor | None = None
-        self._inflight: tuple[Future[tuple[Belief, float]], dict[str, Any]] | None = None
+        self._inflight: tuple[Future[tuple[Belief, float, Refit | None]], dict[str, Any]] | None = None
+        self.refit: PriorRefit | None = None
+        """``problem.gp.fit``: the onboard refit of σ² and ℓ (:mod:`mapping.refit`), run on the fusion thread."""
+
+    def start_mission(self, record_log: MissionLog | None = None) -> None:
+        """A new (or resumed, with its log) mission: the refit starts from the configured prior or, resuming,
+        from the last logged refit, with the images fused so far."""
+        svc = self.svc
+        gp = svc.config.problem.gp
+        self.refit = None
+        if gp.fit is None:
+            return
+        prior = GPParams(gp.variance, gp.lengthscale_m, gp.mean)
+        images: list[tuple[MeasurementModel, Any]] = []
+        if record_log is not None:
+            done = [Refit.from_record(r) for r in record_log.of_kind(REFIT_KIND)]
+            good = [r for r in done if r.error is None]
+            if good:
+                prior = good[-1].prior
+            images = [(m, z) for m, z, _ in record_log.measurements()]
+        self.refit = PriorRefit(svc.problem.grid, gp.fit, prior, images)
 
     @property
     def busy(self) -> bool:
         """An image is being fused."""
         return self._inflight is not None
 
-    def _fuse(self, belief: Belief, model: MeasurementModel, z: Any) -> tuple[Belief, float]:
+    def _fuse(self, belief: Belief, model: MeasurementModel, z: Any) -> tuple[Belief, float, Refit | None]:
         fused = update(belief, model, z)
-        return fused, self.roi_trace(fused)
+        refit = None if self.refit is None else self.refit.add(model, z)
+        if refit is not None and refit.error is None:
+            fused = self.refit.belief()  # type: ignore[union-attr]  (every image again, under the new prior)
+        return fused, self.roi_trace(fused), refit
 
     def collect(self, wait: bool = False) -> None:
         """Take the fused map when the fusion is done (``wait``: wait for it), and log the measurement."""
@@ -65,11 +91,16 @@ class Fusion:
         future, record = self._inflight
         self._inflight = None
         svc, r = self.svc, self.svc.record
-        r.belief, trace = future.result()
+        r.belief, trace, refit = future.result()
         r.measurements += 1
         svc.event("measurement", **record, elapsed_s=svc.budget.elapsed_s(), roi_trace=trace,
                   leg_overhead_s=r.leg_overhead_s, leg_residual_s=r.leg_residual_s, legs_timed=r.legs_timed)
-        if r.measurements % svc.config.log.checkpoint_every == 0:
+        if refit is not None:
+            # The refitted map is checkpointed at once: a resume or a rebuild starts from it, not from the prior.
+            svc.event(REFIT_KIND, **refit.record())
+            if refit.error is None:
+                svc.announce(f"prior refit: var {refit.prior.variance:.3g}, l {refit.prior.lengthscale_m:.3g} m")
+        if (refit is not None and refit.error is None) or r.measurements % svc.config.log.checkpoint_every == 0:
             self.checkpoint()
         if svc.on_progress is not None:
             svc.on_progress(svc.progress())

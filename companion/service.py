@@ -49,7 +49,7 @@ from companion.geo import MissionArea, MissionItem
 from companion.link import Link, Tlog, load_signing_key
 from companion.mav import MAV_CMD_DO_SET_MODE
 from companion.mission import CommandLong, Outcome
-from companion.missionlog import MissionLogWriter, encode_array
+from companion.missionlog import MissionLogWriter, encode_array, read_log
 from companion.missionplan import CompanionMission
 from companion.planner_host import PlannerHost
 from companion.profiles import AutopilotProfile
@@ -121,6 +121,7 @@ class Service:
         else:
             self.log = MissionLogWriter(resumed.directory, fsync=config.log.fsync)
             self.record = resumed.record
+            self.fusion.start_mission(read_log(resumed.directory))
             self.event("resume", measurements=self.record.measurements, waypoints=len(self.record.waypoints),
                        budget_start_s=self.record.budget_start_s, belief_sha256=belief_digest(self.record.belief),
                        pid=os.getpid())
@@ -159,6 +160,7 @@ class Service:
         self._landed = False
         self.replanner.reset()
         self.budget.last_capture_s = None
+        self.fusion.start_mission()
 
     def _attach_tlog(self) -> None:
         if self.link.tlog is not None:

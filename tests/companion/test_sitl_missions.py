@@ -306,3 +306,22 @@ def test_slow_planning_shows_up_as_hover_wait_and_the_budget_still_holds(tmp_pat
             break
     server.close()
     assert any(n.startswith(b"READY=1") for n in notes) and notes.count(b"WATCHDOG=1") >= 3
+
+
+def test_problem_gp_fit_refits_the_prior_onboard_and_the_log_rebuilds_the_live_map(tmp_path) -> None:
+    from companion.missionlog import read_log
+    from companion.replay import replay
+
+    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", budget_s=60.0,
+                               overrides={"problem": {"gp": {"fit": {"after_images": 3, "every_images": 3}}}})
+    assert summary["state"] == "done", summary
+    refits = records(service, "prior_refit")
+    assert refits and all(r["error"] is None for r in refits)
+    assert refits[0]["images"] == 3 and refits[0]["previous"]["variance"] == service.config.problem.gp.variance
+    # Each refit is followed by a checkpoint of the refitted map, and a replay of the log gives the live map.
+    kinds = [r["kind"] for r in records(service)]
+    first = kinds.index("prior_refit")
+    assert "checkpoint" in kinds[first:first + 3]
+    again = replay(read_log(service.log_dir))
+    assert np.array_equal(again.final.mean, service.record.belief.mean)
+    assert np.array_equal(again.final.cov, service.record.belief.cov)
