@@ -60,9 +60,18 @@ def test_pilot_takeover_makes_the_companion_passive_and_silent(tmp_path) -> None
 
 
 def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
-    # 5 simulated seconds of silence, 20 s into the flight; speed-up 5 so the drop lasts a wall second.
-    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=40.0, faults=("drop=25:5",),
-                               timeout_s=90.0)
+    # 5 simulated seconds of silence mid-flight (after the second image, however long the planner took to start
+    # on a busy machine); speed-up 5 so the drop lasts a wall second.
+    dropped = {"done": False}
+
+    def drop_mid_flight(service, sim, operator) -> None:
+        if not dropped["done"] and service.state == "active" and service.record.measurements >= 2:
+            sim.faults.drop_link(5.0)
+            dropped["done"] = True
+
+    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=40.0, during=drop_mid_flight,
+                               timeout_s=120.0)
+    assert dropped["done"]
     assert summary["state"] == "done", summary
     states = [(r["state"], r["reason"]) for r in records(service, "state")]
     lost = next(i for i, (s, why) in enumerate(states) if s == "connecting" and "link lost" in why)
@@ -229,8 +238,17 @@ def test_rejected_upload_and_lost_final_ack_are_recovered(tmp_path, flavour) -> 
 
 
 def test_gps_glitch_never_puts_a_waypoint_outside_the_area(tmp_path) -> None:
-    # 25 m north for 8 simulated seconds, mid-mission: reported positions and image poses jump off the map.
-    summary, service = mission(tmp_path, "ardupilot", faults=("gps-glitch=25:8:25:0",), sensing="simulated")
+    # 25 m north for 8 simulated seconds, mid-mission (after the second image): reported positions and image poses
+    # jump off the map.
+    glitched = {"done": False}
+
+    def glitch_mid_flight(service, sim, operator) -> None:
+        if not glitched["done"] and service.state == "active" and service.record.measurements >= 2:
+            sim.faults.gps_glitch(25.0, 0.0, 8.0)
+            glitched["done"] = True
+
+    summary, service = mission(tmp_path, "ardupilot", during=glitch_mid_flight, sensing="simulated")
+    assert glitched["done"]
     assert summary["state"] == "done", summary
     for items in uploaded_missions(service):
         for item in items[1:]:
