@@ -23,8 +23,8 @@ for v in $variants; do train "$v" "$v" 0; done
 for v in ${variants% covariance-input}; do train "$v" "$v-seed1" 1; done
 for r in $runs; do
     printf 'planners:\n  alphazero: {model: %s}\n' "$out/$r/model.pt" > "$out/$r/evaluate.yaml"
-    .venv/bin/companion evaluate --preset ablation --planners alphazero --repetitions 10 --seed 1 \
+    .venv/bin/companion evaluate --prior paper --preset ablation --planners alphazero --repetitions 10 --seed 1 \
         --config "$out/$r/evaluate.yaml" --out "$out/$r/evaluation" --no-progress
 done
-.venv/bin/companion evaluate --preset ablation --planners greedy,cmaes --repetitions 10 --seed 1 \
+.venv/bin/companion evaluate --prior paper --preset ablation --planners greedy,cmaes --repetitions 10 --seed 1 \
     --out "$out/baselines" --no-progress
