@@ -120,6 +120,7 @@ def test_junk_at_100_per_second_costs_no_images_no_uploads_and_puts_no_nan_in_th
     assert not records(service, "other_autopilot")  # no HEARTBEAT in the mix: nothing else looks like a vehicle
 
 
+@pytest.mark.slow  # a third mission; CI runs it in its own step
 def test_a_second_vehicle_heartbeating_from_the_start_changes_nothing_for_vehicle_1(tmp_path, clean) -> None:
     # System 42's HEARTBEAT at 1 Hz of simulated time (10 Hz wall), and its telemetry, from the first pass on.
     junk = JunkOnLink(20.0, seed=SEED, heartbeat_hz=10.0,

@@ -52,9 +52,9 @@ def _wait(condition, operator: Operator, timeout_s: float) -> bool:
 
 def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path) -> None:
     # The vehicle flies on while the companion is dead and restarting, and its planner worker starting (10 s and
-    # more on a loaded 2-core machine, ×5 here): it holds at its last queued waypoint for up to 200 s, and the
+    # more on a loaded 2-core machine, ×10 here): it holds at its last queued waypoint for up to 200 s, and the
     # budget leaves room after that, so the resumed companion finds the mission still going.
-    sitl_config, config = build("ardupilot", "benchmark", "greedy", 5.0, 4, None, "simulated", tmp_path, [],
+    sitl_config, config = build("ardupilot", "benchmark", "greedy", 10.0, 4, None, "simulated", tmp_path, [],
                                 {"problem": {"budget_s": 200.0}, "mission": {"hold_s": 200.0}})
     sim = Sitl(sitl_config)
     endpoint = sim.start()

@@ -107,6 +107,7 @@ return {
 """
 
 
+@pytest.mark.slow  # ~40-60 s (a browser and a dry run); CI runs it in its own step
 def test_the_page_draws_the_mission_in_a_real_browser(tmp_path) -> None:
     driver = _browser()
     token = "field-day-token"
