@@ -25,6 +25,7 @@ from typing import Any, Literal
 
 import yaml
 
+from companion.mav import MAV_COMP_ID_ONBOARD_COMPUTER
 from companion.profiles import ARDUPILOT, PX4
 from companion.status.address import parse_listen, read_token
 from mapping import GeoFrame, Grid, load_raster
@@ -54,7 +55,7 @@ class LinkConfig:
     system_id: int | None = setting(None, ge=1, le=255)
     """The companion's system id; ``null``: the vehicle's own (what the MAVLink spec asks of an onboard
     computer)."""
-    component_id: int = setting(191, ge=1, le=255)
+    component_id: int = setting(MAV_COMP_ID_ONBOARD_COMPUTER, ge=1, le=255)
     """The companion's component id; 191 = ``MAV_COMP_ID_ONBOARD_COMPUTER``."""
     vehicle_system_id: int | None = setting(None, ge=1, le=255)
     """The system id of the vehicle to fly; ``null``: the only autopilot heard for ``heartbeat_timeout_s`` (with

@@ -22,11 +22,11 @@ from typing import Any
 
 import yaml
 
+from companion.mav import MAV_COMP_ID_AUTOPILOT1, MAV_COMP_ID_ONBOARD_COMPUTER, MAV_MODE_FLAG_SAFETY_ARMED
 from companion.missionlog import LogError, read_log
 from companion.operator import Operator
 
 EXAMPLE_CONFIG = Path(__file__).resolve().parent.parent / "systemd" / "companion.example.yaml"
-COMPANION_COMPONENT = 191
 _SENT_AFTER_TAKEOVER = ("MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST", "MISSION_ITEM_INT", "MISSION_ITEM",
                         "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "COMMAND_LONG", "COMMAND_INT",
                         "SET_POSITION_TARGET_GLOBAL_INT", "SET_POSITION_TARGET_LOCAL_NED")
@@ -183,12 +183,12 @@ class FieldTestResult:
         sent: list[str] = []
         while (m := tlog.recv_match()) is not None:
             kind = m.get_type()
-            if kind == "HEARTBEAT" and m.get_srcComponent() == 1 and not switched:
+            if kind == "HEARTBEAT" and m.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1 and not switched:
                 profile = profile_for(int(m.autopilot))
-                if profile is not None and bool(m.base_mode & 128) and \
+                if profile is not None and bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED) and \
                         profile.mode_name(int(m.custom_mode)) in ("LOITER", "POSCTL"):
                     switched = True
-            elif switched and m.get_srcComponent() == COMPANION_COMPONENT:
+            elif switched and m.get_srcComponent() == MAV_COMP_ID_ONBOARD_COMPUTER:
                 sent.append(kind)
         assert switched, "the .tlog has no HEARTBEAT in the pilot's mode"
         return sent

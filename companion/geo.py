@@ -18,39 +18,56 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.mav import (
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_DO_DIGICAM_CONTROL,
+    MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_LOITER_TIME,
+    MAV_CMD_NAV_LOITER_TO_ALT,
+    MAV_CMD_NAV_LOITER_TURNS,
+    MAV_CMD_NAV_LOITER_UNLIM,
+    MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    MAV_CMD_NAV_SPLINE_WAYPOINT,
+    MAV_CMD_NAV_TAKEOFF,
+    MAV_CMD_NAV_VTOL_LAND,
+    MAV_CMD_NAV_VTOL_TAKEOFF,
+    MAV_CMD_NAV_WAYPOINT,
+    MAV_FRAME_GLOBAL,
+    MAV_FRAME_GLOBAL_INT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+    MAV_FRAME_MISSION,
+    SPEED_TYPE_GROUNDSPEED,
+)
 from mapping import GeoFrame, Grid
 from planning.problem import Position
-
-MAV_FRAME_MISSION = 2
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_LOITER_UNLIM = 17
-MAV_CMD_NAV_LOITER_TIME = 19
-MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_DO_CHANGE_SPEED = 178
-MAV_CMD_DO_DIGICAM_CONTROL = 203
-MAV_SPEED_TYPE_GROUNDSPEED = 1
 
 _INSIDE_EPS_M = 1e-3
 
 
-_POSITIONAL_COMMANDS = frozenset({16, 17, 18, 19, 21, 22, 31, 82, 84, 85})
+_POSITIONAL_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS,
+                                  MAV_CMD_NAV_LOITER_TIME, MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF,
+                                  MAV_CMD_NAV_LOITER_TO_ALT, MAV_CMD_NAV_SPLINE_WAYPOINT, MAV_CMD_NAV_VTOL_TAKEOFF,
+                                  MAV_CMD_NAV_VTOL_LAND})
 """NAV commands whose ``x``/``y``/``z`` are a position (WAYPOINT, LOITER_UNLIM/TURNS/TIME, LAND, TAKEOFF,
 LOITER_TO_ALT, SPLINE_WAYPOINT, VTOL_TAKEOFF/LAND); in every other command they are params 5-7."""
-_ALTITUDE_REFERENCE = {0: "amsl", 5: "amsl", 3: "home", 6: "home", 10: "terrain", 11: "terrain"}
+_ALTITUDE_REFERENCE = {MAV_FRAME_GLOBAL: "amsl", MAV_FRAME_GLOBAL_INT: "amsl", MAV_FRAME_GLOBAL_RELATIVE_ALT: "home",
+                       MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: "home", MAV_FRAME_GLOBAL_TERRAIN_ALT: "terrain",
+                       MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: "terrain"}
 """Frames by what their altitude is measured from: the ``_INT`` frame and its float twin are the same
 (ArduPilot stores GLOBAL_RELATIVE_ALT_INT and returns GLOBAL_RELATIVE_ALT)."""
 _BEHAVIOUR_PARAMS: dict[int, tuple[int, ...]] = {
-    16: (1, 2, 4),   # NAV_WAYPOINT: hold, acceptance radius (0 = not kept, as ArduCopter returns it), yaw
-                     # (param3, the fixed-wing pass radius, PX4 zeroes)
-    22: (4,),        # NAV_TAKEOFF: yaw (PX4 zeroes params 1-3; they are for planes)
-    19: (1,),        # NAV_LOITER_TIME: time (ArduPilot turns param3 xtrack 0 into 1; planes only)
-    17: (),          # NAV_LOITER_UNLIM: radius and yaw are for planes
-    21: (4,),        # NAV_LAND: yaw
-    20: (),          # NAV_RETURN_TO_LAUNCH: no parameters
-    178: (1, 2, 3),  # DO_CHANGE_SPEED: speed type, speed, throttle
+    # hold, acceptance radius (0 = not kept, as ArduCopter returns it), yaw (param3, the fixed-wing pass radius,
+    # PX4 zeroes)
+    MAV_CMD_NAV_WAYPOINT: (1, 2, 4),
+    MAV_CMD_NAV_TAKEOFF: (4,),           # yaw (PX4 zeroes params 1-3; they are for planes)
+    MAV_CMD_NAV_LOITER_TIME: (1,),       # time (ArduPilot turns param3 xtrack 0 into 1; planes only)
+    MAV_CMD_NAV_LOITER_UNLIM: (),        # radius and yaw are for planes
+    MAV_CMD_NAV_LAND: (4,),              # yaw
+    MAV_CMD_NAV_RETURN_TO_LAUNCH: (),    # no parameters
+    MAV_CMD_DO_CHANGE_SPEED: (1, 2, 3),  # speed type, speed, throttle
 }
 """The params (1-4) a copter's behaviour depends on, per command; commands not listed compare all four."""
 
@@ -115,7 +132,7 @@ class MissionItem:
         theirs = (other.param1, other.param2, other.param3, other.param4)
         for i in wanted:
             a, b = mine[i - 1], theirs[i - 1]
-            if not _params_equal(a, b) and not (self.command == 16 and i == 2 and 0.0 in (a, b)):
+            if not _params_equal(a, b) and not (self.command == MAV_CMD_NAV_WAYPOINT and i == 2 and 0.0 in (a, b)):
                 return False
         if not self.positional:
             return (self.x, self.y) == (other.x, other.y) and _params_equal(self.z, other.z)
@@ -238,7 +255,7 @@ def camera_item() -> MissionItem:
 
 def speed_item(speed_m_s: float) -> MissionItem:
     """``DO_CHANGE_SPEED`` to a ground speed; throttle (param3) -1 = unchanged."""
-    return MissionItem(MAV_CMD_DO_CHANGE_SPEED, MAV_FRAME_MISSION, param1=MAV_SPEED_TYPE_GROUNDSPEED,
+    return MissionItem(MAV_CMD_DO_CHANGE_SPEED, MAV_FRAME_MISSION, param1=SPEED_TYPE_GROUNDSPEED,
                        param2=speed_m_s, param3=-1.0)
 
 

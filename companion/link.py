@@ -38,10 +38,16 @@ from pymavlink import mavutil  # noqa: E402
 mavutil.set_dialect("ardupilotmega")
 mavlink: Any = mavutil.mavlink
 
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
-_COMMAND_MESSAGES = frozenset({75, 76})  # COMMAND_INT, COMMAND_LONG
+from companion.mav import (  # noqa: E402
+    MAV_AUTOPILOT_INVALID,
+    MAV_COMP_ID_ONBOARD_COMPUTER,
+    MAV_STATE_ACTIVE,
+    MAV_TYPE_ONBOARD_CONTROLLER,
+    MSG_COMMAND_INT,
+    MSG_COMMAND_LONG,
+)
+
+_COMMAND_MESSAGES = frozenset({MSG_COMMAND_INT, MSG_COMMAND_LONG})
 _READ_CHUNK = 4096
 _DATAGRAM_BYTES = 1400
 """A burst over UDP goes in datagrams no larger than this (no IP fragmentation on an Ethernet or Wi-Fi hop)."""
@@ -83,8 +89,8 @@ class Tlog:
 class Link:
     """A MAVLink 2 connection that reconnects by itself."""
 
-    def __init__(self, connection: str, *, component_id: int = 191, system_id: int | None = None,
-                 signing_key: bytes | None = None, reconnect_interval_s: float = 1.0,
+    def __init__(self, connection: str, *, component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+                 system_id: int | None = None, signing_key: bytes | None = None, reconnect_interval_s: float = 1.0,
                  tlog: Tlog | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         self.connection = connection
         self.component_id = component_id

@@ -3,7 +3,8 @@
 The companion speaks the ``ardupilotmega`` dialect (a superset of ``common``, which is what PX4 speaks). Every
 module imports its message ids, commands, frames, results and states from here, so a number is written down once
 and comes from the MAVLink XML through pymavlink; the few the installed dialect does not define are spelt out
-with the XML's value and said so.
+with the XML's value and said so. Autopilot-specific mode numbers (ArduCopter and PX4 ``custom_mode``) are the
+autopilot profiles' (:mod:`companion.profiles`), not here.
 """
 
 from __future__ import annotations
@@ -27,13 +28,25 @@ MSG_HOME_POSITION: int = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 MSG_EXTENDED_SYS_STATE: int = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 MSG_CAMERA_IMAGE_CAPTURED: int = mavlink.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED
 
+# --- components -----------------------------------------------------------------------------------------------
+MAV_COMP_ID_AUTOPILOT1: int = mavlink.MAV_COMP_ID_AUTOPILOT1
+MAV_COMP_ID_ONBOARD_COMPUTER: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+"""The companion's own component id (191)."""
+MAV_COMP_ID_MISSIONPLANNER: int = mavlink.MAV_COMP_ID_MISSIONPLANNER
+"""The scripted operator's component id (190), a ground station's."""
+
 # --- commands -------------------------------------------------------------------------------------------------
 MAV_CMD_NAV_WAYPOINT: int = mavlink.MAV_CMD_NAV_WAYPOINT
 MAV_CMD_NAV_LOITER_UNLIM: int = mavlink.MAV_CMD_NAV_LOITER_UNLIM
+MAV_CMD_NAV_LOITER_TURNS: int = mavlink.MAV_CMD_NAV_LOITER_TURNS
 MAV_CMD_NAV_LOITER_TIME: int = mavlink.MAV_CMD_NAV_LOITER_TIME
 MAV_CMD_NAV_RETURN_TO_LAUNCH: int = mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH
 MAV_CMD_NAV_LAND: int = mavlink.MAV_CMD_NAV_LAND
 MAV_CMD_NAV_TAKEOFF: int = mavlink.MAV_CMD_NAV_TAKEOFF
+MAV_CMD_NAV_LOITER_TO_ALT: int = mavlink.MAV_CMD_NAV_LOITER_TO_ALT
+MAV_CMD_NAV_SPLINE_WAYPOINT: int = mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT
+MAV_CMD_NAV_VTOL_TAKEOFF: int = mavlink.MAV_CMD_NAV_VTOL_TAKEOFF
+MAV_CMD_NAV_VTOL_LAND: int = mavlink.MAV_CMD_NAV_VTOL_LAND
 MAV_CMD_DO_SET_MODE: int = mavlink.MAV_CMD_DO_SET_MODE
 MAV_CMD_DO_CHANGE_SPEED: int = mavlink.MAV_CMD_DO_CHANGE_SPEED
 MAV_CMD_DO_DIGICAM_CONTROL: int = mavlink.MAV_CMD_DO_DIGICAM_CONTROL
@@ -46,10 +59,16 @@ MAV_CMD_USER_1: int = mavlink.MAV_CMD_USER_1
 """The companion's hand-over request from a ground station (param1 = 1)."""
 
 # --- frames, speed types --------------------------------------------------------------------------------------
+MAV_FRAME_GLOBAL: int = mavlink.MAV_FRAME_GLOBAL
 MAV_FRAME_MISSION: int = mavlink.MAV_FRAME_MISSION
+MAV_FRAME_GLOBAL_RELATIVE_ALT: int = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+MAV_FRAME_GLOBAL_INT: int = mavlink.MAV_FRAME_GLOBAL_INT
 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: int = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-SPEED_TYPE_GROUNDSPEED = 1
-"""``SPEED_TYPE_GROUNDSPEED`` (common.xml ``SPEED_TYPE``; not in the installed pymavlink's dialect)."""
+MAV_FRAME_GLOBAL_TERRAIN_ALT: int = mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT
+MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: int = mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT
+SPEED_TYPE_GROUNDSPEED: int = getattr(mavlink, "SPEED_TYPE_GROUNDSPEED", 1)
+"""``DO_CHANGE_SPEED`` param1 for a ground speed (common.xml ``SPEED_TYPE``, 1): pymavlink 2.4.50 defines it,
+older releases that ``pyproject.toml`` allows may not, hence the XML's value as the fallback."""
 
 # --- mission protocol and command results ---------------------------------------------------------------------
 MAV_MISSION_TYPE_MISSION: int = mavlink.MAV_MISSION_TYPE_MISSION
@@ -64,6 +83,14 @@ MAV_RESULT_IN_PROGRESS: int = mavlink.MAV_RESULT_IN_PROGRESS
 # --- heartbeat: types, autopilots, modes, states --------------------------------------------------------------
 MAV_TYPE_GCS: int = mavlink.MAV_TYPE_GCS
 MAV_TYPE_ONBOARD_CONTROLLER: int = mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+MULTICOPTER_TYPES = frozenset({mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_TYPE_COAXIAL, mavlink.MAV_TYPE_HELICOPTER,
+                               mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_TYPE_OCTOROTOR, mavlink.MAV_TYPE_TRICOPTER,
+                               mavlink.MAV_TYPE_DODECAROTOR})
+"""The vehicle types the companion flies: its missions, modes and flight model are a multicopter's (ArduPlane
+and ArduRover also report ``MAV_AUTOPILOT_ARDUPILOTMEGA``, and RTL = 6 is FBWB on a plane)."""
+NOT_AUTOPILOT_TYPES = frozenset({mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GIMBAL,
+                                 mavlink.MAV_TYPE_ADSB})
+"""HEARTBEAT types that are never the vehicle, whatever their ``autopilot`` field says."""
 MAV_AUTOPILOT_ARDUPILOTMEGA: int = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
 MAV_AUTOPILOT_PX4: int = mavlink.MAV_AUTOPILOT_PX4
 MAV_AUTOPILOT_INVALID: int = mavlink.MAV_AUTOPILOT_INVALID

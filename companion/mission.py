@@ -38,14 +38,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from companion.geo import MissionItem
-
-MAV_MISSION_ACCEPTED = 0
-MAV_MISSION_OPERATION_CANCELLED = 15
-MAV_MISSION_INVALID_SEQUENCE = 13
-MAV_MISSION_DENIED = 14
-MAV_MISSION_TYPE_MISSION = 0
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_IN_PROGRESS = 5
+from companion.mav import (
+    MAV_MISSION_ACCEPTED,
+    MAV_MISSION_DENIED,
+    MAV_MISSION_INVALID_SEQUENCE,
+    MAV_MISSION_OPERATION_CANCELLED,
+    MAV_MISSION_TYPE_MISSION,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_IN_PROGRESS,
+)
 
 Send = Callable[[Any], bool]
 
@@ -104,7 +105,7 @@ class _Transfer:
 
     def _from_target(self, msg: Any) -> bool:
         return bool(msg.get_srcSystem() == self.target[0] and msg.get_srcComponent() == self.target[1]
-                    and getattr(msg, "mission_type", 0) == MAV_MISSION_TYPE_MISSION)
+                    and getattr(msg, "mission_type", MAV_MISSION_TYPE_MISSION) == MAV_MISSION_TYPE_MISSION)
 
     def _arm_timer(self, now_s: float) -> None:
         self._deadline_s = now_s + self.timeout_s

@@ -28,11 +28,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from companion.geo import (
-    MAV_CMD_DO_CHANGE_SPEED,
-    MAV_CMD_DO_DIGICAM_CONTROL,
-    MAV_CMD_NAV_LOITER_TIME,
-    MAV_CMD_NAV_TAKEOFF,
-    MAV_CMD_NAV_WAYPOINT,
     MissionArea,
     MissionItem,
     camera_item,
@@ -40,6 +35,13 @@ from companion.geo import (
     hold_item,
     speed_item,
     takeoff_item,
+)
+from companion.mav import (
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_DO_DIGICAM_CONTROL,
+    MAV_CMD_NAV_LOITER_TIME,
+    MAV_CMD_NAV_TAKEOFF,
+    MAV_CMD_NAV_WAYPOINT,
 )
 from companion.profiles import AutopilotProfile
 from planning.problem import Position

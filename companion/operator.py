@@ -23,22 +23,27 @@ import time
 from typing import Any
 
 from companion.link import Link
+from companion.mav import (
+    MAV_AUTOPILOT_INVALID,
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_MISSION_START,
+    MAV_CMD_USER_1,
+    MAV_COMP_ID_AUTOPILOT1,
+    MAV_COMP_ID_MISSIONPLANNER,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_STATE_ACTIVE,
+    MAV_TYPE_GCS,
+)
 from companion.mission import CommandLong, Outcome
 from companion.profiles import AutopilotProfile, profile_for
-
-MAV_TYPE_GCS = 6
-MAV_AUTOPILOT_INVALID = 8
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_USER_1 = 31010
-MAV_CMD_MISSION_START = 300
 
 
 class Operator:
     """A GCS on its own link to the vehicle, driven step by step from the caller's loop."""
 
     def __init__(self, connection: str, speedup: float = 1.0) -> None:
-        self.link = Link(connection, component_id=190, system_id=255)
+        self.link = Link(connection, component_id=MAV_COMP_ID_MISSIONPLANNER, system_id=255)
         self.timeout_s = 0.5 / speedup
         """Resend an unanswered command after this long: half a simulated second (a vehicle sped up 10× would
         otherwise wait 5 simulated s per lost command, and ArduPilot disarms 10 s after arming on the ground)."""
@@ -64,20 +69,20 @@ class Operator:
     def step(self, timeout_s: float = 0.0) -> None:
         now = time.monotonic()
         for msg in self.link.poll(timeout_s):
-            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:
                 if self.profile is None:
                     self.profile = profile_for(int(msg.autopilot))
                     if self.profile is not None:
-                        self.target = (msg.get_srcSystem(), 1)
+                        self.target = (msg.get_srcSystem(), MAV_COMP_ID_AUTOPILOT1)
                 if self.profile is not None and msg.get_srcSystem() == (self.target or (0,))[0]:
-                    self.armed = bool(msg.base_mode & 128)
+                    self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
                     self.mode = self.profile.mode_name(int(msg.custom_mode))
                     self._heartbeat_s = now
             if self._command is not None:
                 self._command.handle(msg, now)
         if now >= self._next_heartbeat_s:
             self._next_heartbeat_s = now + 1.0
-            self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 4))
+            self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
         if self._command is not None:
             self._command.poll(now)
             if self._command.outcome is Outcome.RUNNING:

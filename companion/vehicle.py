@@ -33,19 +33,18 @@ from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from companion.mav import (
+    MAV_COMP_ID_AUTOPILOT1,
+    MAV_LANDED_STATE_ON_GROUND,
+    MAV_LANDED_STATE_UNDEFINED,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_TYPE_GCS,
+    MULTICOPTER_TYPES,
+    NOT_AUTOPILOT_TYPES,
+    mavlink,
+)
+from companion.profiles import AutopilotProfile, profile_for
 
-from companion.profiles import MAV_MODE_FLAG_SAFETY_ARMED, AutopilotProfile, profile_for
-
-MAV_LANDED_STATE_UNDEFINED = 0
-MAV_LANDED_STATE_ON_GROUND = 1
-MULTICOPTER_TYPES = frozenset({mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_TYPE_COAXIAL, mavlink.MAV_TYPE_HELICOPTER,
-                               mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_TYPE_OCTOROTOR, mavlink.MAV_TYPE_TRICOPTER,
-                               mavlink.MAV_TYPE_DODECAROTOR})
-"""The vehicle types the companion flies: its missions, modes and flight model are a multicopter's (ArduPlane
-and ArduRover also report ``MAV_AUTOPILOT_ARDUPILOTMEGA``, and RTL = 6 is FBWB on a plane)."""
-_NOT_AUTOPILOTS = frozenset({mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GIMBAL,
-                             mavlink.MAV_TYPE_ADSB})
 _UNIX_EPOCH_MIN_US = 10**15  # anything later than 2001-09 is a Unix time, not time since boot
 _UNIX_MAX_US = 4 * 10**15  # 2096: a later Unix time is junk
 _HISTORY_S = 120.0
@@ -312,9 +311,9 @@ class VehicleState:
 
     def _heartbeat(self, msg: Any, local_now_s: float) -> None:
         source = msg.get_srcSystem()
-        if msg.type == mavlink.MAV_TYPE_GCS:
+        if msg.type == MAV_TYPE_GCS:
             self.ground_stations.add(source)
-        if msg.get_srcComponent() != 1 or msg.type in _NOT_AUTOPILOTS:
+        if msg.get_srcComponent() != MAV_COMP_ID_AUTOPILOT1 or msg.type in NOT_AUTOPILOT_TYPES:
             return
         profile = profile_for(int(msg.autopilot))
         if profile is None:
@@ -350,7 +349,7 @@ class VehicleState:
                 return False
         elif source != self.vehicle_system_id:
             return False
-        self.system_id, self.component_id, self.profile = source, 1, profile
+        self.system_id, self.component_id, self.profile = source, MAV_COMP_ID_AUTOPILOT1, profile
         return True
 
     def _clock(self, boot_s: float) -> None:

@@ -294,9 +294,10 @@ def _open_status(config: Any) -> Any:
 def vehicle_home(connection: str, timeout_s: float = 60.0) -> tuple[float, float]:
     """The home (lat, lon) of the vehicle at ``connection``: its HOME_POSITION, asked for until it comes."""
     from companion.link import Link
+    from companion.mav import MAV_CMD_REQUEST_MESSAGE, MAV_COMP_ID_AUTOPILOT1, MSG_HOME_POSITION
     from companion.profiles import profile_for
 
-    link = Link(connection, component_id=191)
+    link = Link(connection)
     target: tuple[int, int] | None = None
     next_ask = 0.0
     deadline = time.monotonic() + timeout_s
@@ -304,9 +305,9 @@ def vehicle_home(connection: str, timeout_s: float = 60.0) -> tuple[float, float
         while time.monotonic() < deadline:
             for msg in link.poll(0.1):
                 kind = msg.get_type()
-                if kind == "HEARTBEAT" and target is None and msg.get_srcComponent() == 1 \
+                if kind == "HEARTBEAT" and target is None and msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1 \
                         and profile_for(int(msg.autopilot)) is not None:
-                    target = (msg.get_srcSystem(), 1)
+                    target = (msg.get_srcSystem(), MAV_COMP_ID_AUTOPILOT1)
                     link.set_system_id(target[0])
                 elif kind == "HOME_POSITION" and target is not None and msg.get_srcSystem() == target[0] \
                         and (msg.latitude, msg.longitude) != (0, 0):
@@ -315,7 +316,8 @@ def vehicle_home(connection: str, timeout_s: float = 60.0) -> tuple[float, float
                 next_ask = time.monotonic() + 1.0
                 link.heartbeat()  # a UDP server (udpout: here) answers only peers it has heard
                 if target is not None:
-                    link.send(link.mav.command_long_encode(*target, 512, 0, 242, 0, 0, 0, 0, 0, 0))
+                    link.send(link.mav.command_long_encode(*target, MAV_CMD_REQUEST_MESSAGE, 0, MSG_HOME_POSITION,
+                                                           0, 0, 0, 0, 0, 0))
     finally:
         link.close()
     heard = "no autopilot HEARTBEAT" if target is None else "no HOME_POSITION (no GPS fix yet?)"

@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 
 from companion.commands.dryrun import build, fly
-from companion.geo import MAV_CMD_NAV_RETURN_TO_LAUNCH, MAV_CMD_NAV_WAYPOINT, MissionItem
+from companion.geo import MissionItem
+from companion.mav import MAV_CMD_NAV_RETURN_TO_LAUNCH, MAV_CMD_NAV_WAYPOINT
 from companion.missionlog import decode_array, read_log
 from companion.service import Service
 from sitl.junk import JunkSender

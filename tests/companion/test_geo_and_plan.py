@@ -5,15 +5,14 @@ import math
 
 import pytest
 
-from companion.geo import (
+from companion.geo import MissionArea, end_item
+from companion.mav import (
     MAV_CMD_DO_DIGICAM_CONTROL,
     MAV_CMD_NAV_RETURN_TO_LAUNCH,
     MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_NAV_WAYPOINT,
     MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
     MAV_FRAME_MISSION,
-    MissionArea,
-    end_item,
 )
 from companion.missionplan import CompanionMission, plan_upload
 from companion.profiles import ARDUPILOT, PX4, profile_for

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from companion.geo import MAV_CMD_NAV_WAYPOINT
+from companion.mav import MAV_CMD_NAV_WAYPOINT
 from tests.companion.sitl_helpers import check_complete_log, mission, records, uploaded_missions
 
 
