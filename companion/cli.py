@@ -34,15 +34,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 DRYRUN_MODULE = "companion.commands.dryrun"
 
 
-def _load(module: str):  # type: ignore[no-untyped-def]
-    try:
-        return importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        if exc.name == module:
-            return None
-        raise
-
-
 def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="companion",
@@ -57,19 +48,14 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         if name == chosen:
-            mod = _load(module)
-            if mod is not None:
-                mod.add_arguments(p)
+            importlib.import_module(module).add_arguments(p)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--sitl" in argv and not any(a in COMMANDS for a in argv):
-        mod = _load(DRYRUN_MODULE)
-        if mod is None:
-            print(f"companion: --sitl is not available yet in {__version__}", file=sys.stderr)
-            return 2
+        mod = importlib.import_module(DRYRUN_MODULE)
         parser = argparse.ArgumentParser(prog="companion --sitl", description="dry-run a mission against SITL")
         parser.add_argument("--sitl", action="store_true", help=argparse.SUPPRESS)
         mod.add_arguments(parser)
@@ -80,11 +66,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 0
     module, _ = COMMANDS[args.command]
-    mod = _load(module)
-    if mod is None:
-        print(f"companion: '{args.command}' is not available yet in {__version__}", file=sys.stderr)
-        return 2
-    return int(mod.run(args))
+    return int(importlib.import_module(module).run(args))
 
 
 if __name__ == "__main__":

@@ -113,14 +113,6 @@ class PlannerHost:
                 self.ready = True
         return self.ready
 
-    def wait_ready(self, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not self.poll_ready():
-            if time.monotonic() > deadline:
-                return False
-            time.sleep(0.01)
-        return True
-
     def submit(self, state: PlanningState | Callable[[], PlanningState], seed: Sequence[int]) -> None:
         """Ask for a plan; returns at once. ``state`` may be a function that makes it: it is called, and the
         state pickled and written to the worker, on a sender thread, so the loop never waits for that (at

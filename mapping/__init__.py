@@ -7,7 +7,7 @@ Index order and frames: see :mod:`mapping.grid`.
 from mapping.fields import gaussian_random_field, load_raster, normalise, resample_area
 from mapping.gp import FitResult, GPParams, Observations, fit_fields, fit_hyperparameters, matern32, prior_covariance
 from mapping.grid import GeoFrame, Grid
-from mapping.kalman import Belief, KalmanMap, predict_covariance, trace_reduction, update
+from mapping.kalman import Belief, predict_covariance, trace_reduction, update
 from mapping.metrics import (
     ROI_THRESHOLD,
     MapMetrics,
@@ -29,7 +29,6 @@ __all__ = [
     "GPParams",
     "GeoFrame",
     "Grid",
-    "KalmanMap",
     "MapMetrics",
     "MeasurementModel",
     "Observations",

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from mapping.gp import GPParams, prior_covariance
 from mapping.grid import FloatArray, Grid
-from mapping.sensor import CameraModel, MeasurementModel
+from mapping.sensor import MeasurementModel
 
 _potrf = scipy.linalg.lapack.dpotrf
 _trtrs = scipy.linalg.lapack.dtrtrs
@@ -131,35 +131,3 @@ def update(belief: Belief, model: MeasurementModel, z: NDArray[np.floating]) -> 
     white, _ = _trtrs(chol, innovation, lower=1)
     return Belief(_frozen(belief.mean + w.T @ white), _frozen(_downdate(belief.cov, w)))
 
-
-class KalmanMap:
-    """The mission map: a grid, a camera and the current belief, updated image by image.
-
-    A thin stateful wrapper around the pure functions above for the service and the harness; each update
-    replaces :attr:`belief` with a new read-only one, so beliefs handed out earlier never change.
-    """
-
-    def __init__(self, grid: Grid, camera: CameraModel, belief: Belief) -> None:
-        if belief.mean.shape != (grid.n_cells,):
-            raise ValueError(f"kalman: belief has {belief.mean.size} cells, the grid has {grid.n_cells}")
-        self.grid = grid
-        self.camera = camera
-        self.belief = belief
-
-    @classmethod
-    def from_prior(cls, grid: Grid, camera: CameraModel, params: GPParams) -> KalmanMap:
-        return cls(grid, camera, Belief.prior(grid, params))
-
-    def measurement_model(self, pose: tuple[float, float, float]) -> MeasurementModel:
-        """``H`` and ``R`` for an image taken at ``pose = (x_m, y_m, altitude_m)``."""
-        x, y, z = pose
-        return self.camera.measurement_model(self.grid, x, y, z)
-
-    def update(self, pose: tuple[float, float, float], z: NDArray[np.floating]) -> Belief:
-        """Fuse the values ``z`` of an image taken at ``pose``; returns (and keeps) the new belief."""
-        self.belief = update(self.belief, self.measurement_model(pose), z)
-        return self.belief
-
-    def predict_covariance(self, pose: tuple[float, float, float]) -> FloatArray:
-        """The covariance after an image at ``pose``, without a measurement and without changing the map."""
-        return predict_covariance(self.belief.cov, self.measurement_model(pose))

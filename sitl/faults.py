@@ -210,10 +210,6 @@ class Faults:
         with self._lock:
             self._s.now_s = now_s
 
-    def link_up(self, t_s: float) -> bool:
-        with self._lock:
-            return not any(at <= t_s < at + d for at, d in self._s.link_drops)
-
     def deliveries(self, t_s: float) -> list[float]:
         """Due times of the copies of one message sent at ``t_s``: none (lost), one, or two (duplicated)."""
         with self._lock:

@@ -212,3 +212,14 @@ def test_auto_with_a_named_model_that_does_not_fit_is_rejected_not_swapped(tmp_p
     assert "10×10" in lines[0] and "covariance" in lines[0], result.stderr
     shipped = _check(tmp_path, {"area": AREA, "planner": {"name": "auto"}})
     assert shipped.returncode == 0 and "planner: alphazero" in shipped.stdout, shipped.stdout + shipped.stderr
+
+
+def test_every_cli_command_module_exists_and_has_its_entry_points() -> None:
+    """The CLI imports a command's module only when it runs, without a fallback: each one must be there."""
+    import importlib
+
+    from companion.cli import COMMANDS, DRYRUN_MODULE
+
+    for module in [*(m for m, _ in COMMANDS.values()), DRYRUN_MODULE]:
+        mod = importlib.import_module(module)
+        assert callable(mod.add_arguments) and callable(mod.run), module

@@ -6,7 +6,6 @@ from mapping import (
     CameraModel,
     GPParams,
     Grid,
-    KalmanMap,
     gaussian_random_field,
     predict_covariance,
     roi_trace,
@@ -99,17 +98,18 @@ def test_update_does_not_touch_the_input_and_returns_read_only_arrays():
     assert post.mean[grid.n_cells // 2] > 0.5
 
 
-def test_kalman_map_update_by_pose():
+def test_updates_by_pose_chain_and_predict_the_next_image():
     grid = Grid(8, 8, 2.5)
-    kmap = KalmanMap.from_prior(grid, CAM, GPParams())
-    pose = (10.0, 10.0, 8.0)
-    n = kmap.measurement_model(pose).n_measurements
-    before = kmap.belief
-    after = kmap.update(pose, np.full(n, 0.2))
-    assert kmap.belief is after and after is not before
+    before = Belief.prior(grid, GPParams())
+    cov0 = before.cov.copy()
+    model = CAM.measurement_model(grid, 10.0, 10.0, 8.0)
+    after = update(before, model, np.full(model.n_measurements, 0.2))
+    assert after is not before
+    np.testing.assert_array_equal(before.cov, cov0)
     assert roi_trace(after.cov) < roi_trace(before.cov)
-    expected = predict_covariance(after.cov, kmap.measurement_model(pose))
-    np.testing.assert_array_equal(kmap.predict_covariance(pose), expected)
+    again = update(after, model, np.full(model.n_measurements, 0.3))
+    np.testing.assert_array_equal(predict_covariance(after.cov, model), again.cov)
+    assert roi_trace(again.cov) < roi_trace(after.cov)
 
 
 def test_bad_measurements_are_rejected():
