@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from planning.evaluation import EvaluationSettings
     from planning.problem import ProblemConfig
 
-from companion.commands.train import add_backend_arguments, check_backend
+from companion.commands.train import add_backend_arguments, backend_problem
 
 DEFAULT_PLANNERS = "random,lawnmower,greedy,cmaes,mcts"
 _SECTIONS = ("problem", "planners", "evaluation")
@@ -107,12 +107,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.repetitions < 1:
         return _fail(f"--repetitions must be ≥ 1, got {args.repetitions}")
-    if args.workers is not None and args.workers < 1:
-        return _fail(f"--workers must be ≥ 1, got {args.workers}")
-    try:
-        check_backend(args)
-    except BackendError as exc:
-        return _fail(str(exc))
+    if (why := backend_problem(args)) is not None:
+        return _fail(why)
     if args.prior not in PRIORS:
         return _fail(f"--prior must be one of {', '.join(PRIORS)}, got {args.prior!r}")
     if args.prior_draws < 1:

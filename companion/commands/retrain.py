@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from companion.commands.train import add_backend_arguments, check_backend
+from companion.commands.train import add_backend_arguments, backend_problem
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,10 +89,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.eval_simulations is not None and args.eval_simulations < 1:
         return _fail(f"--eval-simulations must be ≥ 1, got {args.eval_simulations}")
-    try:
-        check_backend(args)
-    except BackendError as exc:
-        return _fail(str(exc))
+    if (why := backend_problem(args)) is not None:
+        return _fail(why)
     try:
         recipe = _recipe(args)
         finetune = FinetuneConfig(iterations=args.iterations, episodes=args.episodes, log_share=args.mix)

@@ -53,6 +53,19 @@ def check_backend(args: argparse.Namespace) -> None:
         import_ray()
 
 
+def backend_problem(args: argparse.Namespace) -> str | None:
+    """Why ``--workers``, ``--backend`` and ``--address`` cannot run (``None``: they can), before any work."""
+    from planning.backends import BackendError
+
+    if args.workers is not None and args.workers < 1:
+        return f"--workers must be ≥ 1, got {args.workers}"
+    try:
+        check_backend(args)
+    except BackendError as exc:
+        return str(exc)
+    return None
+
+
 def _fail(message: str) -> int:
     print(f"companion train: {message}", file=sys.stderr)
     return 2
@@ -65,10 +78,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.iterations < 1:
         return _fail(f"--iterations must be ≥ 1, got {args.iterations}")
-    try:
-        check_backend(args)
-    except BackendError as exc:
-        return _fail(str(exc))
+    if (why := backend_problem(args)) is not None:
+        return _fail(why)
     overrides = {k: v for k, v in (("workers", args.workers), ("seed", args.seed)) if v is not None}
     try:
         preset_name, config = run_settings(args.out, args.preset, args.config, overrides, args.resume)
