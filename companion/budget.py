@@ -34,6 +34,17 @@ class Budget:
         self.last_capture_s: float | None = None
         """Autopilot time of the last image fused (the end of the last leg timed)."""
 
+    def start_when_due(self) -> None:
+        """Active, each pass: start the budget clock once the vehicle has left the take-off item of the
+        companion's mission (at once when it has none)."""
+        svc, r = self.svc, self.svc.record
+        mission = svc.mission.mine()
+        if r.budget_start_s is None and mission is not None:
+            current = svc.vehicle.mission_current
+            if mission.takeoff_m is None or (current is not None and current > svc.profile.first_seq):
+                r.budget_start_s = svc.autopilot_clock.now()
+                svc.event("budget_start", budget_start_s=r.budget_start_s)
+
     def elapsed_s(self) -> float:
         """Effective mission time spent: autopilot seconds since the budget clock started."""
         now = self.svc.autopilot_clock.now()
@@ -54,7 +65,7 @@ class Budget:
     def queue_flight_s(self) -> float:
         """Flight time from the vehicle through the committed waypoints it has not reached yet."""
         svc, r = self.svc, self.svc.record
-        rest = r.waypoints[svc.flying_to():]
+        rest = r.waypoints[svc.mission.flying_to():]
         if not rest:
             return 0.0
         if r.budget_start_s is None and r.takeoff_m is not None:
@@ -76,7 +87,7 @@ class Budget:
         mean length of the legs flown so far, or of the queued ones)."""
         r = self.svc.record
         wp = r.waypoints
-        lengths = [math.dist(wp[j - 1], wp[j]) for j in range(max(self.svc.flying_to(), 1), len(wp))]
+        lengths = [math.dist(wp[j - 1], wp[j]) for j in range(max(self.svc.mission.flying_to(), 1), len(wp))]
         flown = r.leg_distance_sum_m / r.legs_timed if r.legs_timed else None
         typical = flown if flown is not None else (sum(lengths) / len(lengths) if lengths else 0.0)
         return sum(self.leg_charge_s(d) for d in lengths) + self.leg_charge_s(typical)

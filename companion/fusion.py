@@ -26,6 +26,7 @@ import math
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
+from companion import readout
 from companion.missionlog import MissionLog
 from companion.replay import REFIT_KIND
 from companion.vehicle import Capture
@@ -103,7 +104,7 @@ class Fusion:
         if (refit is not None and refit.error is None) or r.measurements % svc.config.log.checkpoint_every == 0:
             self.checkpoint()
         if svc.on_progress is not None:
-            svc.on_progress(svc.progress())
+            svc.on_progress(readout.progress(svc))
 
     def close(self) -> None:
         self.collect(wait=True)

@@ -24,7 +24,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -66,6 +66,14 @@ def _serve(conn: multiprocessing.connection.Connection, name: str, problem: Prob
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
+class Answer(NamedTuple):
+    """A plan, with what it took and the state it was planned from (made on the sender thread)."""
+
+    plan: Plan
+    planning_ms: float
+    state: PlanningState
+
+
 class PlannerHost:
     """One planner, one request at a time, answers collected without blocking."""
 
@@ -90,6 +98,9 @@ class PlannerHost:
         self._outbox: queue.Queue[tuple[Any, list[int]] | None] = queue.Queue()
         self._sender: threading.Thread | None = None
         self._send_error: str | None = None
+        self._sent: PlanningState | None = None
+        """The state of the plan in progress, set by the sender thread before it goes to the worker (so before
+        the worker can answer)."""
 
     def _receive(self) -> tuple[str, Any] | None:
         if not self._conn.poll():
@@ -133,12 +144,13 @@ class PlannerHost:
             make, seed = item
             try:
                 state = make() if callable(make) else make
+                self._sent = state
                 self._conn.send((state, seed))
             except Exception as exc:  # noqa: BLE001 - reported by the next poll, as a worker error would be
                 self._send_error = f"{type(exc).__name__}: {exc}"
 
-    def poll(self) -> tuple[Plan, float] | None:
-        """``(plan, planning_ms)`` once the answer is in, else ``None``; :class:`PlannerError` on a failure."""
+    def poll(self) -> Answer | None:
+        """The :class:`Answer` once it is in, else ``None``; :class:`PlannerError` on a failure."""
         if not self.busy:
             return None
         if self._send_error is not None:
@@ -153,7 +165,9 @@ class PlannerHost:
         if kind == "error":
             raise PlannerError(f"planner {self.name}: {detail}")
         plan, ms = detail
-        return plan, float(ms)
+        state, self._sent = self._sent, None
+        assert state is not None, "an answer without a state sent"
+        return Answer(plan, float(ms), state)
 
     def close(self) -> None:
         if self._sender is not None:

@@ -30,8 +30,6 @@ class Replanner:
         self.history: deque[tuple[Belief, Position]] = deque(maxlen=2)
         """The last beliefs planned from and their origins (the learned planner's input features)."""
         self._plan_for = 0
-        self._origin: Position | None = None
-        self.history_out: deque[Belief] = deque(maxlen=1)
 
     def reset(self) -> None:
         """A new mission."""
@@ -53,6 +51,18 @@ class Replanner:
             svc.planner_name = svc.planner.name
         return ready
 
+    def preflight(self) -> None:
+        """Passive on the ground with nothing planned: plan the first mission from where the vehicle stands (once
+        the worker is ready: the plan, and its log record, wait for it)."""
+        svc, r = self.svc, self.svc.record
+        start = svc.mission.start_position()
+        if start is None or svc.planner.busy or not self.ready():
+            return
+        r.start_m = start
+        r.takeoff_m = start if svc.config.mission.takeoff else None
+        svc.event("preflight", start_m=list(start), takeoff_m=None if r.takeoff_m is None else list(start))
+        self.plan_next()
+
     def _predicted(self, belief: Belief, ahead: list[Position]) -> Belief:
         """``belief`` with the images at the committed, unmeasured waypoints ``ahead`` predicted (covariance)."""
         cov = belief.cov
@@ -69,17 +79,12 @@ class Replanner:
         spent, remaining = svc.budget.planning_s()
         belief, ahead = r.belief, list(r.waypoints[r.next_waypoint:])
         history = tuple(self.history)
-        predicted: deque[Belief] = deque(maxlen=1)
-        self.history_out = predicted
 
         def make() -> PlanningState:
             # On the planner's sender thread: one covariance prediction per queued image (O(N²k) each).
-            state = PlanningState(self._predicted(belief, ahead), origin, remaining, spent, history)
-            predicted.append(state.belief)
-            return state
+            return PlanningState(self._predicted(belief, ahead), origin, remaining, spent, history)
 
         self._plan_for = len(r.waypoints)
-        self._origin = origin
         svc.planner.submit(make, (svc.config.planner.seed, len(r.waypoints)))
 
     def _failed(self, why: str) -> None:
@@ -105,13 +110,12 @@ class Replanner:
             return
         if answer is None:
             return
-        plan, planning_ms = answer
+        plan, planning_ms, seen = answer
         r = svc.record
-        if self.history_out and self._origin is not None:  # what the plan saw: the next plan's history
-            self.history.appendleft((self.history_out.pop(), self._origin))
+        self.history.appendleft((seen.belief, seen.position_m))  # what the plan saw: the next plan's history
         latency_ms = (time.perf_counter() - svc.planner.submitted_s) * 1e3
         if self._plan_for != len(r.waypoints) or svc.state not in ("passive", "active") or (
-                svc.state == "passive" and (svc.flying() or r.budget_start_s is not None)):
+                svc.state == "passive" and (svc.mission.flying() or r.budget_start_s is not None)):
             return  # stale: the mission moved on, or the pilot took over while it was planning
         r.replan_ms.append(planning_ms)
         if plan.done:
@@ -124,10 +128,10 @@ class Replanner:
                   horizon_m=[list(p) for p in plan.waypoints_m], planning_ms=planning_ms,
                   latency_ms=latency_ms, budget_left_s=svc.budget.left_s())
         if svc.state == "active":
-            svc.announce(f"replanned, {svc.queued_ahead() + 1} wp queued, {svc.budget.left_s():.0f} s left",
+            svc.announce(f"replanned, {svc.mission.queued_ahead() + 1} wp queued, {svc.budget.left_s():.0f} s left",
                          replan_note=True)
             svc.uploads.wanted = True
-        elif len(r.waypoints) <= svc.queue_depth:
+        elif len(r.waypoints) <= svc.mission.queue_depth:
             self.plan_next()  # pre-flight: the first waypoint and the queue behind it, then one upload
         else:
             svc.uploads.upload()

@@ -170,7 +170,7 @@ class Safety:
         vehicle in ``handover.mode`` with the companion's mission)."""
         svc = self.svc
         h = svc.config.handover
-        if self.user_handover and svc.flying():
+        if self.user_handover and svc.mission.flying():
             self.user_handover = False
             self._take_over_by_command()
             return
@@ -180,16 +180,26 @@ class Safety:
         if h.trigger != "user_command" and svc.record.waypoints:
             self._check_handover()
 
+    def activate(self, reason: str) -> None:
+        """Handed over: ``active``. Waypoints committed but not on the vehicle (a resumed mission, a takeover
+        mid-upload) go up now, not only with the next plan: the planner may still be starting, and the vehicle
+        would hover meanwhile."""
+        svc = self.svc
+        self.requested_modes.clear()
+        svc.set_state("active", reason)
+        svc.event("handover", reason=reason, mode=svc.vehicle.mode, start_m=svc.record.start_m)
+        svc.uploads.wanted = svc.record.uploaded_waypoints < len(svc.record.waypoints)
+
     def _take_over_by_command(self) -> None:
         """MAV_CMD_USER_1 in flight: plan from here, upload, then switch to the hand-over mode."""
         svc = self.svc
-        start = svc.start_position()
+        start = svc.mission.start_position()
         if start is None:
             return
         if not svc.record.waypoints:
             svc.record.start_m = start
         mode = svc.vehicle.mode
-        svc.activate("handed over by MAV_CMD_USER_1")
+        self.activate("handed over by MAV_CMD_USER_1")
         if mode is not None:
             self.requested_modes.add(mode)  # until the switch to the hand-over mode is done
         self.requested_modes.add(svc.config.handover.mode)
@@ -221,9 +231,9 @@ class Safety:
                 svc.event("handover_check_failed", reason="mission download failed; downloading again")
                 return
             svc.uploads.vehicle_items = items
-            mine = svc.my_mission()
+            mine = svc.mission.mine()
             if mine is not None and mine.accepts(items, svc.area, svc.profile) and svc.vehicle.mode == mode:
-                svc.activate(f"handed over in {mode}")
+                self.activate(f"handed over in {mode}")
             else:
                 diff = None if mine is None else mine.first_difference(items, svc.area, svc.profile)
                 svc.event("handover_refused", reason="the vehicle's mission is not the companion's",

@@ -38,19 +38,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from companion import readout
 from companion.announcer import Announcer, AutopilotClock
 from companion.budget import Budget
 from companion.config import CompanionConfig
+from companion.ending import EndAction
 from companion.fusion import Fusion
-from companion.geo import MissionArea, MissionItem
+from companion.geo import MissionArea
 from companion.link import Link, Tlog, load_signing_key
-from companion.mav import MAV_CMD_DO_SET_MODE
-from companion.mission import CommandLong, Outcome
-from companion.missionlog import MissionLogWriter, encode_array, read_log
-from companion.missionplan import CompanionMission
+from companion.missionlog import MissionLogWriter, read_log
+from companion.missionstate import MissionState
 from companion.planner_host import PlannerHost
 from companion.profiles import AutopilotProfile
 from companion.protocol import ProtocolRunner
@@ -58,11 +55,18 @@ from companion.replanner import Replanner
 from companion.safety import Safety
 from companion.sdnotify import Notifier
 from companion.sensing import SensingSource
-from companion.state import MISSION_RESTART_TEXT, MissionRecord, belief_digest, find_resumable, new_mission_dir
+from companion.state import (
+    MISSION_RESTART_TEXT,
+    MissionRecord,
+    belief_digest,
+    find_resumable,
+    mission_header,
+    new_mission_dir,
+)
 from companion.status.snapshot import StatusPublisher
 from companion.uploads import Uploads
-from companion.vehicle import VehicleState
-from planning.problem import PlanningProblem, Position
+from companion.vehicle import VehicleState, text_of
+from planning.problem import PlanningProblem
 
 _TLOG_FLUSH_S = 0.25
 
@@ -73,8 +77,10 @@ class Service:
     The parts, each in its module: :class:`~companion.protocol.ProtocolRunner` (transfers, commands,
     ``cancel_all``), :class:`~companion.uploads.Uploads`, :class:`~companion.fusion.Fusion`,
     :class:`~companion.replanner.Replanner`, :class:`~companion.budget.Budget`,
-    :class:`~companion.safety.Safety` (gate, hand-over, takeover), :class:`~companion.announcer.Announcer` and
-    :class:`~companion.announcer.AutopilotClock`.
+    :class:`~companion.safety.Safety` (gate, hand-over, takeover), :class:`~companion.missionstate.MissionState`
+    (the mission's queries), :class:`~companion.ending.EndAction` (into ``ending`` and ``done``),
+    :class:`~companion.announcer.Announcer` and :class:`~companion.announcer.AutopilotClock`. Read-outs
+    (summary, progress): :mod:`companion.readout`.
     """
 
     def __init__(self, config: CompanionConfig, sensing: SensingSource, *,
@@ -113,6 +119,8 @@ class Service:
         self.fusion = Fusion(self)
         self.replanner = Replanner(self)
         self.budget = Budget(self)
+        self.mission = MissionState(self)
+        self.ending = EndAction(self)
 
         state_dir = Path(config.log.state_dir)
         resumed = find_resumable(state_dir, config.as_mapping(), config.planner.name) if config.log.resume else None
@@ -125,17 +133,12 @@ class Service:
             self.event("resume", measurements=self.record.measurements, waypoints=len(self.record.waypoints),
                        budget_start_s=self.record.budget_start_s, belief_sha256=belief_digest(self.record.belief),
                        pid=os.getpid())
-        self._attach_tlog()
+            self._attach_tlog()
 
         self._next_heartbeat_s = 0.0
         self._next_watchdog_s = 0.0
         self._next_flush_s = 0.0
         self._ready_sent = False
-        self._at_end_item = False
-        self._end_seen_seq: int | None = None
-        """The vehicle was last seen (armed, in the hand-over mode) at its mission's end-action item."""
-        self._end_sent_s: float | None = None
-        self._passed_end_s: float | None = None
         self._stay_done = False
         """``run(until_landed=True)``: after the end action, wait in done for the landing instead of the next
         flight."""
@@ -145,22 +148,16 @@ class Service:
         """What the operator's status page shows (companion.status); idle until a server attaches to it."""
 
     def _open_new_log(self) -> None:
+        """A new mission: its log (and ``.tlog``), a fresh record, the parts reset."""
         c = self.config
-        header: dict[str, Any] = {
-            "config": c.as_mapping(), "planner": c.planner.name,
-            "grid": {"rows": c.area.rows, "cols": c.area.cols, "resolution_m": c.area.resolution_m},
-            "gp": {"variance": c.problem.gp.variance, "lengthscale_m": c.problem.gp.lengthscale_m,
-                   "mean": c.problem.gp.mean},
-            **self._header_extra,
-        }
-        if self.sensing.truth is not None:
-            header["truth"] = encode_array(np.asarray(self.sensing.truth))
+        header = mission_header(c, self.sensing.truth, self._header_extra)
         self.log = MissionLogWriter(new_mission_dir(Path(c.log.state_dir)), header, fsync=c.log.fsync)
         self.record = MissionRecord.fresh(self.problem.prior_belief())
         self._landed = False
         self.replanner.reset()
         self.budget.last_capture_s = None
         self.fusion.start_mission()
+        self._attach_tlog()
 
     def _attach_tlog(self) -> None:
         if self.link.tlog is not None:
@@ -202,7 +199,7 @@ class Service:
                     break
         finally:
             self.close()
-        return self.summary()
+        return readout.summary(self)
 
     def close(self) -> None:
         self.fusion.close()
@@ -250,43 +247,6 @@ class Service:
         """STATUSTEXT "IPP: ..." to the GCS (:class:`~companion.announcer.Announcer`)."""
         self.announcer.announce(text, severity, replan_note)
 
-    def my_mission(self, waypoints: int | None = None) -> CompanionMission | None:
-        """The companion's mission: all its waypoints, or the first ``waypoints`` (as far as the vehicle holds
-        it, with ``record.uploaded_waypoints``)."""
-        r = self.record
-        kept = r.waypoints if waypoints is None else r.waypoints[:waypoints]
-        if not kept:
-            return None
-        m = self.config.mission
-        speed = self.config.problem.flight.max_speed_m_s if m.set_speed else None
-        return CompanionMission(tuple(kept), m.end_action, r.takeoff_m, m.hold_s, speed, m.acceptance_radius_m)
-
-    def flying(self) -> bool:
-        return self.vehicle.armed and self.vehicle.airborne(self.config.handover.airborne_altitude_m)
-
-    def flying_to(self) -> int:
-        """The waypoint the vehicle is flying to (or at), from MISSION_CURRENT and the measured images."""
-        r, current = self.record, self.vehicle.mission_current
-        mission = self.my_mission()
-        k = r.next_waypoint
-        if mission is not None and current is not None and r.budget_start_s is not None:
-            if current >= mission.tail_seq(self.profile):
-                return max(k, len(r.waypoints))
-            at = mission.waypoint_of_seq(current, self.profile)
-            if at is not None:
-                k = max(k, at)
-        return k
-
-    @property
-    def queue_depth(self) -> int:
-        """``planner.queue_depth``, raised to what the autopilot needs (ArduPilot: 2)."""
-        depth = self.config.planner.queue_depth
-        return max(depth, self.profile.min_queue_depth) if self.vehicle.profile is not None else depth
-
-    def queued_ahead(self) -> int:
-        """Committed waypoints beyond the one the vehicle is flying to."""
-        return len(self.record.waypoints) - self.flying_to() - 1
-
     # ---------------------------------------------------------------------------------------------------------
     # messages and timers
     def _handle(self, msg: Any, now: float) -> None:
@@ -309,7 +269,7 @@ class Service:
         elif kind == "COMMAND_LONG":
             self.safety.command_long(msg)
         elif kind == "STATUSTEXT" and self.vehicle.is_autopilot(msg):
-            text = _text(msg.text)
+            text = text_of(msg.text)
             self.event("autopilot_statustext", severity=int(msg.severity), text=text)
             if text.startswith(MISSION_RESTART_TEXT) and self.record.budget_start_s is not None:
                 self.record.mission_restarts += 1
@@ -343,7 +303,7 @@ class Service:
         # (or saying which vehicle to fly, when two autopilots are heard)
         self.announcer.poll(now, self.vehicle.known or len(self.vehicle.candidates) > 1)
 
-    def _set_state(self, state: str, reason: str) -> None:
+    def set_state(self, state: str, reason: str) -> None:
         if state == self.state:
             return
         previous, self.state = self.state, state
@@ -363,17 +323,17 @@ class Service:
             self._lose_link(now)
         elif self.state == "connecting":
             if v.known and not lost:
-                self._set_state("syncing", f"{self.profile.name} autopilot found")
+                self.set_state("syncing", f"{self.profile.name} autopilot found")
                 self._sync()
         elif self.state == "syncing":
             if self.protocol.transfer is None and v.position is not None and self.uploads.vehicle_items is not None:
-                self._set_state("passive", "vehicle state learnt")
+                self.set_state("passive", "vehicle state learnt")
         elif self.state == "passive":
             self._passive()
         elif self.state == "active":
             self._active()
         elif self.state == "ending":
-            self._ending(now)
+            self.ending.poll(now)
         elif self.state == "done" and not v.armed and not v.airborne(self.config.handover.airborne_altitude_m):
             if not self._landed:
                 self._landed = True
@@ -382,11 +342,10 @@ class Service:
                 return
             self.log.close()
             self._open_new_log()
-            self._attach_tlog()
-            self._set_state("passive", "ready for the next flight")
+            self.set_state("passive", "ready for the next flight")
 
     def _lose_link(self, now: float) -> None:
-        self._set_state("connecting", f"autopilot link lost (silent {self.vehicle.silence_s(now):.1f} s, heartbeat "
+        self.set_state("connecting", f"autopilot link lost (silent {self.vehicle.silence_s(now):.1f} s, heartbeat "
                                       f"{self.vehicle.heartbeat_age_s(now):.1f} s old)")
         self.protocol.cancel_all("autopilot link lost", report=False)
         self.uploads.link_lost()
@@ -402,16 +361,8 @@ class Service:
             # The autopilot rebooted since this mission started: its flight is over.
             self._finish_log("autopilot rebooted since the mission started")
             self._open_new_log()
-            self._attach_tlog()
         self.protocol.request_rates(self.profile.camera_messages)
-
-        def synced(items: list[MissionItem] | None) -> None:
-            mine = self.my_mission()
-            same = mine is not None and items is not None and mine.accepts(items, self.area, self.profile)
-            self.event("synced", items=None if items is None else len(items), companion_mission=same)
-            self.uploads.vehicle_items = [] if items is None else items  # unknown: "not the companion's"
-
-        self.protocol.download(synced)
+        self.uploads.sync()
 
     # --- passive -----------------------------------------------------------------------------------------------
     def _passive(self) -> None:
@@ -422,112 +373,40 @@ class Service:
         # NAV_TAKEOFF, PX4 arms in AUTO.MISSION): check it now, not once airborne, so a download slowed by a lossy
         # link does not make the first waypoints fly, and their images go unused, while the companion is passive.
         starting = v.armed and v.mode == h.mode and h.trigger != "user_command" and bool(r.waypoints)
-        if not self.flying() and not starting:
+        if not self.mission.flying() and not starting:
             self.safety.checked_mode = None
             self.safety.user_handover = False
             if h.preflight_upload and not v.armed and v.home is not None and r.budget_start_s is None \
                     and not v.airborne(h.airborne_altitude_m):
                 if not r.waypoints:
-                    self._preflight()
+                    self.replanner.preflight()
                 elif r.uploaded_waypoints < len(r.waypoints) or self.uploads.wanted:
                     self.uploads.upload()
             return
         self.safety.handover()
 
-    def activate(self, reason: str) -> None:
-        self.safety.requested_modes.clear()
-        self._set_state("active", reason)
-        self.event("handover", reason=reason, mode=self.vehicle.mode, start_m=self.record.start_m)
-        # Waypoints committed but not on the vehicle (a resumed mission, a takeover mid-upload) go up now, not
-        # only with the next plan: the planner may still be starting, and the vehicle would hover meanwhile.
-        self.uploads.wanted = self.record.uploaded_waypoints < len(self.record.waypoints)
-
-    def start_position(self) -> Position | None:
-        """Where planning starts: the vehicle clipped into the area, at the top lattice altitude on the ground."""
-        p = self.vehicle.position
-        if p is None:
-            return None
-        x, y, z = self.area.to_local(p.lat_deg, p.lon_deg, p.relative_alt_m)
-        top = max(self.problem.config.altitudes_m)
-        return self.area.clip((x, y, z if self.flying() else top))
-
-    def _preflight(self) -> None:
-        start = self.start_position()
-        if start is None or self.planner.busy or not self.replanner.ready():
-            return  # (the worker may still be starting: plan, and log it, once it is ready)
-        r = self.record
-        r.start_m = start
-        r.takeoff_m = start if self.config.mission.takeoff else None
-        self.event("preflight", start_m=list(start), takeoff_m=None if r.takeoff_m is None else list(start))
-        self.replanner.plan_next()
-
     # --- active ------------------------------------------------------------------------------------------------
     def _active(self) -> None:
-        v, r = self.vehicle, self.record
+        r = self.record
         why = self.safety.takeover_reason()
         if why is not None:
-            if self._at_end_item and (not v.armed or v.mode == self.config.mission.end_action):
-                # Not a takeover: the hold ran out before the next upload landed (a slow, lossy link) and the
-                # vehicle flew its mission's end action by itself. The mission is over; say so and finish.
-                self._begin_end(f"the vehicle began the end action by itself (hold of "
-                                f"{self.config.mission.hold_s:g} s over before the next upload landed)")
-                if not v.armed:
-                    self._finish("the vehicle landed after its own end action")
-                return
-            self._go_passive(why)
+            if not self.ending.began_by_itself():
+                self._go_passive(why)
             return
-        on_board = self.my_mission(r.uploaded_waypoints)
-        at_end = on_board is not None and v.mission_current is not None and \
-            v.mission_current >= on_board.end_seq(self.profile)
-        if at_end:
-            self._end_seen_seq = v.mission_current
-        # Sticky until the vehicle reports another item: an upload that lands after the vehicle began its end
-        # action moves the end item further on, but the vehicle is still flying the old one (ArduCopter does not
-        # leave an RTL item for a write; measured on the real firmware).
-        self._at_end_item = at_end or (self._end_seen_seq is not None and v.mission_current == self._end_seen_seq)
-        mission = self.my_mission()
-        if r.budget_start_s is None and mission is not None:
-            if mission.takeoff_m is None or (v.mission_current is not None
-                                             and v.mission_current > self.profile.first_seq):
-                r.budget_start_s = self.autopilot_clock.now()
-                self.event("budget_start", budget_start_s=r.budget_start_s)
+        self.mission.note_end_item()
+        self.budget.start_when_due()
         busy = self.protocol.transfer is not None
         self.safety.switch_mode_when_uploaded()
         if self.uploads.wanted and not busy:
             self.uploads.upload()
-        if not r.planning_done and not self.planner.busy and self.queued_ahead() < self.queue_depth:
+        if not r.planning_done and not self.planner.busy and self.mission.queued_ahead() < self.mission.queue_depth:
             self.replanner.plan_next()
-        if self.flying_to() >= r.uploaded_waypoints and r.waypoints and not r.planning_done:
+        if self.mission.flying_to() >= r.uploaded_waypoints and r.waypoints and not r.planning_done:
             self.budget.hover_start(self.autopilot_clock.now())
         if r.budget_start_s is not None and self.budget.left_s() <= 0:
-            # An image already received counts first: it often comes in the same read as the telemetry that
-            # shows the budget spent (the vehicle reached its waypoint just in time).
-            for _ in range(len(self.fusion.pending)):
-                self.fusion.poll(self.clock())
-                self.fusion.collect(wait=True)
-            # Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now.
-            self._give_up_waypoints("budget spent")
-            if not r.planning_done:
-                self.replanner.end_planning(0.0)
-            self._begin_end("budget spent", at_last_image=False)
-            return
-        if r.planning_done and self.protocol.transfer is None and not self.uploads.wanted:
-            if r.next_waypoint >= len(r.waypoints):
-                self._begin_end("budget spent" if r.waypoints else "nothing affordable to measure")
-            elif self.flying_to() >= len(r.waypoints):
-                # The vehicle went past its last waypoint; give a late image (or its frame) time to arrive.
-                if self._passed_end_s is None:
-                    self._passed_end_s = self.clock()
-                elif self.clock() - self._passed_end_s > self.config.sensing.frame_timeout_s \
-                        and not self.fusion.pending and not self.fusion.busy:
-                    self._give_up_waypoints(None)
-                    self._begin_end("budget spent", at_last_image=False)
-
-    def _give_up_waypoints(self, reason: str | None) -> None:
-        r = self.record
-        for missed in range(r.next_waypoint, len(r.waypoints)):
-            self.event("waypoint_missed", index=missed, **({} if reason is None else {"reason": reason}))
-        r.next_waypoint = len(r.waypoints)
+            self.ending.budget_spent()
+        elif r.planning_done and self.protocol.transfer is None and not self.uploads.wanted:
+            self.ending.when_flown()
 
     def _go_passive(self, reason: str) -> None:
         # Not one more item or command after a takeover: the vehicle keeps the mission as far as it got (the next
@@ -535,42 +414,11 @@ class Service:
         self.protocol.cancel_all(reason)
         self.uploads.wanted = False
         self.safety.let_go()
-        self._set_state("passive", reason)
+        self.set_state("passive", reason)
 
-    # --- ending ------------------------------------------------------------------------------------------------
-    def _begin_end(self, reason: str, at_last_image: bool = True) -> None:
-        self.record.mission_time_s = self.budget.mission_time_at_end(at_last_image)
-        self.event("end_action", action=self.config.mission.end_action, mission_time_s=self.record.mission_time_s)
-        self._end_sent_s = None
-        self.safety.requested_modes.add(self.config.mission.end_action)
-        self._set_state("ending", reason)
-
-    def _ending(self, now: float) -> None:
-        end_mode = self.config.mission.end_action
-        if self.vehicle.mode == end_mode:
-            self._finish("end action confirmed by the mode change")
-            return
-        why = self.safety.takeover_reason()
-        if why is not None:
-            self._finish(f"{why} during the end action")
-            return
-        if self._end_sent_s is not None and now - self._end_sent_s < self.config.mission.end_timeout_s:
-            return
-        why = self.safety.gate([])
-        if why is not None:
-            self.safety.refused("end action", why)
-            return
-        self._end_sent_s = now
-
-        def done(c: CommandLong) -> None:
-            if c.outcome is Outcome.DONE and self.state == "ending":
-                self._finish("end action confirmed by COMMAND_ACK")
-
-        self.protocol.queue_command(MAV_CMD_DO_SET_MODE, self.profile.mode_params(end_mode), done)
-
-    def _finish(self, reason: str) -> None:
+    def finish(self, reason: str) -> None:
         self.protocol.cancel_all(reason)
-        self._set_state("done", reason)
+        self.set_state("done", reason)
         self._finish_log(reason)
         self.fusion.clear()
 
@@ -578,18 +426,4 @@ class Service:
         self.fusion.collect(wait=True)
         self.fusion.checkpoint()
         self.record.finished = True
-        self.event("end", reason=reason, summary=self.summary())
-
-    # ---------------------------------------------------------------------------------------------------------
-    # read-outs
-    def progress(self) -> dict[str, Any]:
-        return readout.progress(self)
-
-    def summary(self) -> dict[str, Any]:
-        """The mission's figures (the keys ``companion --sitl`` prints, :func:`companion.readout.summary`)."""
-        return readout.summary(self)
-
-def _text(raw: Any) -> str:
-    if isinstance(raw, bytes | bytearray):
-        return raw.decode(errors="replace").rstrip("\0")
-    return str(raw).rstrip("\0")
+        self.event("end", reason=reason, summary=readout.summary(self))

@@ -17,14 +17,17 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from companion.legtime import LegTimeModel
-from companion.missionlog import LOG_NAME, LogError, MissionLog, read_log
+from companion.missionlog import LOG_NAME, LogError, MissionLog, encode_array, read_log
 from mapping import Belief
 from planning.problem import Position
+
+if TYPE_CHECKING:
+    from companion.config import CompanionConfig
 
 
 @dataclass
@@ -174,6 +177,22 @@ def find_resumable(state_dir: Path, config_mapping: dict[str, Any], planner: str
             continue
         return Resumable(directory, restore(log))
     return None
+
+
+def mission_header(config: CompanionConfig, truth: Any | None, extra: dict[str, Any]) -> dict[str, Any]:
+    """The header of a new mission log: the config, the planner, the grid and GP prior, the true field when the
+    sensing source knows it (simulated missions), and ``extra``."""
+    c = config
+    header: dict[str, Any] = {
+        "config": c.as_mapping(), "planner": c.planner.name,
+        "grid": {"rows": c.area.rows, "cols": c.area.cols, "resolution_m": c.area.resolution_m},
+        "gp": {"variance": c.problem.gp.variance, "lengthscale_m": c.problem.gp.lengthscale_m,
+               "mean": c.problem.gp.mean},
+        **extra,
+    }
+    if truth is not None:
+        header["truth"] = encode_array(np.asarray(truth))
+    return header
 
 
 def new_mission_dir(state_dir: Path) -> Path:

@@ -35,6 +35,19 @@ class Uploads:
         self.bursts = True
         """ArduPilot uploads go as bursts (see :class:`MissionUpload`) until one is lost on this link."""
 
+    def sync(self) -> None:
+        """After (re)connection: learn what the vehicle holds by download (a failed download: "not the
+        companion's")."""
+        svc = self.svc
+
+        def synced(items: list[MissionItem] | None) -> None:
+            mine = svc.mission.mine()
+            same = mine is not None and items is not None and mine.accepts(items, svc.area, svc.profile)
+            svc.event("synced", items=None if items is None else len(items), companion_mission=same)
+            self.vehicle_items = [] if items is None else items
+
+        svc.protocol.download(synced)
+
     def link_lost(self) -> None:
         self.vehicle_items = None
         self.wanted = False
@@ -43,7 +56,7 @@ class Uploads:
     def upload(self) -> None:
         svc = self.svc
         self.wanted = False
-        mission = svc.my_mission()
+        mission = svc.mission.mine()
         if mission is None or svc.protocol.transfer is not None:
             return
         why = svc.safety.gate(list(mission.waypoints_m))

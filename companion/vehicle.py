@@ -388,3 +388,10 @@ class VehicleState:
         if previous is not None:
             return None  # the better pose of an image already reported: kept, not reported twice
         return capture
+
+
+def text_of(raw: Any) -> str:
+    """A STATUSTEXT's ``text`` as a string (NUL padding stripped, bytes decoded)."""
+    if isinstance(raw, bytes | bytearray):
+        return raw.decode(errors="replace").rstrip("\0")
+    return str(raw).rstrip("\0")

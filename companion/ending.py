@@ -1,0 +1,102 @@
+"""The end of a mission: when it begins, and the end action commanded until the vehicle takes it.
+
+The end begins when nothing affordable is left and the queue is flown, when the budget is spent (the queued
+waypoints are dropped), or when the vehicle began its end action by itself (its hold ran out before the next
+upload landed). In ``ending`` the end action (``mission.end_action``) is sent as ``DO_SET_MODE`` through the
+safety gate, again every ``mission.end_timeout_s``, until COMMAND_ACK accepts it or the mode changes; a takeover
+meanwhile also finishes the mission.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from companion.mav import MAV_CMD_DO_SET_MODE
+from companion.mission import CommandLong, Outcome
+
+if TYPE_CHECKING:
+    from companion.service import Service
+
+
+class EndAction:
+    """The service's way out of ``active``: into ``ending``, then ``done``."""
+
+    def __init__(self, service: Service) -> None:
+        self.svc = service
+        self._sent_s: float | None = None
+        self._passed_end_s: float | None = None
+
+    def begin(self, reason: str, at_last_image: bool = True) -> None:
+        svc = self.svc
+        svc.record.mission_time_s = svc.budget.mission_time_at_end(at_last_image)
+        svc.event("end_action", action=svc.config.mission.end_action, mission_time_s=svc.record.mission_time_s)
+        self._sent_s = None
+        svc.safety.requested_modes.add(svc.config.mission.end_action)
+        svc.set_state("ending", reason)
+
+    def began_by_itself(self) -> bool:
+        """A takeover seen while active: is it the vehicle flying its own end action? Then the mission is over
+        (said so, and finished once the vehicle is down); ``False``: a real takeover."""
+        svc = self.svc
+        v = svc.vehicle
+        if not (svc.mission.at_end_item and (not v.armed or v.mode == svc.config.mission.end_action)):
+            return False
+        # Not a takeover: the hold ran out before the next upload landed (a slow, lossy link) and the vehicle
+        # flew its mission's end action by itself. The mission is over; say so and finish.
+        self.begin(f"the vehicle began the end action by itself (hold of {svc.config.mission.hold_s:g} s over "
+                   f"before the next upload landed)")
+        if not v.armed:
+            svc.finish("the vehicle landed after its own end action")
+        return True
+
+    def budget_spent(self) -> None:
+        """Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now."""
+        svc = self.svc
+        # An image already received counts first: it often comes in the same read as the telemetry that shows the
+        # budget spent (the vehicle reached its waypoint just in time).
+        for _ in range(len(svc.fusion.pending)):
+            svc.fusion.poll(svc.clock())
+            svc.fusion.collect(wait=True)
+        svc.mission.give_up_waypoints("budget spent")
+        if not svc.record.planning_done:
+            svc.replanner.end_planning(0.0)
+        self.begin("budget spent", at_last_image=False)
+
+    def when_flown(self) -> None:
+        """Planning is done and the vehicle holds the whole mission: end once every waypoint is measured, or once
+        the vehicle went past its last one and a late image (or its frame) had time to arrive."""
+        svc, r = self.svc, self.svc.record
+        if r.next_waypoint >= len(r.waypoints):
+            self.begin("budget spent" if r.waypoints else "nothing affordable to measure")
+        elif svc.mission.flying_to() >= len(r.waypoints):
+            if self._passed_end_s is None:
+                self._passed_end_s = svc.clock()
+            elif svc.clock() - self._passed_end_s > svc.config.sensing.frame_timeout_s \
+                    and not svc.fusion.pending and not svc.fusion.busy:
+                svc.mission.give_up_waypoints(None)
+                self.begin("budget spent", at_last_image=False)
+
+    def poll(self, now: float) -> None:
+        """``ending``, each pass: done once the vehicle is in the end mode, else (re)send it through the gate."""
+        svc = self.svc
+        end_mode = svc.config.mission.end_action
+        if svc.vehicle.mode == end_mode:
+            svc.finish("end action confirmed by the mode change")
+            return
+        why = svc.safety.takeover_reason()
+        if why is not None:
+            svc.finish(f"{why} during the end action")
+            return
+        if self._sent_s is not None and now - self._sent_s < svc.config.mission.end_timeout_s:
+            return
+        why = svc.safety.gate([])
+        if why is not None:
+            svc.safety.refused("end action", why)
+            return
+        self._sent_s = now
+
+        def done(c: CommandLong) -> None:
+            if c.outcome is Outcome.DONE and svc.state == "ending":
+                svc.finish("end action confirmed by COMMAND_ACK")
+
+        svc.protocol.queue_command(MAV_CMD_DO_SET_MODE, svc.profile.mode_params(end_mode), done)
