@@ -26,6 +26,11 @@ class EndAction:
         self._sent_s: float | None = None
         self._passed_end_s: float | None = None
 
+    def reset(self) -> None:
+        """A new mission: nothing sent, the last waypoint not passed."""
+        self._sent_s = None
+        self._passed_end_s = None
+
     def begin(self, reason: str, at_last_image: bool = True) -> None:
         svc = self.svc
         svc.record.mission_time_s = svc.budget.mission_time_at_end(at_last_image)

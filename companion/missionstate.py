@@ -26,6 +26,11 @@ class MissionState:
         self._end_seen_seq: int | None = None
         """The vehicle was last seen (armed, in the hand-over mode) at its mission's end-action item."""
 
+    def reset(self) -> None:
+        """A new mission: not at any end item."""
+        self.at_end_item = False
+        self._end_seen_seq = None
+
     def mine(self, waypoints: int | None = None) -> CompanionMission | None:
         """The companion's mission: all its waypoints, or the first ``waypoints`` (as far as the vehicle holds
         it, with ``record.uploaded_waypoints``)."""

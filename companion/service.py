@@ -155,6 +155,8 @@ class Service:
         self.record = MissionRecord.fresh(self.problem.prior_belief())
         self._landed = False
         self.replanner.reset()
+        self.mission.reset()
+        self.ending.reset()
         self.budget.last_capture_s = None
         self.fusion.start_mission()
         self._attach_tlog()
@@ -360,6 +362,7 @@ class Service:
         if r.budget_start_s is not None and boot is not None and boot < r.budget_start_s - 1.0:
             # The autopilot rebooted since this mission started: its flight is over.
             self._finish_log("autopilot rebooted since the mission started")
+            self.log.close()
             self._open_new_log()
         self.protocol.request_rates(self.profile.camera_messages)
         self.uploads.sync()
