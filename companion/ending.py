@@ -31,9 +31,10 @@ class EndAction:
         self._sent_s = None
         self._passed_end_s = None
 
-    def begin(self, reason: str, at_last_image: bool = True) -> None:
+    def begin(self, reason: str, at_last_image: bool = True, mission_time_s: float | None = None) -> None:
         svc = self.svc
-        svc.record.mission_time_s = svc.budget.mission_time_at_end(at_last_image)
+        svc.record.mission_time_s = svc.budget.mission_time_at_end(at_last_image) if mission_time_s is None \
+            else mission_time_s
         svc.event("end_action", action=svc.config.mission.end_action, mission_time_s=svc.record.mission_time_s)
         self._sent_s = None
         svc.safety.requested_modes.add(svc.config.mission.end_action)
@@ -57,6 +58,7 @@ class EndAction:
     def budget_spent(self) -> None:
         """Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now."""
         svc = self.svc
+        spent_at_s = svc.budget.elapsed_s()  # before the images below are fused: the mission ended now
         # An image already received counts first: it often comes in the same read as the telemetry that shows the
         # budget spent (the vehicle reached its waypoint just in time).
         for _ in range(len(svc.fusion.pending)):
@@ -65,7 +67,7 @@ class EndAction:
         svc.mission.give_up_waypoints("budget spent")
         if not svc.record.planning_done:
             svc.replanner.end_planning(0.0)
-        self.begin("budget spent", at_last_image=False)
+        self.begin("budget spent", at_last_image=False, mission_time_s=spent_at_s)
 
     def when_flown(self) -> None:
         """Planning is done and the vehicle holds the whole mission: end once every waypoint is measured, or once

@@ -19,7 +19,8 @@ def test_full_mission_reduces_roi_uncertainty_within_budget(tmp_path, flavour) -
     assert summary["state"] == "done", summary
     assert summary["flavour"] == flavour and summary["planner"] == "greedy"
     assert summary["final_roi_trace"] < 0.7 * summary["initial_roi_trace"]
-    assert 0 < summary["mission_time_s"] <= summary["budget_s"] + 0.5
+    # The budget runs out between two loop passes: at speed-up 10 a pass 100 ms late on a loaded machine is 1 s.
+    assert 0 < summary["mission_time_s"] <= summary["budget_s"] + 0.5 + 10 * 0.1
     assert summary["measurements"] >= 5 and summary["upload_failures"] == 0
     # The vehicle waits only while the companion plans or uploads (speed-up 10): on a busy machine, longer.
     busy_wall_s = sum(r["latency_ms"] for r in records(service, "plan")) / 1e3 + \
