@@ -281,6 +281,15 @@ class PlanningProblem:
     def from_preset(cls, name: str) -> PlanningProblem:
         return cls(preset(name))
 
+    def variant(self, config: ProblemConfig) -> PlanningProblem:
+        """A problem for ``config`` that shares this one's measurement models when its grid, camera and
+        altitudes are this one's (self-play draws a prior, a budget and a start per episode)."""
+        other = PlanningProblem(config)
+        if (config.grid, config.camera, tuple(config.altitudes_m)) == (self.grid, self.camera,
+                                                                       tuple(self.config.altitudes_m)):
+            other._models, other._footprints = self._models, self._footprints
+        return other
+
     # --- states ---------------------------------------------------------------------------------------------
     def prior_belief(self) -> Belief:
         """The prior map, built once (its arrays are read-only, so every caller shares it: at 3,000 cells the

@@ -27,7 +27,20 @@ L                     valid-action mask at each level
 1                     reach-weighted ROI variance ``P_ii / σ² · exp(−min_l c(p, a_{l,i}) / 2 c(radius))``
 ====================  ==============================================================================
 
-The last plane is beyond the paper's inputs: it is the product of two planes the network already has, given
+``summary`` (a fixed ``h × w`` window on any map: :attr:`Architecture.summary`) appends five planes:
+
+====================  ==============================================================================
+planes                content
+====================  ==============================================================================
+1                     on the map: 1 for window cells on the map, 0 for the padding of a smaller map
+1                     coarse ROI variance: ``P_ii / σ²`` over the ROI of the *whole* map, averaged onto an
+                      ``h × w`` grid (a map no larger than the window: the window's own plane)
+1                     the window's footprint on that coarse grid
+1                     the coarse grid's scale, ``log₂`` of map cells per coarse cell (0: no pooling)
+1                     remaining budget ``b / 600 s`` (seconds, not the mission's fraction)
+====================  ==============================================================================
+
+The reach-weighted plane is beyond the paper's inputs: it is the product of two planes the network already has, given
 because a small CNN approximates products poorly and this one is what the value needs most, "how much
 uncertainty is how far from me" (without it the trained planner hopped in place once its surroundings were
 measured: docs/alphazero.md).
@@ -50,6 +63,7 @@ information gained *where it matters now*. Encoders never write into the arrays 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -58,11 +72,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.grid import FloatArray
-from planning.alphazero.spec import Encoding
+from planning.alphazero.spec import Architecture, Encoding
 from planning.prediction import PredictedCovariance
 from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
 
 _COST_CLIP = 4.0
+SUMMARY_PLANES = 5
+"""Planes a ``summary`` encoder adds (see the module docstring)."""
+BUDGET_REFERENCE_S = 600.0
+"""The ``summary`` budget plane is ``b / BUDGET_REFERENCE_S``."""
 
 
 @dataclass(frozen=True)
@@ -77,15 +95,20 @@ class Snapshot:
     """Remaining budget, s."""
 
 
-def in_channels(encoding: Encoding, levels: int) -> int:
-    """Number of input planes of an encoding for ``levels`` altitude levels."""
+def in_channels(encoding: Encoding, levels: int, summary: bool = False) -> int:
+    """Number of input planes of an encoding for ``levels`` altitude levels (``summary``: with the coarse
+    whole-map planes)."""
     if encoding == "spatial":
-        return 7 + 2 * levels + 4 * HISTORY_DEPTH
+        return 7 + 2 * levels + 4 * HISTORY_DEPTH + (SUMMARY_PLANES if summary else 0)
     return 5 + levels + 5 * HISTORY_DEPTH
 
 
-def budget_channel(encoding: Encoding, levels: int) -> int:
-    """Index of the current budget plane ``b / B`` (constant over the plane) in an encoding's input."""
+def budget_channel(encoding: Encoding, levels: int, summary: bool = False) -> int:
+    """Index of the plane a ``value_per_budget`` head scales the value by (constant over the plane): the
+    current budget ``b / B``, or with ``summary`` planes ``b / 600 s`` (so that one network's values scale
+    with the seconds left whatever the mission's budget)."""
+    if summary:
+        return in_channels(encoding, levels, summary) - 1
     return 5 + 2 * levels if encoding == "spatial" else 1
 
 
@@ -111,9 +134,29 @@ def reach_cells(problem: PlanningProblem) -> int:
     return int(math.floor(problem.config.radius_m / problem.grid.resolution_m + 0.5))
 
 
+def _pooling(n: int, k: int) -> FloatArray:
+    """``[k, n]`` row-stochastic matrix: coarse cell ``i`` averages map cells ``⌊i n / k⌋ … ⌊(i + 1) n / k⌋ − 1``
+    (``n > k``); ``n ≤ k``: the first ``n`` coarse cells are the map's, the rest padding (zero rows)."""
+    m = np.zeros((k, n))
+    if n <= k:
+        m[np.arange(n), np.arange(n)] = 1.0
+        return m
+    for i in range(k):
+        lo, hi = (i * n) // k, max(((i + 1) * n) // k, (i * n) // k + 1)
+        m[i, lo:hi] = 1.0 / (hi - lo)
+    return m
+
+
 def _min_max(a: NDArray[np.floating]) -> NDArray[np.floating]:
     lo, hi = float(a.min()), float(a.max())
     return (a - lo) / (hi - lo) if hi > lo else np.zeros_like(a)
+
+
+def encoder_for(problem: PlanningProblem, architecture: Architecture, window: int = 0) -> FeatureEncoder:
+    """The encoder a network of ``architecture`` is trained and run with on ``problem``: its own window
+    (``architecture.window``; ``window`` > 0 overrides it), or the whole map."""
+    side = window or architecture.window
+    return FeatureEncoder(problem, architecture.encoding, (side, side) if side else None, architecture.summary)
 
 
 class FeatureEncoder:
@@ -124,16 +167,25 @@ class FeatureEncoder:
     size; ``None``, or a window at least the map's size, is the whole map.
     """
 
-    def __init__(self, problem: PlanningProblem, encoding: Encoding, window: tuple[int, int] | None = None) -> None:
+    def __init__(self, problem: PlanningProblem, encoding: Encoding, window: tuple[int, int] | None = None,
+                 summary: bool = False) -> None:
         self.problem = problem
         self.encoding: Encoding = encoding
         self.levels = len(problem.config.altitudes_m)
-        self.channels = in_channels(encoding, self.levels)
+        self.summary = summary
+        self.channels = in_channels(encoding, self.levels, summary)
         grid = problem.grid
         n = grid.n_cells
         if window is not None and encoding != "spatial":
             raise ValueError(f"features: a window needs the 'spatial' encoding, not {encoding!r}")
-        h, w = (grid.rows, grid.cols) if window is None else (min(window[0], grid.rows), min(window[1], grid.cols))
+        if summary and window is None:
+            raise ValueError("features: 'summary' planes need a window")
+        if window is None:
+            h, w = grid.rows, grid.cols
+        elif summary:  # fixed: a smaller map is padded into it
+            h, w = window
+        else:
+            h, w = min(window[0], grid.rows), min(window[1], grid.cols)
         reach = reach_cells(problem)
         if min(h, w) < 2 * reach + 1:
             raise ValueError(f"features: a window of {h}×{w} cells cannot hold every valid action; a move of "
@@ -142,7 +194,16 @@ class FeatureEncoder:
         self.window: tuple[int, int] = (h, w)
         """``(h, w)`` cells the ``spatial`` planes cover (the whole map: ``(rows, cols)``)."""
         self.whole_map = (h, w) == (grid.rows, grid.cols)
+        self.padded = grid.rows < h or grid.cols < w
+        """The map is smaller than the window in one direction at least: its planes sit in the window's first
+        rows and columns, the rest is zero."""
         self.shape: tuple[int, int, int] = (self.channels, h, w) if encoding == "spatial" else (self.channels, n, n)
+        self.n_outputs = self.levels * h * w if encoding == "spatial" else problem.lattice.size
+        """Policy logits of a network for this encoder (``spatial``: one per level and window cell)."""
+        if summary:
+            self._pool_rows, self._pool_cols = _pooling(grid.rows, h), _pooling(grid.cols, w)
+            scale = math.sqrt(max(grid.rows / h, 1.0) * max(grid.cols / w, 1.0))
+            self._coarse_scale = math.log2(scale)
         self._variance_scale = problem.config.gp.variance
         self._cost_scale = float(problem.flight.cost_s(problem.config.radius_m)) + 1e-9
         lo, hi = problem.bounds_m
@@ -159,18 +220,31 @@ class FeatureEncoder:
         h, w = self.window
         row = min(int(position_m[1] // grid.resolution_m), grid.rows - 1)
         col = min(int(position_m[0] // grid.resolution_m), grid.cols - 1)
-        return min(max(row - (h - 1) // 2, 0), grid.rows - h), min(max(col - (w - 1) // 2, 0), grid.cols - w)
+        return (max(min(max(row - (h - 1) // 2, 0), grid.rows - h), 0),
+                max(min(max(col - (w - 1) // 2, 0), grid.cols - w), 0))
 
     def window_cells(self, position_m: FloatArray) -> IntArray:
-        """``[h · w]`` flat map indices of the window's cells, row-major (:meth:`window_origin`)."""
+        """``[h · w]`` flat map indices of the window's cells, row-major (:meth:`window_origin`); a padded
+        window's cells off the map hold index 0 (:attr:`on_map` tells them apart)."""
         origin = self.window_origin(position_m)
         cells = self._cells.get(origin)
         if cells is None:
             h, w = self.window
-            cells = self.problem.grid.flat_index(origin[0] + np.arange(h)[:, None], origin[1] + np.arange(w)[None, :])
-            cells = cells.ravel()
+            grid = self.problem.grid
+            rows = np.minimum(origin[0] + np.arange(h), grid.rows - 1)[:, None]
+            cols = np.minimum(origin[1] + np.arange(w), grid.cols - 1)[None, :]
+            cells = grid.flat_index(rows, cols).ravel()
+            if self.padded:
+                cells = np.where(self.on_map, cells, 0)
             self._cells[origin] = cells
         return cells
+
+    @functools.cached_property
+    def on_map(self) -> BoolArray:
+        """``[h · w]``: which window cells lie on the map (all but a padded window's)."""
+        h, w = self.window
+        grid = self.problem.grid
+        return ((np.arange(h) < grid.rows)[:, None] & (np.arange(w) < grid.cols)[None, :]).ravel()
 
     def logit_index(self, position_m: FloatArray, actions: IntArray) -> IntArray:
         """``[K]`` where each lattice action's logit is in the network's output for planes encoded at
@@ -220,15 +294,17 @@ class FeatureEncoder:
                  valid: BoolArray, out: NDArray[np.float32], cost_s: FloatArray | None) -> None:
         L = self.levels
         cells: IntArray | slice = slice(None) if self.whole_map else self.window_cells(now.position_m)
+        on_map = self.on_map if self.padded else None
         flat = out.reshape(self.channels, -1)
-        roi_here = roi[cells]
+        roi_here = roi[cells] if on_map is None else roi[cells] & on_map
         roi_variance = np.where(roi_here, now.cov.variance[cells], 0.0) / self._variance_scale
         flat[0] = roi_variance
-        flat[1] = mean[cells]
+        flat[1] = mean[cells] if on_map is None else np.where(on_map, mean[cells], 0.0)
         flat[2] = roi_here
         cost = (self._cost(now, cost_s).reshape(L, -1)[:, cells] / self._cost_scale)
         flat[3:3 + L] = np.minimum(cost, _COST_CLIP)
-        flat[-1] = roi_variance * np.exp(-0.5 * cost.min(axis=0))
+        reach = 7 + 2 * L + 4 * HISTORY_DEPTH - 1
+        flat[reach] = roi_variance * np.exp(-0.5 * cost.min(axis=0))
         flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)[:, cells]
         c = 3 + 2 * L
         for step, s in enumerate((now, *history)):
@@ -239,6 +315,24 @@ class FeatureEncoder:
             flat[c + 1] = self._altitude(s)
             flat[c + 2] = s.budget_s / self._budget
             c += 3
+        if on_map is not None:
+            flat[3:reach + 1] *= on_map
+        if self.summary:
+            self._summary(roi, now, flat[reach + 1:], on_map)
+
+    def _summary(self, roi: BoolArray, now: Snapshot, flat: NDArray[np.float32], on_map: BoolArray | None) -> None:
+        """The five ``summary`` planes (module docstring) into ``flat [5, h · w]``."""
+        grid = self.problem.grid
+        h, w = self.window
+        flat[0] = 1.0 if on_map is None else on_map
+        variance = np.where(roi, now.cov.variance, 0.0).reshape(grid.rows, grid.cols) / self._variance_scale
+        flat[1] = (self._pool_rows @ variance @ self._pool_cols.T).ravel()
+        r0, c0 = self.window_origin(now.position_m)
+        rows = self._pool_rows[:, r0:r0 + h].sum(axis=1) > 0
+        cols = self._pool_cols[:, c0:c0 + w].sum(axis=1) > 0
+        flat[2] = (rows[:, None] & cols[None, :]).ravel()
+        flat[3] = self._coarse_scale
+        flat[4] = now.budget_s / BUDGET_REFERENCE_S
 
     def _covariance(self, roi: BoolArray, now: Snapshot, history: list[Snapshot],
                     out: NDArray[np.float32], cost_s: FloatArray | None) -> None:

@@ -24,6 +24,7 @@ The numerics (schedules, window, loss, SGD) are :mod:`planning.alphazero.train`;
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -204,7 +205,7 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
     from tqdm import tqdm
 
     from planning.alphazero.inference import onnx_available
-    from planning.alphazero.model import load_model, new_model, save_model
+    from planning.alphazero.model import load_model, new_model, save_model, warm_start
     from planning.alphazero.onnxmodel import write_sidecar
     from planning.alphazero.selfplay import EpisodeTask, generate_episodes, task_payload, weights_payload
     from planning.alphazero.train import Samples, c1_at, delta_at, fit, search_config, window_at
@@ -217,8 +218,14 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
     _write_text(out / "run.yaml", yaml.safe_dump({"preset": preset_name, "config": to_mapping(config)},
                                                  sort_keys=False))
     last = run_dir.last_checkpoint()
+    recipe = {"train": to_mapping(config)}
     if last is None:
         model, results, rows, wall_before = new_model(problem, config.network, config.seed), [], [], 0.0
+        if config.init_model:
+            source = load_model(config.init_model)
+            copied = warm_start(model, source)
+            recipe["init_model_sha256"] = hashlib.sha256(Path(config.init_model).read_bytes()).hexdigest()
+            log(f"iteration 0 starts from {config.init_model}: {copied} weight tensors copied")
         start = 0
     else:
         model = load_model(run_dir.checkpoint_path(last))
@@ -229,6 +236,8 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
         rows = [{**r, **t} for r, t in zip(results, timings, strict=True)]
         wall_before = float(timings[-1].get("wall_s", model.provenance.get("wall_s", 0.0))) if timings else 0.0
         start = last + 1
+        if "init_model_sha256" in model.provenance:
+            recipe["init_model_sha256"] = model.provenance["init_model_sha256"]
     if start >= iterations:
         return 0
     t_session = time.perf_counter()
@@ -279,6 +288,8 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
                 "mean_steps": float(lengths.mean()), "mean_return": float(returns.mean()) if returns.size else 0.0,
                 "mean_initial_roi_trace": float(data["initial_roi_trace"].mean()),
                 "mean_final_roi_trace": float(data["final_roi_trace"].mean()),
+                "mean_roi_trace_ratio": float(np.mean(data["final_roi_trace"] /
+                                                      np.maximum(data["initial_roi_trace"], 1e-12))),
                 "loss": losses.total, "loss_value": losses.value, "loss_policy": losses.policy})
             timing = {"selfplay_s": round(t_play, 2), "train_s": round(t_fit, 2),
                       "episodes_per_s": round(len(lengths) / max(t_play, 1e-9), 3), "wall_s": round(wall, 1),
@@ -288,7 +299,7 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
             # be written differently from rows made here; after the round trip both are alike, byte for byte.
             model = type(model)(model.net, model.geometry, json.loads(json.dumps({
                 "preset": preset_name, "iteration": i, "iterations_done": i + 1, "seed": config.seed,
-                "metrics": results, "command": command})))
+                "metrics": results, "command": command, **recipe})))
             _write_text(run_dir.timing_path(i), json.dumps(timing) + "\n")
             save_model(model, run_dir.checkpoint_path(i))
             save_model(model, out / "model.pt")
@@ -297,7 +308,8 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
             _write_metrics(run_dir, rows)
             r = rows[-1]
             log(f"iter {i}: loss {r['loss']:.3f} (value {r['loss_value']:.3f}, policy {r['loss_policy']:.3f}), "
-                f"return {r['mean_return']:.2f}, final ROI trace {r['mean_final_roi_trace']:.1f}, "
+                f"return {r['mean_return']:.2f}, final ROI trace {r['mean_final_roi_trace']:.1f} "
+                f"({r['mean_roi_trace_ratio']:.3f} of the prior's), "
                 f"{r['episodes_per_s']:.2f} episodes/s, {r['wall_s']:.0f} s")
         finished = True
     finally:

@@ -25,7 +25,7 @@ from planning.config import from_mapping, to_mapping
 from planning.problem import PlanningProblem
 
 __all__ = ["DEFAULT_MODEL", "FORMAT", "Model", "ModelGeometry", "ModelMismatch", "load_model", "model_from_payload",
-           "model_payload", "network_config", "new_model", "save_model"]
+           "model_payload", "network_config", "new_model", "save_model", "warm_start"]
 
 FORMAT = "ipp-alphazero-model/1"
 
@@ -50,14 +50,38 @@ class Model:
 def network_config(problem: PlanningProblem, architecture: Architecture) -> NetworkConfig:
     """``architecture`` bound to ``problem``'s input planes and actions."""
     levels = len(problem.config.altitudes_m)
-    return NetworkConfig(architecture, in_channels(architecture.encoding, levels), levels, problem.lattice.size,
-                         budget_channel(architecture.encoding, levels))
+    return NetworkConfig(architecture, in_channels(architecture.encoding, levels, architecture.summary), levels,
+                         problem.lattice.size,
+                         budget_channel(architecture.encoding, levels, architecture.summary))
 
 
 def new_model(problem: PlanningProblem, architecture: Architecture, seed: int) -> Model:
     """A freshly initialised network for ``problem`` (initialisation seeded by ``seed``)."""
     torch.manual_seed(seed)
     return Model(PolicyValueNet(network_config(problem, architecture)), ModelGeometry.of(problem))
+
+
+def warm_start(model: Model, source: Model) -> int:
+    """Copy ``source``'s weights into ``model`` where they fit (see ``TrainConfig.init_model``); returns how
+    many tensors were copied. The first convolution of a network with more input planes gets the old
+    weights for the old planes and zeros for the new ones."""
+    target = model.net.state_dict()
+    copied = 0
+    with torch.no_grad():
+        for key, old in source.net.state_dict().items():
+            new = target.get(key)
+            if new is None:
+                continue
+            if new.shape == old.shape:
+                new.copy_(old)
+                copied += 1
+            elif key == "stem.0.weight" and new.shape[0] == old.shape[0] and new.shape[2:] == old.shape[2:] \
+                    and new.shape[1] > old.shape[1]:
+                new.zero_()
+                new[:, :old.shape[1]] = old
+                copied += 1
+    model.net.load_state_dict(target)
+    return copied
 
 
 def model_payload(model: Model) -> dict[str, Any]:

@@ -19,6 +19,7 @@ number of workers or the order they run in.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -27,14 +28,84 @@ import torch
 from numpy.typing import NDArray
 
 from mapping import Belief, GPParams, gaussian_random_field, roi_trace, update
+from mapping.grid import Grid
 from mapping.metrics import evaluation_roi
-from planning.alphazero.features import FeatureEncoder
+from planning.alphazero.features import encoder_for
 from planning.alphazero.inference import Engine, make_evaluator
 from planning.alphazero.model import network_config
 from planning.alphazero.network import Architecture, PolicyValueNet
 from planning.alphazero.search import SearchConfig, TreeSearch, step_reward
-from planning.config import check_fields, from_mapping, setting, to_mapping
-from planning.problem import PlanningProblem, PlanningState, ProblemConfig
+from planning.config import ConfigError, check_fields, from_mapping, setting, to_mapping
+from planning.problem import IntArray, PlanningProblem, PlanningState, ProblemConfig
+
+
+@dataclass(frozen=True)
+class MissionMix:
+    """The missions users fly, one drawn per episode instead of the preset's problem (``episode.mix``).
+
+    ``rows`` and ``cols`` are uniform integers in ``cells`` (equal with probability ``square``); the budget is
+    ``150 s · (√(rows · cols) / 15)^budget_exponent`` (the benchmark's 150 s on 15 × 15, about 300 s on 25 × 25 and
+    600 s on 40 × 40 for 1.4) times a log-uniform factor in ``[1 / budget_spread, budget_spread]``, clipped to
+    ``budget_s``; the configured prior's σ² is log-uniform in ``variance``, ℓ log-uniform in
+    ``lengthscale_fraction`` times the map's mean side (the calibrated ℓ of random fields grows with the map),
+    μ₀ uniform in ``mean``; the ground truth's spectral exponent uniform in ``field_alpha``; the start on the
+    map's edge with probability ``edge_start`` (a lattice point over a border cell), else any lattice point.
+    """
+
+    cells: tuple[int, int] = setting((10, 40), ge=1, min_len=2)
+    square: float = setting(0.5, ge=0.0, le=1.0)
+    budget_exponent: float = setting(1.4, ge=0.0)
+    budget_spread: float = setting(1.5, ge=1.0)
+    budget_s: tuple[float, float] = setting((150.0, 600.0), gt=0.0, min_len=2)
+    variance: tuple[float, float] = setting((0.05, 2.0), gt=0.0, min_len=2)
+    lengthscale_fraction: tuple[float, float] = setting((0.08, 0.8), gt=0.0, min_len=2)
+    mean: tuple[float, float] = setting((0.4, 0.6), min_len=2)
+    field_alpha: tuple[float, float] = setting((2.0, 3.5), ge=0.0, min_len=2)
+    edge_start: float = setting(0.5, ge=0.0, le=1.0)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        for name in ("cells", "budget_s", "variance", "lengthscale_fraction", "mean", "field_alpha"):
+            bounds = getattr(self, name)
+            if len(bounds) != 2:
+                raise ConfigError(f"mix.{name}", f"must be [low, high], got {list(bounds)}")
+            lo, hi = bounds
+            if lo > hi:
+                raise ConfigError(f"mix.{name}", f"must be [low, high] with low ≤ high, got {[lo, hi]}")
+
+
+def draw_mission(base: ProblemConfig, mix: MissionMix, rng: np.random.Generator) -> tuple[ProblemConfig, float]:
+    """``(problem, field exponent)`` of one episode drawn from ``mix`` (see :class:`MissionMix`); the start is
+    drawn by :func:`play_episode`."""
+    lo, hi = mix.cells
+    rows = int(rng.integers(lo, hi + 1))
+    cols = rows if rng.random() < mix.square else int(rng.integers(lo, hi + 1))
+    grid = Grid(rows, cols, base.grid.resolution_m)
+    side = math.sqrt(rows * cols)
+    spread = math.log(mix.budget_spread)
+    budget = 150.0 * (side / 15.0) ** mix.budget_exponent * math.exp(rng.uniform(-spread, spread))
+    budget = float(np.clip(budget, *mix.budget_s))
+
+    def log_uniform(bounds: tuple[float, float]) -> float:
+        return float(math.exp(rng.uniform(math.log(bounds[0]), math.log(bounds[1]))))
+
+    mean_side_m = 0.5 * (grid.width_m + grid.height_m)
+    gp = replace(base.gp, variance=log_uniform(mix.variance),
+                 lengthscale_m=log_uniform(mix.lengthscale_fraction) * mean_side_m,
+                 mean=float(rng.uniform(*mix.mean)), fit=None)
+    alpha = float(rng.uniform(*mix.field_alpha))
+    x, y, z = base.start_m
+    start = (min(x, grid.width_m), min(y, grid.height_m), z)
+    return replace(base, grid=grid, gp=gp, budget_s=budget, start_m=start), alpha
+
+
+def edge_actions(problem: PlanningProblem) -> IntArray:
+    """Lattice actions over a border cell of the map."""
+    grid = problem.grid
+    row, col = np.divmod(np.arange(grid.n_cells), grid.cols)
+    border = (row == 0) | (row == grid.rows - 1) | (col == 0) | (col == grid.cols - 1)
+    levels = len(problem.config.altitudes_m)
+    return np.flatnonzero(np.tile(border, levels))
 
 
 @dataclass(frozen=True)
@@ -52,6 +123,9 @@ class EpisodeConfig:
     temperature: float = setting(0.5, gt=0.0)
     """``τ``: actions are sampled from ``N(s, a)^{1/τ}`` (the policy target keeps τ = 1). Below 1 the played
     episodes, and so the value targets, stay closer to the mission-time argmax."""
+    mix: MissionMix | None = None
+    """Draw each episode's map, budget, prior, field and start from this distribution (a ``summary``
+    network only); ``None``: every episode on the preset's problem."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -84,16 +158,22 @@ def perturbed_prior(params: GPParams, q: float, rng: np.random.Generator) -> GPP
 
 
 def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeConfig,
-                 rng: np.random.Generator, truth: NDArray[np.float64] | None = None) -> Episode:
+                 rng: np.random.Generator, truth: NDArray[np.float64] | None = None,
+                 alpha: float | None = None) -> Episode:
     """One self-play episode (see the module docstring); ``search`` must be a training search.
 
     ``truth``: the ground truth ``[N]`` to fly over (e.g. a world made from a mission log) instead of a new
-    random field."""
+    random field (of spectral exponent ``alpha``, else ``config.field_alpha``). Policy targets and valid masks
+    are in the network's output space (:attr:`FeatureEncoder.n_outputs`; the lattice's for a whole-map
+    encoder)."""
     grid = problem.grid
     if truth is None:
-        truth = gaussian_random_field(grid, rng, config.field_alpha).ravel()
+        truth = gaussian_random_field(grid, rng, config.field_alpha if alpha is None else alpha).ravel()
     belief = Belief.prior(grid, perturbed_prior(problem.config.gp, config.prior_perturbation, rng))
-    if config.random_start:
+    if config.random_start and config.mix is not None and rng.random() < config.mix.edge_start:
+        edge = edge_actions(problem)
+        start = problem.lattice.position(int(edge[rng.integers(len(edge))]))
+    elif config.random_start:
         start = problem.lattice.position(int(rng.integers(problem.lattice.size)))
     else:
         start = problem.config.start_m
@@ -106,10 +186,11 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         if root.terminal:
             break
         result = search.run(root, rng)
-        policy = np.zeros(problem.lattice.size, dtype=np.float32)
-        policy[result.actions] = result.target
-        valid = np.zeros(problem.lattice.size, dtype=bool)
-        valid[result.actions] = True
+        outputs = search.encoder.n_outputs
+        policy = np.zeros(outputs, dtype=np.float32)
+        policy[root.logit_index] = result.target
+        valid = np.zeros(outputs, dtype=bool)
+        valid[root.logit_index] = True
         if search.config.root == "gumbel":
             slot = result.action_slot  # sampled already: Gumbel-top-k with sequential halving
         else:
@@ -128,7 +209,7 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         belief = update(state.belief, model, model.simulate(truth, rng))
         state = state.advanced(belief, problem.lattice.position(a), cost)
     returns = np.cumsum(np.asarray(rewards, dtype=np.float64)[::-1])[::-1].astype(np.float32)
-    n = problem.lattice.size
+    n = search.encoder.n_outputs
     return Episode(
         features=np.stack(feats) if feats else np.zeros((0, *search.encoder.shape), dtype=np.float16),
         valid=np.stack(valids) if valids else np.zeros((0, n), dtype=bool),
@@ -195,13 +276,26 @@ def generate_episodes(payload: dict[str, Any]) -> list[dict[str, Any]]:
     net = PolicyValueNet(network_config(problem, architecture))
     # A copy: arrays from a shared-memory object store (Ray) are read-only.
     net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in payload["weights"].items()})
-    encoder = FeatureEncoder(problem, architecture.encoding)
-    search = TreeSearch(problem, encoder, make_evaluator(net, encoder.shape, payload["engine"]), search_config,
-                        architecture.reward)
+    encoder = encoder_for(problem, architecture)
+    evaluator = make_evaluator(net, encoder.shape, payload["engine"])
+    search = TreeSearch(problem, encoder, evaluator, search_config, architecture.reward)
+    mix = episode_config.mix
     out = []
     truths = payload.get("truths") or [None] * len(payload["indices"])
     for index, truth in zip(payload["indices"], truths, strict=True):
         rng = np.random.default_rng([payload["seed"], payload["iteration"], index])
         world = None if truth is None else np.asarray(truth, dtype=np.float64)
-        out.append(episode_dict(play_episode(problem, search, episode_config, rng, world)))
+        if mix is None or world is not None:
+            out.append(episode_dict(play_episode(problem, search, episode_config, rng, world)))
+            continue
+        drawn, alpha = draw_mission(problem.config, mix, rng)
+        episode_problem = _grid_problem(problem.config, drawn.grid).variant(drawn)
+        episode_search = TreeSearch(episode_problem, encoder_for(episode_problem, architecture), evaluator,
+                                    search_config, architecture.reward)
+        out.append(episode_dict(play_episode(episode_problem, episode_search, episode_config, rng, alpha=alpha)))
     return out
+
+
+def _grid_problem(base: ProblemConfig, grid: Grid) -> PlanningProblem:
+    """One problem per map size per process, whose measurement models the episodes on that size share."""
+    return _problem(to_mapping(replace(base, grid=grid)))

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from planning.config import check_fields, setting
+from planning.config import ConfigError, check_fields, setting
 
 if TYPE_CHECKING:
     from planning.problem import PlanningProblem
@@ -53,9 +53,20 @@ class Architecture:
     """The per-step reward the search adds up and whose sum (the return) the value head predicts; see
     :func:`planning.alphazero.search.step_reward`. A property of the trained network: a model is searched
     with the reward it was trained on."""
+    summary: bool = False
+    """``spatial`` only: five more planes after the paper's (:mod:`planning.alphazero.features`): which window
+    cells are on the map, the whole map's ROI variance pooled onto the window's grid, the window's footprint
+    on that coarse grid, the coarse grid's scale, and the remaining budget in seconds. With them one network
+    sees a fixed ``window`` around the vehicle on any map size and still knows where the uncertainty is."""
+    window: int = setting(0, ge=0)
+    """Cells a side of the map window the network is trained and run on (``summary`` models: required, and a
+    map smaller than the window is padded into it); 0: the whole map (trained on one map size)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.summary and (self.encoding != "spatial" or self.window == 0):
+            raise ConfigError("network.summary", f"needs the 'spatial' encoding and a window > 0, got "
+                                                 f"encoding {self.encoding!r}, window {self.window}")
 
 
 @dataclass(frozen=True)
@@ -109,14 +120,16 @@ def check_fits(config: NetworkConfig, geometry: ModelGeometry, problem: Planning
 
     cfg, g = config, geometry
     levels = len(problem.config.altitudes_m)
+    arch = cfg.architecture
     if cfg.levels != levels:
         raise ModelMismatch(f"alphazero: {source} was trained for {cfg.levels} altitude level(s) "
                             f"{list(g.altitudes_m)} m; this problem has {levels}: "
                             f"{list(problem.config.altitudes_m)} m")
-    encoding = cfg.architecture.encoding
-    if cfg.in_channels != in_channels(encoding, levels):
+    encoding = arch.encoding
+    planes = in_channels(encoding, levels, arch.summary)
+    if cfg.in_channels != planes:
         raise ModelMismatch(f"alphazero: {source} expects {cfg.in_channels} input planes, but the "
-                            f"'{encoding}' encoding gives {in_channels(encoding, levels)}")
+                            f"'{encoding}' encoding gives {planes}")
     if encoding == "covariance" and cfg.n_actions != problem.lattice.size:
         grid = problem.grid
         raise ModelMismatch(f"alphazero: {source} uses the 'covariance' encoding for a {g.rows}×{g.cols} grid "

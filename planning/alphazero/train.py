@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from planning.alphazero.network import Architecture, PolicyValueNet, masked_log_softmax
 from planning.alphazero.search import RootRule, SearchConfig
 from planning.alphazero.selfplay import EpisodeConfig
-from planning.config import check_fields, setting
+from planning.config import ConfigError, check_fields, setting
 
 
 @dataclass(frozen=True)
@@ -93,9 +93,17 @@ class TrainConfig:
     """The network architecture."""
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     """How episodes are drawn and played."""
+    init_model: str = ""
+    """Start iteration 0 from this model file's weights instead of a random initialisation: every tensor of
+    the same shape is copied; the first convolution's weights for input planes the old network lacks (e.g.
+    ``summary`` planes) start at zero, so the new network first plays as the old one. Its SHA-256 goes in
+    the provenance."""
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.episode.mix is not None and not self.network.summary:
+            raise ConfigError("episode.mix", "draws maps of many sizes; it needs a network with 'summary: true' "
+                                             "and a 'window' (e.g. 15)")
 
 
 def c1_at(config: TrainConfig, iteration: int) -> float:
