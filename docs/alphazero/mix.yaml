@@ -14,7 +14,7 @@ episode:
   mix:
     cells: [10, 40]
     budget_s: [150.0, 600.0]
-    variance: [0.05, 2.0]
+    variance: [0.02, 2.0]
     lengthscale_fraction: [0.08, 0.8]
     field_alpha: [2.0, 3.5]
     edge_start: 0.5

@@ -57,7 +57,7 @@ class MissionMix:
     budget_exponent: float = setting(1.4, ge=0.0)
     budget_spread: float = setting(1.5, ge=1.0)
     budget_s: tuple[float, float] = setting((150.0, 600.0), gt=0.0, min_len=2)
-    variance: tuple[float, float] = setting((0.05, 2.0), gt=0.0, min_len=2)
+    variance: tuple[float, float] = setting((0.02, 2.0), gt=0.0, min_len=2)
     lengthscale_fraction: tuple[float, float] = setting((0.08, 0.8), gt=0.0, min_len=2)
     mean: tuple[float, float] = setting((0.4, 0.6), min_len=2)
     field_alpha: tuple[float, float] = setting((2.0, 3.5), ge=0.0, min_len=2)

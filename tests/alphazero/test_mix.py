@@ -90,7 +90,7 @@ def test_drawn_missions_stay_in_their_bounds_and_budgets_grow_with_the_map() -> 
     small = budgets[np.sqrt(sides.prod(axis=1)) < 15]
     assert np.median(big) > 2 * np.median(small)
     variance = np.array([c.gp.variance for c, _ in draws])
-    assert 0.05 <= variance.min() and variance.max() <= 2.0 and np.median(variance) < 0.5  # log-uniform
+    assert 0.02 <= variance.min() and variance.max() <= 2.0 and np.median(variance) < 0.5  # log-uniform
     for config, alpha in draws:
         assert 2.0 <= alpha <= 3.5 and config.grid.contains(config.start_m[0], config.start_m[1])
         side = 0.5 * (config.grid.width_m + config.grid.height_m)
