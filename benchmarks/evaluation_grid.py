@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import _common  # noqa: F401  (first: pins BLAS threads, un-shadows the packages)
+from paired_differences import value_at
 
 REPO = Path(__file__).resolve().parents[1]
 BUDGETS = {10: 150.0, 15: 150.0, 20: 225.0, 25: 300.0, 30: 400.0, 40: 600.0}
@@ -74,14 +75,6 @@ def _missions(runs: Path, rename: dict[str, str]) -> dict[tuple[str, int], list[
     return missions
 
 
-def _value_at(steps: list[dict[str, float]], t_s: float, metric: str) -> float:
-    value = steps[0][metric]
-    for step in steps:
-        if step["elapsed_s"] <= t_s + 1e-9:
-            value = step[metric]
-    return value
-
-
 def _cell(missions: dict[tuple[str, int], list[dict[str, float]]], budget_s: float) -> dict[str, Any]:
     planners = sorted({p for p, _ in missions})
     reps = sorted({r for _, r in missions})
@@ -90,7 +83,7 @@ def _cell(missions: dict[tuple[str, int], list[dict[str, float]]], budget_s: flo
         table[p] = {}
         for metric in METRICS:
             for key, frac in READOUTS.items():
-                values = [_value_at(missions[(p, r)], frac * budget_s, metric) for r in reps]
+                values = [value_at(missions[(p, r)], frac * budget_s, metric) for r in reps]
                 table[p][f"{metric}_{key}"] = {"mean": statistics.fmean(values),
                                                "std": statistics.stdev(values) if len(values) > 1 else 0.0}
     diffs: dict[str, Any] = {}
@@ -99,8 +92,8 @@ def _cell(missions: dict[tuple[str, int], list[dict[str, float]]], budget_s: flo
             diffs[other] = {}
             for metric in METRICS:
                 for key, frac in READOUTS.items():
-                    d = [_value_at(missions[("alphazero", r)], frac * budget_s, metric)
-                         - _value_at(missions[(other, r)], frac * budget_s, metric) for r in reps]
+                    d = [value_at(missions[("alphazero", r)], frac * budget_s, metric)
+                         - value_at(missions[(other, r)], frac * budget_s, metric) for r in reps]
                     se = statistics.stdev(d) / math.sqrt(len(d)) if len(d) > 1 else 0.0
                     diffs[other][f"{metric}_{key}"] = {"mean": statistics.fmean(d), "se": se,
                                                        "wins": sum(x < 0 for x in d), "n": len(d)}
