@@ -17,7 +17,7 @@ Run: ``python benchmarks/evaluation_grid.py --out DIR [--sizes 15,25,40] [--sour
 [--workers 2]``.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001  (value_at before _common, which drops this folder)
 
 import argparse
 import csv
@@ -31,8 +31,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import _common  # noqa: F401  (first: pins BLAS threads, un-shadows the packages)
-from paired_differences import value_at
+from paired_differences import value_at  # standard library only
+import _common  # noqa: F401  (pins BLAS threads before numpy, un-shadows the packages)
 
 REPO = Path(__file__).resolve().parents[1]
 BUDGETS = {10: 150.0, 15: 150.0, 20: 225.0, 25: 300.0, 30: 400.0, 40: 600.0}
