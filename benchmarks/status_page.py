@@ -11,8 +11,12 @@ built-in SITL at ``--speedup``, greedy planner in its worker process, frames sen
 
 A loop pass is one ``Service.step`` (read what arrived, waiting up to 5 ms in ``select``, then timers, the state
 machine, transfers, the planner, captures and the status snapshot), timed around the call; *work* is the pass
-minus its ``Link.poll`` (the wait). RSS is the mission process's peak (``ru_maxrss``; the planner worker and the
-clients are other processes): ``on`` − ``off`` is what the page adds.
+minus its ``Link.poll`` (the wait). Memory: the mission process's peak RSS (``ru_maxrss``; the planner worker and
+the clients are other processes) and, with the server, its server process's private memory (``Private_Clean`` +
+``Private_Dirty`` in ``/proc/PID/smaps_rollup``: what it adds to the machine; the interpreter's code it shares
+with the mission is not counted twice) and its peak RSS (``VmHWM``, shared pages included), read when the
+mission is done. What the page adds: ``on`` − ``off`` of the mission process's peak, plus the server process's
+private memory.
 
 The p99 of a pass on this shared 2-core machine is set by the scheduler as much as by the loop, and moves by
 tens of percent between identical missions; so the figures are pooled over all missions of a run (every pass
@@ -104,12 +108,24 @@ def _clients(url: str, on: Any, stop: Any, clients: int, hz: float, ok: Any, fai
     ok.value, failed.value = sum(c[0] for c in counts), sum(c[1] for c in counts)
 
 
+def _process_mb(pid: int) -> dict[str, float]:
+    """Process ``pid``'s private memory (``smaps_rollup``) and peak RSS (``VmHWM``), MB."""
+    fields = {}
+    for path in (f"/proc/{pid}/smaps_rollup", f"/proc/{pid}/status"):
+        for line in Path(path).read_text().splitlines():
+            key, _, value = line.partition(":")
+            if value.strip().endswith("kB"):
+                fields[key] = float(value.split()[0]) / 1024
+    return {"private_mb": fields["Private_Clean"] + fields["Private_Dirty"], "peak_rss_mb": fields["VmHWM"]}
+
+
 def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_s: float,
           sensing: str) -> dict[str, Any]:
     """One mission in this process; its pass times by window, its peak RSS."""
     from companion.commands.dryrun import build, fly
     from companion.link import Link
     from companion.service import Service
+    from companion.status.server import StatusServer
 
     passes: list[tuple[float, float, bool, bool]] = []
     polled = [0.0]
@@ -132,8 +148,17 @@ def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_
         dt = time.perf_counter() - t0
         passes.append((dt, dt - polled[0], tag, self.record.measurements != fused))
 
+    servers: list[StatusServer] = []
+    server_init = StatusServer.__init__
+
+    def recorded_init(self: StatusServer, *args: Any, **kwargs: Any) -> None:
+        server_init(self, *args, **kwargs)
+        servers.append(self)
+
     Link.poll = timed_poll  # type: ignore[method-assign]
     Service.step = timed_step  # type: ignore[method-assign]
+    StatusServer.__init__ = recorded_init  # type: ignore[method-assign]
+    server_mb = {"private_mb": 0.0, "peak_rss_mb": 0.0}
     ctx = multiprocessing.get_context("spawn")
     on, stop = ctx.Event(), ctx.Event()
     ok, failed = ctx.RawValue("i", 0), ctx.RawValue("i", 0)
@@ -148,6 +173,8 @@ def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_
     def during(service: Service, sim: Any, operator: Any) -> None:
         if service.state == "done":
             stop.set()  # the clients stop before the server closes (a refused connection then is no failure)
+            if servers and not server_mb["peak_rss_mb"]:
+                server_mb.update(_process_mb(servers[0].pid))
         elif mode == "on" and not procs and service.status_page.latest is not None:
             procs.append(ctx.Process(target=_clients, args=(service.status_page.url, on, stop, clients, hz, ok,
                                                             failed), daemon=True))
@@ -165,6 +192,8 @@ def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_
     result: dict[str, Any] = {"mode": mode, "seed": seed, "state": summary["state"],
                               "measurements": summary["measurements"], "passes": len(passes),
                               "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                              "server_private_mb": server_mb["private_mb"],
+                              "server_peak_rss_mb": server_mb["peak_rss_mb"],
                               "requests_ok": ok.value, "requests_failed": failed.value}
     for tag, name in ((False, "none"), (True, "clients")):
         result[name] = {"pass_ms": [round(p[0] * 1e3, 3) for p in passes if p[2] == tag],
@@ -196,7 +225,7 @@ def main() -> int:
         return 0
     runs = []
     print(f"{'pair':>4} {'mode':>4} {'passes':>6} {'p99 none':>9} {'p99 clients':>11} {'ratio':>6} "
-          f"{'work p99 none':>13} {'work p99 cl':>11} {'req ok/failed':>13} {'RSS MB':>7}")
+          f"{'work p99 none':>13} {'work p99 cl':>11} {'req ok/failed':>13} {'RSS MB':>7} {'server MB':>9}")
     for pair in range(args.pairs):
         for mode in (("off", "on") if pair % 2 == 0 else ("on", "off")):
             out = subprocess.run([sys.executable, __file__, "--child", mode, "--seed", str(pair), "--speedup",
@@ -215,7 +244,8 @@ def main() -> int:
             print(f"{pair:>4} {mode:>4} {len(none['pass_ms']) + len(cl['pass_ms']):>6} "
                   f"{_p(none['pass_ms'], 0.99):>9.2f} {_p(cl['pass_ms'], 0.99):>11.2f} {ratio:>6.3f} "
                   f"{_p(none['work_ms'], 0.99):>13.2f} {_p(cl['work_ms'], 0.99):>11.2f} "
-                  f"{r['requests_ok']:>6}/{r['requests_failed']:<6} {r['maxrss_mb']:>7.1f}")
+                  f"{r['requests_ok']:>6}/{r['requests_failed']:<6} {r['maxrss_mb']:>7.1f} "
+                  f"{r['server_private_mb']:>9.1f}")
 
     def pooled(mode: str, tag: str, key: str) -> list[float]:
         return [v for r in runs if r["mode"] == mode for v in r[tag][key]]
@@ -241,7 +271,11 @@ def main() -> int:
                                               for r in on),
         "rss_mb_no_server": statistics.median(r["maxrss_mb"] for r in off.values()),
         "rss_mb_server_5_clients": statistics.median(r["maxrss_mb"] for r in on),
-        "rss_added_mb": statistics.median(r["maxrss_mb"] - off[r["pair"]]["maxrss_mb"] for r in on),
+        "server_private_mb": statistics.median(r["server_private_mb"] for r in on),
+        "server_peak_rss_mb": statistics.median(r["server_peak_rss_mb"] for r in on),
+        "mission_rss_added_mb": statistics.median(r["maxrss_mb"] - off[r["pair"]]["maxrss_mb"] for r in on),
+        "rss_added_mb": statistics.median(r["maxrss_mb"] - off[r["pair"]]["maxrss_mb"] + r["server_private_mb"]
+                                          for r in on),
         "requests_ok": sum(r["requests_ok"] for r in on), "requests_failed": sum(r["requests_failed"] for r in on),
     }
     figures["pass_p99_ratio"] = figures["pass_p99_ms_clients"] / figures["pass_p99_ms_none"]
@@ -258,8 +292,11 @@ def main() -> int:
           f"{f['fusion_p50_ms_none']:.2f} → {f['fusion_p50_ms_clients']:.2f} ms ({f['fusions_none']} and "
           f"{f['fusions_clients']} of them)")
     print(f"  without the server at all: loop pass p99 {f['pass_p99_ms_no_server']:.2f} ms")
-    print(f"  peak RSS {f['rss_mb_no_server']:.1f} MB without the server, {f['rss_mb_server_5_clients']:.1f} MB "
-          f"with it and {args.clients} clients: {f['rss_added_mb']:.1f} MB added (median of pairs)")
+    print(f"  peak RSS of the mission process {f['rss_mb_no_server']:.1f} MB without the server, "
+          f"{f['rss_mb_server_5_clients']:.1f} MB with it and {args.clients} clients "
+          f"({f['mission_rss_added_mb']:+.1f} MB); the server process {f['server_private_mb']:.1f} MB private "
+          f"(peak RSS {f['server_peak_rss_mb']:.1f} MB, shared pages included): {f['rss_added_mb']:.1f} MB added "
+          f"(median of pairs)")
     print(f"  requests answered {f['requests_ok']}, failed {f['requests_failed']}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": platform.processor() or platform.machine(),

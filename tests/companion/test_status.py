@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import signal
 import subprocess
 import sys
 import threading
@@ -122,6 +124,48 @@ def test_a_taken_port_is_one_line_and_the_page_is_read_only(tmp_path) -> None:
         assert _get(f"http://127.0.0.1:{server.port}/nothing")[0] == 404
     finally:
         server.close()
+
+
+def _gone(pid: int, timeout_s: float) -> bool:
+    """Whether process ``pid`` has exited (or is a zombie nobody reaped yet) within ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                return True
+        except FileNotFoundError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_the_server_process_ends_with_the_companion_closed_or_killed(tmp_path) -> None:
+    # Closed: the process ends, the port is free again.
+    server = StatusServer("127.0.0.1:0")
+    pid, port = server.pid, server.port
+    assert _get(f"http://127.0.0.1:{port}/")[0] == 200
+    server.close()
+    assert _gone(pid, 5.0)
+    StatusServer(f"127.0.0.1:{port}").close()
+    # Killed (kill -9, no close): the process sees its end of the pair close and ends too. Ctrl-C and
+    # SIGTERM, which reach the whole group, it ignores: the page stays up while the companion lands.
+    companion = subprocess.Popen(
+        [sys.executable, "-c", "import time; from companion.status.server import StatusServer; "
+                               "s = StatusServer('127.0.0.1:0'); print(s.pid, s.port, flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        pid, port = (int(v) for v in companion.stdout.readline().split())
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            os.kill(pid, sig)
+        time.sleep(0.2)
+        assert _get(f"http://127.0.0.1:{port}/")[0] == 200
+        companion.kill()
+        companion.wait(timeout=5)
+        assert _gone(pid, 5.0)
+        with pytest.raises(OSError):
+            _get(f"http://127.0.0.1:{port}/")
+    finally:
+        companion.kill()
 
 
 def _published_mission(tmp_path: Path) -> tuple[dict, object, list[dict]]:
