@@ -15,7 +15,8 @@ minus its ``Link.poll`` (the wait). Memory: the mission process's peak RSS (``ru
 the clients are other processes) and, with the server, its server process's private memory (``Private_Clean`` +
 ``Private_Dirty`` in ``/proc/PID/smaps_rollup``: what it adds to the machine; the interpreter's code it shares
 with the mission is not counted twice) and its peak RSS (``VmHWM``, shared pages included), read when the
-mission is done. What the page adds: ``on`` − ``off`` of the mission process's peak, plus the server process's
+mission is done; and the CPU the page used, in the mission process's ``status-*`` threads (``/proc/self/task``)
+and in the server process. What the page adds: ``on`` − ``off`` of the mission process's peak, plus the server process's
 private memory.
 
 The p99 of a pass on this shared 2-core machine is set by the scheduler as much as by the loop, and moves by
@@ -119,6 +120,22 @@ def _process_mb(pid: int) -> dict[str, float]:
     return {"private_mb": fields["Private_Clean"] + fields["Private_Dirty"], "peak_rss_mb": fields["VmHWM"]}
 
 
+def _cpu_s(stat: str) -> float:
+    """User + system CPU seconds from a ``/proc/.../stat`` line."""
+    fields = stat.rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _page_cpu_s(server: Any) -> tuple[float, float]:
+    """CPU seconds the page has used so far: in the mission process (its ``status-*`` threads: the old server's
+    request and event threads, or the publisher thread that renders and sends), and in its server process (none
+    when the server runs in the mission process)."""
+    mine = sum(_cpu_s(Path(f"/proc/self/task/{t.native_id}/stat").read_text()) for t in threading.enumerate()
+               if t.name.startswith("status-") and t.native_id is not None)
+    pid = getattr(server, "pid", None)
+    return mine, _cpu_s(Path(f"/proc/{pid}/stat").read_text()) if pid is not None else 0.0
+
+
 def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_s: float,
           sensing: str) -> dict[str, Any]:
     """One mission in this process; its pass times by window, its peak RSS."""
@@ -159,6 +176,7 @@ def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_
     Service.step = timed_step  # type: ignore[method-assign]
     StatusServer.__init__ = recorded_init  # type: ignore[method-assign]
     server_mb = {"private_mb": 0.0, "peak_rss_mb": 0.0}
+    page_cpu = [0.0, 0.0]
     ctx = multiprocessing.get_context("spawn")
     on, stop = ctx.Event(), ctx.Event()
     ok, failed = ctx.RawValue("i", 0), ctx.RawValue("i", 0)
@@ -173,8 +191,10 @@ def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_
     def during(service: Service, sim: Any, operator: Any) -> None:
         if service.state == "done":
             stop.set()  # the clients stop before the server closes (a refused connection then is no failure)
-            if servers and not server_mb["peak_rss_mb"]:
-                server_mb.update(_process_mb(servers[0].pid))
+            if servers and not page_cpu[0]:
+                page_cpu[:] = _page_cpu_s(servers[0])
+                if hasattr(servers[0], "pid"):  # a server process (not the old in-process server)
+                    server_mb.update(_process_mb(servers[0].pid))
         elif mode == "on" and not procs and service.status_page.latest is not None:
             procs.append(ctx.Process(target=_clients, args=(service.status_page.url, on, stop, clients, hz, ok,
                                                             failed), daemon=True))
@@ -194,6 +214,7 @@ def child(mode: str, seed: int, speedup: float, clients: int, hz: float, window_
                               "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                               "server_private_mb": server_mb["private_mb"],
                               "server_peak_rss_mb": server_mb["peak_rss_mb"],
+                              "page_cpu_s_mission": page_cpu[0], "page_cpu_s_server": page_cpu[1],
                               "requests_ok": ok.value, "requests_failed": failed.value}
     for tag, name in ((False, "none"), (True, "clients")):
         result[name] = {"pass_ms": [round(p[0] * 1e3, 3) for p in passes if p[2] == tag],
@@ -271,6 +292,8 @@ def main() -> int:
                                               for r in on),
         "rss_mb_no_server": statistics.median(r["maxrss_mb"] for r in off.values()),
         "rss_mb_server_5_clients": statistics.median(r["maxrss_mb"] for r in on),
+        "page_cpu_s_mission": statistics.median(r["page_cpu_s_mission"] for r in on),
+        "page_cpu_s_server": statistics.median(r["page_cpu_s_server"] for r in on),
         "server_private_mb": statistics.median(r["server_private_mb"] for r in on),
         "server_peak_rss_mb": statistics.median(r["server_peak_rss_mb"] for r in on),
         "mission_rss_added_mb": statistics.median(r["maxrss_mb"] - off[r["pair"]]["maxrss_mb"] for r in on),
@@ -297,6 +320,8 @@ def main() -> int:
           f"({f['mission_rss_added_mb']:+.1f} MB); the server process {f['server_private_mb']:.1f} MB private "
           f"(peak RSS {f['server_peak_rss_mb']:.1f} MB, shared pages included): {f['rss_added_mb']:.1f} MB added "
           f"(median of pairs)")
+    print(f"  CPU the page used per mission: {f['page_cpu_s_mission']:.2f} s in the mission process (its status "
+          f"threads), {f['page_cpu_s_server']:.2f} s in the server process (median of missions)")
     print(f"  requests answered {f['requests_ok']}, failed {f['requests_failed']}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": platform.processor() or platform.machine(),

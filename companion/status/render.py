@@ -1,4 +1,6 @@
-"""A :class:`~companion.status.snapshot.Snapshot` as the page's JSON and as the map picture (server side).
+"""A :class:`~companion.status.snapshot.Snapshot` as the page's JSON and as the map picture (in the companion's
+process, by the server's publisher thread: once per snapshot, the picture once per map; the server process only
+serves the bytes).
 
 The picture (``/api/map.png``) is the map's mean and its uncertainty (per-cell variance) side by side, north up,
 ``cell_px`` pixels per cell (at most 4: the page scales it up with crisp edges, so it stays a few hundred bytes

@@ -5,7 +5,8 @@ once; after, each pass costs two integer comparisons and a look at the announcem
 and every STATUSTEXT is seen), and every ``period_s`` the loop builds one :class:`Snapshot`: references to
 immutable objects (the map :class:`mapping.Belief`, whose arrays are read-only; the area; the problem), tuples of
 the few small sequences that change, and numbers the service computes anyway. Rendering (JSON, PNG) happens in
-the server's threads from the snapshot alone; nothing there touches the service.
+the server's publisher thread from the snapshot alone (and requests are answered in another process); nothing
+there touches the service.
 
 Everything read from the service is read in :meth:`StatusPublisher._snapshot` and :meth:`StatusPublisher._watch`
 (its record, vehicle, announcement queue, budget helpers), so a change of the service's attributes is a change
