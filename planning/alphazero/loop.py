@@ -12,6 +12,8 @@ iteration in progress)::
     curves.png                the training curves
 
 A resumed run continues after the newest checkpoint; a finished iteration's episodes are reused, not replayed.
+Resuming needs only ``run.yaml`` and the newest checkpoint: episode files of the replay window that are missing
+(a run copied without them) are left out of the window, with one line saying so.
 Results do not depend on the backend or on ``workers``: episode ``i`` of iteration ``k`` draws its randomness
 from ``(seed, k, i)`` and results are kept in episode order (:mod:`planning.backends`). The model files hold
 only what is so determined (no wall-clock figure, no output path), so the same arguments give the same
@@ -267,7 +269,13 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
                 data = save_episodes(episodes_file, episodes)
             t_play = time.perf_counter() - t0
             window = window_at(config, i)
-            parts = [data] + [load_episodes(run_dir.episodes_path(j)) for j in range(max(0, i - window + 1), i)]
+            earlier = [run_dir.episodes_path(j) for j in range(max(0, i - window + 1), i)]
+            missing = [p.name for p in earlier if not p.is_file()]
+            if missing:  # a run carried without its episodes (they are large): train on the window present
+                log(f"iter {i}: {len(missing)} of the replay window's episode files are not in "
+                    f"{run_dir.out / 'episodes'} ({', '.join(missing)}); training on the "
+                    f"{len(earlier) - len(missing) + 1} iteration(s) present")
+            parts = [data] + [load_episodes(p) for p in earlier if p.is_file()]
             samples = Samples.concat([Samples(*(p[k] for k in EPISODE_KEYS)) for p in parts])
             t1 = time.perf_counter()
             with tqdm(desc=f"iter {i} training", unit="batch", disable=quiet, leave=False) as bar:

@@ -168,6 +168,25 @@ def test_two_iteration_training_run_and_resume_in_a_subprocess(tmp_path: Path) -
     assert float(after[2]["window"]) == 2  # w(2) = ⌊1 + 2/2⌋: the replay window reads iteration 1 back
 
 
+def test_a_run_resumes_from_its_checkpoint_without_the_episode_files(tmp_path: Path) -> None:
+    """What a session carries of a long run (run.yaml, the checkpoints; not the episodes) is enough to go on."""
+    import shutil
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(TINY_YAML)
+    out = tmp_path / "run"
+    first = _companion("train", "--preset", "ablation", "--iterations", "2", "--out", str(out), "--config",
+                       str(config), "--no-progress")
+    assert first.returncode == 0, first.stderr
+    shutil.rmtree(out / "episodes")
+    resumed = _companion("train", "--preset", "ablation", "--iterations", "3", "--out", str(out), "--resume",
+                         "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert "1 of the replay window's episode files are not in" in resumed.stderr
+    assert "iter_0001.npz" in resumed.stderr
+    assert load_model(out / "model.pt").provenance["iterations_done"] == 3
+
+
 def test_bad_training_config_is_a_one_line_error(tmp_path: Path) -> None:
     config = tmp_path / "bad.yaml"
     config.write_text("simulations: 0\n")
