@@ -53,8 +53,9 @@ KEEPALIVE_S = 15.0
 """An idle event stream gets a comment line this often (proxies and phones drop silent connections)."""
 REQUEST_TIMEOUT_S = 2.0
 """A client that sends its request no faster than this is dropped (requests are answered one at a time)."""
-NICE = 5
-"""Added to the companion's niceness: the page yields the cores to the loop, the planner and the fusion."""
+NICE = 19
+"""Added to the companion's niceness (up to the lowest priority): the page yields the cores to the loop, the
+planner and the fusion, and answers with what CPU they leave (on Linux it also asks for ``SCHED_IDLE``)."""
 FRAME = struct.Struct(">cdI")
 """A frame's header: kind, wall_time_s, payload length."""
 READY = b"ready\n"
@@ -240,6 +241,11 @@ def main(argv: list[str]) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     os.nice(NICE)
+    if hasattr(os, "SCHED_IDLE"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except OSError:
+            pass  # not allowed here: the niceness above stays
     listen_fd, control_fd = (int(a) for a in argv)
     listening = socket.socket(fileno=listen_fd)
     control = socket.socket(fileno=control_fd)
