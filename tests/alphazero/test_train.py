@@ -136,13 +136,19 @@ def _companion(*args: str) -> subprocess.CompletedProcess[str]:
                           env=env, timeout=240, cwd=Path(__file__).resolve().parents[2])
 
 
-def test_two_iteration_training_run_and_resume_in_a_subprocess(tmp_path: Path) -> None:
+def _two_iterations(tmp_path: Path) -> Path:
+    """A tiny two-iteration run by the real CLI; returns its folder."""
     config = tmp_path / "tiny.yaml"
     config.write_text(TINY_YAML)
     out = tmp_path / "run"
     first = _companion("train", "--preset", "ablation", "--iterations", "2", "--out", str(out), "--config",
                        str(config), "--no-progress")
     assert first.returncode == 0, first.stderr
+    return out
+
+
+def test_two_iteration_training_run_and_resume_in_a_subprocess(tmp_path: Path) -> None:
+    out = _two_iterations(tmp_path)
     for name in ("run.yaml", "model.pt", "model.onnx", "metrics.csv", "metrics.json", "curves.png",
                  "checkpoints/iter_0000.pt", "checkpoints/iter_0001.pt", "episodes/iter_0001.npz"):
         assert (out / name).is_file(), name
@@ -172,12 +178,7 @@ def test_a_run_resumes_from_its_checkpoint_without_the_episode_files(tmp_path: P
     """What a session carries of a long run (run.yaml, the checkpoints; not the episodes) is enough to go on."""
     import shutil
 
-    config = tmp_path / "tiny.yaml"
-    config.write_text(TINY_YAML)
-    out = tmp_path / "run"
-    first = _companion("train", "--preset", "ablation", "--iterations", "2", "--out", str(out), "--config",
-                       str(config), "--no-progress")
-    assert first.returncode == 0, first.stderr
+    out = _two_iterations(tmp_path)
     shutil.rmtree(out / "episodes")
     resumed = _companion("train", "--preset", "ablation", "--iterations", "3", "--out", str(out), "--resume",
                          "--no-progress")
