@@ -85,10 +85,11 @@ def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
 
 
 def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
-    # 80 s, not 40: at 20 % loss each way an upload takes 5-40 simulated seconds, so hover eats 20-65 % of the
-    # budget and a 40 s mission made 1-6 images (measured over 30 seeds); 80 s made 3-11 (docs/companion.md).
-    summary, service = mission(tmp_path, "ardupilot", faults=("loss=20",), sensing="simulated", budget_s=80.0,
-                               timeout_s=120.0)
+    # 120 s, not 40: at 20 % loss each way an upload takes 5-40 simulated seconds, so hover eats 20-65 % of the
+    # budget and a 40 s mission made 1-6 images (measured over 30 seeds); 80 s made 3-11 (docs/companion.md) on a
+    # quiet machine, but 0-9 when two missions ran at once (CI once saw 1); 120 s made 10-15 with two at once.
+    summary, service = mission(tmp_path, "ardupilot", faults=("loss=20",), sensing="simulated", budget_s=120.0,
+                               timeout_s=150.0)
     assert summary["state"] == "done", summary
     assert summary["measurements"] >= 2
     assert summary["final_roi_trace"] < summary["initial_roi_trace"]
