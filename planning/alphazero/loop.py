@@ -220,7 +220,8 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
     _write_text(out / "run.yaml", yaml.safe_dump({"preset": preset_name, "config": to_mapping(config)},
                                                  sort_keys=False))
     last = run_dir.last_checkpoint()
-    recipe = {"train": to_mapping(config)}
+    # The recipe without ``workers``: results do not depend on it, and the same arguments give the same file.
+    recipe: dict[str, Any] = {"train": {k: v for k, v in to_mapping(config).items() if k != "workers"}}
     if last is None:
         model, results, rows, wall_before = new_model(problem, config.network, config.seed), [], [], 0.0
         if config.init_model:
