@@ -9,16 +9,19 @@ when it is not worse (or when forced), and writes ``report.json`` and ``report.p
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
+from tqdm import tqdm
 
 from companion.missionlog import VERSION, LogError, MissionLog, read_log
 from companion.replay import mission_dirs, problem_of
@@ -33,7 +36,9 @@ from planning.alphazero.logworlds import (
     compare_on_worlds,
     final_values,
     fine_tune,
+    holdout_starts,
     mission_worlds,
+    site_worlds,
     verdict,
 )
 from planning.alphazero.model import Model, ModelGeometry, load_model, save_model
@@ -41,7 +46,7 @@ from planning.alphazero.onnxmodel import write_sidecar
 from planning.alphazero.train import TrainConfig
 from planning.backends import make_executor
 from planning.config import to_mapping
-from planning.evaluation import Comparison, EvaluationSettings
+from planning.evaluation import Comparison, EvaluationSettings, calibrated_prior
 from planning.planner import make_planner
 from planning.problem import PlanningProblem, ProblemConfig
 
@@ -145,10 +150,11 @@ class Outcome:
 def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | None, recipe: TrainConfig,
             finetune: FinetuneConfig, world_config: WorldConfig, eval_simulations: int | None, force: bool,
             log: Callable[[str], None] = print, backend: str = "local", address: str | None = None,
-            workers: int | None = None) -> Outcome:
+            workers: int | None = None, progress_bar: bool = False) -> Outcome:
     """The whole run (see the module docstring); ``log`` receives one line per stage. ``backend``,
     ``address``, ``workers``: where the self-play episodes and the comparison's missions run
-    (:func:`planning.backends.make_executor`; ``workers`` defaults to ``recipe.workers`` on this machine)."""
+    (:func:`planning.backends.make_executor`; ``workers`` defaults to ``recipe.workers`` on this machine);
+    ``progress_bar``: a bar of the self-play episodes on stderr."""
     t0 = time.perf_counter()
     missions, warnings = read_missions(paths)
     base = missions[0]
@@ -167,42 +173,79 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
             f"noise {f.noise_variance:.3g}, mean {f.mean:.3g} (logged prior σ² {m.problem.gp.variance:g}, "
             f"ℓ {m.problem.gp.lengthscale_m:g} m)")
         worlds.append(w)
-    train_worlds = np.vstack([w.train for w in worlds])
-    holdout = np.vstack([w.holdout for w in worlds])
+    try:
+        site = site_worlds(grid, [m.data for m in missions], logged_prior, world_config, recipe.seed,
+                           world_config.worlds * len(missions), world_config.holdout * len(missions))
+    except ValueError as exc:
+        raise RetrainError(f"the ML-II fit of all {len(missions)} logs together failed ({exc})") from None
+    f = site.fitted
+    log(f"site (all {len(missions)} logs, {f.n_observations} values): ML-II fit σ² {f.variance:.3g}, "
+        f"ℓ {f.lengthscale_m:.3g} m, noise {f.noise_variance:.3g}, mean {f.mean:.3g}")
+    site_prior = _with_prior(base.problem, f.params)
+    if finetune.prior == "logged":  # the missions' prior and each mission's own worlds
+        train_problem = eval_problem = problem
+        train_worlds = np.vstack([w.train for w in worlds])
+        holdout = np.vstack([w.holdout for w in worlds])
+    else:
+        eval_problem = problem.variant(site_prior)
+        train_worlds, holdout = site.train, site.holdout
+        if finetune.prior == "site":
+            train_problem = eval_problem
+        else:  # the control: nothing from the logs but the map geometry
+            generic = calibrated_prior(problem, EvaluationSettings(), recipe.seed, GENERIC_DRAWS)
+            train_problem = problem.variant(_with_prior(base.problem, generic.params))
+            train_worlds = train_worlds[:0]
+            log(f"control: fine-tuning on the generic prior (ML-II on {GENERIC_DRAWS} random fields: σ² "
+                f"{generic.variance:.3g}, ℓ {generic.lengthscale_m:.3g} m, mean {generic.mean:.3g}) and its fields, "
+                f"no log worlds")
+    training_prior = train_problem.config.gp
+    starts = holdout_starts(eval_problem, len(holdout), recipe.seed)
 
     if workers is None and not (backend == "ray" and address is not None):
         workers = recipe.workers
     executor = make_executor(backend, workers, address)
     chunk = max(1, math.ceil(finetune.episodes / (4 * executor.workers)))
     finished = False
+    bar = tqdm(total=finetune.iterations * finetune.episodes, desc="self-play", unit="episode", file=sys.stderr,
+               disable=not progress_bar, dynamic_ncols=True)
+    say = bar.write if progress_bar else log
     try:
-        tuned, rows = fine_tune(model, problem, train_worlds, recipe, finetune, executor, chunk,
-                                progress=lambda r: log(
+        tuned, rows = fine_tune(model, train_problem, train_worlds, recipe, finetune, executor, chunk,
+                                progress=lambda r: say(
                                     f"iteration {r['iteration']}: {r['episodes']} episodes ({r['log_episodes']} on "
                                     f"log worlds), loss {r['loss']:.3f} (value {r['loss_value']:.3f}, policy "
-                                    f"{r['loss_policy']:.3f})"))
+                                    f"{r['loss_policy']:.3f}); final ROI uncertainty {_mean_text(r)}"),
+                                on_episodes=bar.update)
         finished = True
     finally:
+        bar.close()
         if not finished or backend == "local":
             executor.close(abort=not finished)
+    tuned_s = time.perf_counter() - t0
     done = int(model.provenance.get("iterations_done", 0)) + finetune.iterations
     tuned = Model(tuned.net, ModelGeometry.of(problem), {
         **model.provenance, "iterations_done": done,
         "retrained": [*model.provenance.get("retrained", []), {
-            "from": str(source), "logs": [m.data.name for m in missions], "iterations": finetune.iterations,
-            "episodes": finetune.episodes, "log_share": finetune.log_share}]})
+            "from": str(source), "from_sha256": _sha256(source),
+            "logs": [{"log": m.data.name, "sha256": _sha256(m.log.path)} for m in missions],
+            "iterations": finetune.iterations, "episodes": finetune.episodes, "log_share": finetune.log_share,
+            "prior": to_mapping(training_prior.params), "site_fit": _fit_mapping(site.fitted),
+            "recipe": {"finetune": to_mapping(finetune), "worlds": to_mapping(world_config),
+                       "train": {k: v for k, v in to_mapping(recipe).items() if k != "workers"}},
+            "wall_s": round(tuned_s, 1)}]})
     out.mkdir(parents=True, exist_ok=True)
     candidate = out / f".candidate-{os.getpid()}.pt"
     save_model(tuned, candidate)
     try:
         settings = evaluation_settings(missions, eval_simulations)
-        planners = [Renamed(make_planner("alphazero", problem, {**settings, "model": str(path)}), name)
+        planners = [Renamed(make_planner("alphazero", eval_problem, {**settings, "model": str(path)}), name)
                     for name, path in ((BEFORE, source), (AFTER, candidate))]
         eval_settings = EvaluationSettings(charge_planning_time=False)
-        log(f"comparing before/after on {len(holdout)} held-out world(s)")
+        log(f"comparing before/after on {len(holdout)} held-out world(s), half of them from other start points")
         # On the local backend the comparison flies here, one mission at a time, as before; on Ray as tasks.
-        comparison = compare_on_worlds(problem, planners, holdout, recipe.seed, eval_settings, time.perf_counter,
-                                       executor=executor if backend == "ray" else None)
+        comparison = compare_on_worlds(eval_problem, planners, holdout, recipe.seed, eval_settings,
+                                       time.perf_counter, executor=executor if backend == "ray" else None,
+                                       starts=starts)
         paired = verdict(comparison, BEFORE, AFTER)
         target = out / "model.pt"
         write, decision = decide(paired["not_worse"], force)
@@ -216,7 +259,43 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
     report = _report(missions, worlds, logged_prior, source, target if write else None, decision, recipe,
                      finetune, world_config, rows, comparison, paired, settings, eval_settings, warnings,
                      time.perf_counter() - t0)
+    report["site"] = {"fit": _fit_mapping(site.fitted), "train_worlds": len(train_worlds),
+                      "holdout_worlds": len(holdout), "holdout_starts": [list(s) for s in starts]}
+    report["prior_used_for_training"] = to_mapping(training_prior.params)
+    report["prior_used_for_planning"] = to_mapping(eval_problem.config.gp.params)
+    report["fine_tuning_wall_s"] = round(tuned_s, 1)
+    if finetune.prior != "logged":
+        for row in report["evaluation"]["per_world"]:
+            row["mission"] = "site"  # drawn around the posterior of all logs together
+            row["start_m"] = list(starts[row["world"]])
     return Outcome(report, comparison, worlds)
+
+
+def _mean_text(row: dict[str, Any]) -> str:
+    parts = [f"{row[key]:.3g} {name}" for key, name in (("mean_final_roi_trace_logs", "on log worlds"),
+                                                       ("mean_final_roi_trace_random", "on the others"))
+             if row.get(key) is not None]
+    return ", ".join(parts) or "-"
+
+
+GENERIC_DRAWS = 32
+"""Random fields the control's generic prior is fitted to (``companion evaluate``'s default)."""
+
+
+def _with_prior(problem: ProblemConfig, prior: GPParams) -> ProblemConfig:
+    """``problem`` with the map prior ``prior`` (no onboard refit)."""
+    return replace(problem, gp=replace(problem.gp, variance=prior.variance, lengthscale_m=prior.lengthscale_m,
+                                       mean=prior.mean, fit=None))
+
+
+def _fit_mapping(f: Any) -> dict[str, Any]:
+    return {"variance": f.variance, "lengthscale_m": f.lengthscale_m, "noise_variance": f.noise_variance,
+            "mean": f.mean, "log_marginal_likelihood": f.log_marginal_likelihood,
+            "n_observations": f.n_observations}
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def decide(not_worse: bool, force: bool) -> tuple[bool, str]:

@@ -42,6 +42,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=16, help="self-play episodes per iteration (default 16)")
     parser.add_argument("--perturbation-scale", type=float, default=1.0,
                         help="perturbations in posterior standard deviations (default 1)")
+    parser.add_argument("--prior", choices=("site", "logged", "generic"), default="site",
+                        help="prior of the fine-tuning: site (ML-II fit to all the logs' images, default), logged "
+                             "(the prior the missions flew with, each mission's own worlds) or generic (the "
+                             "control: the random-field generator's calibrated prior and fields, no log worlds)")
+    parser.add_argument("--random-worlds", choices=("prior", "generic"), default="prior",
+                        help="the episodes not on log worlds fly draws of the fine-tuning prior (default) or the "
+                             "random-field generator's fields")
+    parser.add_argument("--mission-start", type=float, default=0.5,
+                        help="share of episodes starting where the missions started (default 0.5), the rest at "
+                             "random lattice points")
     parser.add_argument("--eval-simulations", type=int,
                         help="search simulations per step in the comparison (default: the missions' setting)")
     parser.add_argument("--config", type=Path, help="YAML with TrainConfig keys")
@@ -93,11 +103,15 @@ def run(args: argparse.Namespace) -> int:
         return _fail(why)
     try:
         recipe = _recipe(args)
-        finetune = FinetuneConfig(iterations=args.iterations, episodes=args.episodes, log_share=args.mix)
+        finetune = FinetuneConfig(iterations=args.iterations, episodes=args.episodes,
+                                  log_share=0.0 if args.prior == "generic" else args.mix, prior=args.prior,
+                                  random_worlds="generic" if args.prior == "generic" else args.random_worlds,
+                                  mission_start=args.mission_start)
         worlds = WorldConfig(worlds=args.worlds, holdout=args.holdout, perturbation_scale=args.perturbation_scale)
     except ConfigError as exc:
         # Flags map onto config keys: name the flag the user typed.
         flags = {"iterations": "--iterations", "episodes": "--episodes", "log_share": "--mix",
+                 "mission_start": "--mission-start",
                  "worlds": "--worlds", "holdout": "--holdout", "perturbation_scale": "--perturbation-scale"}
         return _fail(f"{flags[exc.key]} {exc.problem}" if exc.key in flags else str(exc))
     except ValueError as exc:
@@ -106,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         outcome = retrain(args.logs, args.out, model_path=args.model, recipe=recipe, finetune=finetune,
                           world_config=worlds, eval_simulations=args.eval_simulations, force=args.force, log=say,
-                          backend=args.backend, address=args.address, workers=args.workers)
+                          backend=args.backend, address=args.address, workers=args.workers,
+                          progress_bar=not args.quiet)
     except (LogError, RetrainError, ConfigError, BackendError) as exc:
         return _fail(str(exc))
     except OSError as exc:

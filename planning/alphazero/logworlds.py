@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any, ClassVar
+from dataclasses import dataclass, replace
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -105,6 +105,16 @@ class FinetuneConfig:
     """Self-play episodes per iteration."""
     log_share: float = setting(0.5, ge=0.0, le=1.0)
     """Mix ratio: share of each iteration's episodes flown over log worlds (the rest over random fields)."""
+    prior: Literal["site", "logged", "generic"] = "site"
+    """The map prior of the fine-tuning episodes and of the held-out comparison: ``site``, the ML-II fit to the
+    images of all the logs together (:func:`site_worlds`); ``logged``, the prior the missions flew with;
+    ``generic``, the calibrated prior of the random-field generator (the control: nothing from the logs)."""
+    random_worlds: Literal["prior", "generic"] = "prior"
+    """The episodes not on log worlds fly over draws from the fine-tuning prior (``prior``: Matérn-3/2 fields
+    with the site's σ², ℓ and mean) or over the random-field generator's fields (``generic``)."""
+    mission_start: float = setting(0.5, ge=0.0, le=1.0)
+    """Share of the episodes that start where the missions started (the problem's start); the rest start at a
+    random lattice point."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -161,6 +171,54 @@ def mission_worlds(grid: Grid, mission: LoggedMission, prior: GPParams, config: 
                                           np.random.default_rng(holdout_seq)))
 
 
+@dataclass(frozen=True)
+class SiteWorlds:
+    """All missions of one site together: the joint fit and the worlds made from every image."""
+
+    fitted: FitResult
+    """ML-II fit of ``σ², ℓ, σ_n², μ₀`` to every mission's images at once (one dataset per mission)."""
+    mean: FloatArray
+    """``[N]`` the posterior mean of all images under the fitted prior and noise (clipped to [0, 1])."""
+    train: FloatArray
+    """``[worlds, N]``: row 0 is ``mean``, the rest perturbations ``μ + s L ε`` (``L Lᵀ`` = the joint posterior
+    covariance)."""
+    holdout: FloatArray
+    """``[holdout, N]`` further perturbations from their own stream."""
+
+
+def site_worlds(grid: Grid, missions: Sequence[LoggedMission], prior: GPParams, config: WorldConfig,
+                seed: int, train: int, holdout: int) -> SiteWorlds:
+    """The site's prior and worlds: the images of all ``missions`` (logs of one map) fitted together, fused
+    together under that fit, and ``train`` / ``holdout`` worlds drawn around the joint posterior (streams from
+    ``(seed, "site")``). Where any mission looked, the worlds keep what it measured; elsewhere they vary at the
+    site's own variance and length scale."""
+    fit_seq, train_seq, holdout_seq = np.random.SeedSequence([seed, 0x517E]).spawn(3)
+    noise = float(np.mean([m.noise_variance for mission in missions for m in mission.models]))
+    fitted = fit_hyperparameters(grid, [image_observations(m.models, m.values) for m in missions],
+                                 initial=(prior.variance, prior.lengthscale_m, noise),
+                                 rng=np.random.default_rng(fit_seq), restarts=config.restarts)
+    belief = Belief.prior(grid, fitted.params)
+    for mission in missions:
+        for m, z in zip(mission.models, mission.values, strict=True):
+            belief = update(belief, MeasurementModel(m.cells, m.h, fitted.noise_variance, m.altitude_m), z)
+    eigenvalues, vectors = np.linalg.eigh(belief.cov)
+    factor = vectors * np.sqrt(np.clip(eigenvalues, 0.0, None))[None, :]
+    mean = np.clip(belief.mean, 0.0, 1.0)
+    perturbed = perturbed_worlds(mean, factor, train - 1, config.perturbation_scale,
+                                 np.random.default_rng(train_seq))
+    return SiteWorlds(fitted, mean, np.vstack([mean[None, :], perturbed]),
+                      perturbed_worlds(mean, factor, holdout, config.perturbation_scale,
+                                       np.random.default_rng(holdout_seq)))
+
+
+def prior_fields(grid: Grid, prior: GPParams, count: int, rng: np.random.Generator) -> FloatArray:
+    """``[count, N]`` draws of the Matérn-3/2 prior, clipped to [0, 1] (the fields a site's prior expects)."""
+    cov = Belief.prior(grid, prior).cov
+    eigenvalues, vectors = np.linalg.eigh(cov)
+    factor = vectors * np.sqrt(np.clip(eigenvalues, 0.0, None))[None, :]
+    return perturbed_worlds(np.full(grid.n_cells, prior.mean), factor, count, 1.0, rng)
+
+
 def episode_truths(worlds: FloatArray, config: FinetuneConfig, iteration: int) -> list[FloatArray | None]:
     """Ground truths of iteration ``iteration``'s episodes: ``round(log_share · episodes)`` log worlds, taken in
     turn across iterations, then ``None`` (a random field) for the rest."""
@@ -170,37 +228,51 @@ def episode_truths(worlds: FloatArray, config: FinetuneConfig, iteration: int) -
 
 def fine_tune(model: Model, problem: PlanningProblem, worlds: FloatArray, recipe: TrainConfig,
               config: FinetuneConfig, executor: Executor, chunk: int = 1,
-              progress: Callable[[dict[str, Any]], None] | None = None) -> tuple[Model, list[dict[str, Any]]]:
+              progress: Callable[[dict[str, Any]], None] | None = None,
+              on_episodes: Callable[[int], None] | None = None) -> tuple[Model, list[dict[str, Any]]]:
     """A fine-tuned copy of ``model`` (the original is left alone) and one metrics row per iteration.
 
     ``worlds [W, N]``: the training worlds of all missions; ``executor`` plays the episodes
-    (:mod:`planning.backends`); ``chunk``: episodes per task payload.
+    (:mod:`planning.backends`); ``chunk``: episodes per task payload; ``on_episodes(k)``: ``k`` more episodes
+    played (a progress bar). The episodes fly ``problem`` (its prior is the fine-tuning prior); those not on
+    log worlds fly draws of that prior (``random_worlds: prior``) or the random-field generator's fields.
     """
     tuned = Model(copy.deepcopy(model.net), model.geometry, dict(model.provenance))
     start = int(model.provenance.get("iterations_done", 0))
+    episode_config = replace(recipe.episode, random_start=True, problem_start=config.mission_start)
     window: list[Samples] = []
     rows = []
     for j in range(config.iterations):
         i = start + j
         truths = episode_truths(worlds, config, j)
+        on_log = [t is not None for t in truths]
+        if config.random_worlds == "prior":
+            rest = [k for k, t in enumerate(truths) if t is None]
+            drawn = prior_fields(problem.grid, problem.config.gp.params, len(rest),
+                                 np.random.default_rng([recipe.seed, i, 2]))
+            for k, world in zip(rest, drawn, strict=True):
+                truths[k] = world
         tasks = [task_payload(EpisodeTask(problem.config, tuned.config.architecture, search_config(recipe, i),
-                                          recipe.episode, recipe.engine, recipe.seed, i,
+                                          episode_config, recipe.engine, recipe.seed, i,
                                           tuple(range(s, min(s + chunk, config.episodes))),
                                           tuple(truths[s:s + chunk])))
                  for s in range(0, config.episodes, chunk)]
-        episodes = [e for part in executor.map(generate_episodes, tasks, weights_payload(tuned.net.state_dict()))
-                    for e in part]
+        episodes = []
+        for part in executor.map(generate_episodes, tasks, weights_payload(tuned.net.state_dict())):
+            episodes.extend(part)
+            if on_episodes is not None:
+                on_episodes(len(part))
         newest = Samples(*(np.concatenate([e[k] for e in episodes]) for k in _SAMPLE_KEYS))
         window = [*window, newest][-window_at(recipe, j):]
         losses = fit(tuned.net, Samples.concat(window), recipe, np.random.default_rng([recipe.seed, i, 1]),
                      newest=len(newest))
-        on_logs = [e for e, t in zip(episodes, truths, strict=True) if t is not None]
+        on_logs = [e for e, log in zip(episodes, on_log, strict=True) if log]
         rows.append({"iteration": i, "episodes": len(episodes), "log_episodes": len(on_logs),
                      "samples": len(newest), "window_samples": sum(len(s) for s in window),
                      "loss": losses.total, "loss_value": losses.value, "loss_policy": losses.policy,
                      "mean_final_roi_trace_logs": _mean([e["final_roi_trace"] for e in on_logs]),
-                     "mean_final_roi_trace_random": _mean([e["final_roi_trace"] for e, t in
-                                                           zip(episodes, truths, strict=True) if t is None])})
+                     "mean_final_roi_trace_random": _mean([e["final_roi_trace"] for e, log in
+                                                           zip(episodes, on_log, strict=True) if not log])})
         if progress is not None:
             progress(rows[-1])
     return tuned, rows
@@ -230,23 +302,45 @@ class Renamed:
 
 def compare_on_worlds(problem: PlanningProblem, planners: Sequence[Planner], worlds: FloatArray, seed: int,
                       settings: EvaluationSettings, clock: Clock,
-                      progress: Callable[[Any], None] | None = None, executor: Executor | None = None) -> Comparison:
+                      progress: Callable[[Any], None] | None = None, executor: Executor | None = None,
+                      starts: Sequence[tuple[float, float, float]] | None = None) -> Comparison:
     """Every planner on every world ``[K, N]``; world ``r`` gets the noise and planner seeds of repetition
-    ``r`` of ``companion evaluate`` with ``seed``. ``executor``: fly them there (:func:`fly_all`)."""
+    ``r`` of ``companion evaluate`` with ``seed``, and starts at ``starts[r]`` (default: the problem's start).
+    ``executor``: fly them there (:func:`fly_all`)."""
     result = Comparison(problem, settings, tuple(p.name for p in planners))
     g = problem.grid
-    reps = []
+    groups: dict[tuple[float, float, float], list[Repetition]] = {}
     for r, world in enumerate(worlds):
         _, noise_seed, planner_seed = np.random.SeedSequence([seed, r]).spawn(3)
         truth = np.array(world, dtype=np.float64).reshape(g.rows, g.cols)
         truth.setflags(write=False)
-        reps.append(Repetition(r, truth, noise_seed, planner_seed))
+        start = problem.config.start_m if starts is None else tuple(float(v) for v in starts[r])
+        groups.setdefault(start, []).append(Repetition(r, truth, noise_seed, planner_seed))  # type: ignore[arg-type]
         result.fields.append(truth)
-    for mission in fly_all(problem, planners, reps, settings, clock, executor):
-        result.missions.append(mission)
-        if progress is not None:
-            progress(mission)
+    for start, reps in groups.items():
+        flown = problem if start == problem.config.start_m else problem.variant(replace(problem.config,
+                                                                                        start_m=start))
+        for mission in fly_all(flown, planners, reps, settings, clock, executor):
+            result.missions.append(mission)
+            if progress is not None:
+                progress(mission)
     return result
+
+
+def holdout_starts(problem: PlanningProblem, count: int, seed: int) -> list[tuple[float, float, float]]:
+    """Start points of ``count`` held-out missions: every other one at the problem's start (where the site's
+    missions start), the others at lattice points over the map's edge drawn from ``(seed, "starts")``."""
+    from planning.alphazero.selfplay import edge_actions
+
+    rng = np.random.default_rng([seed, 0x57A7])
+    edge = edge_actions(problem)
+    out = []
+    for k in range(count):
+        if k % 2 == 0:
+            out.append(tuple(float(v) for v in problem.config.start_m))
+        else:
+            out.append(tuple(float(v) for v in problem.lattice.position(int(edge[rng.integers(len(edge))]))))
+    return out  # type: ignore[return-value]
 
 
 def final_values(comparison: Comparison, planner: str, metric: str = "roi_trace") -> NDArray[np.float64]:
@@ -256,14 +350,20 @@ def final_values(comparison: Comparison, planner: str, metric: str = "roi_trace"
 
 
 def verdict(comparison: Comparison, before: str, after: str) -> dict[str, Any]:
-    """The paired read-out: per metric the means, the mean and std of ``after − before`` over the worlds, and
-    how many worlds improved; ``not_worse``: the mean final ROI uncertainty did not grow."""
+    """The paired read-out: per metric the means, the mean, std and standard error of ``after − before`` over
+    the worlds, the ratio of the means, and how many worlds improved; ``not_worse``: the mean final ROI
+    uncertainty did not grow and the mean final ROI RMSE did not grow by more than one standard error."""
     out: dict[str, Any] = {}
     for metric in ("roi_trace", "roi_rmse"):
         b, a = final_values(comparison, before, metric), final_values(comparison, after, metric)
         d = a - b
+        se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
         out[metric] = {"before": float(b.mean()), "after": float(a.mean()), "difference_mean": float(d.mean()),
-                       "difference_std": float(d.std()), "worlds_better": int((d < 0).sum()),
+                       "difference_std": float(d.std()), "difference_se": se,
+                       "ratio": float(a.mean() / b.mean()) if b.mean() > 0 else float("nan"),
+                       "worlds_better": int((d < 0).sum()),
                        "worlds_worse": int((d > 0).sum()), "worlds": int(d.size)}
-    out["not_worse"] = bool(out["roi_trace"]["difference_mean"] <= 0.0)
+    rmse = out["roi_rmse"]
+    out["not_worse"] = bool(out["roi_trace"]["difference_mean"] <= 0.0
+                            and not rmse["difference_mean"] > (rmse["difference_se"] if rmse["worlds"] > 1 else 0.0))
     return out

@@ -118,6 +118,9 @@ class EpisodeConfig:
     """Spectral exponent of the ground-truth random fields."""
     random_start: bool = True
     """Start at a random lattice point (else at the problem's start position)."""
+    problem_start: float = setting(0.0, ge=0.0, le=1.0)
+    """With ``random_start``: the share of episodes that start at the problem's start position all the same
+    (retraining for a site whose missions start at one place)."""
     max_steps: int = setting(200, ge=1)
     """Steps after which an episode ends even with budget left."""
     temperature: float = setting(0.5, gt=0.0)
@@ -157,6 +160,19 @@ def perturbed_prior(params: GPParams, q: float, rng: np.random.Generator) -> GPP
     return replace(params, variance=params.variance * float(fv), lengthscale_m=params.lengthscale_m * float(fl))
 
 
+def episode_start(problem: PlanningProblem, config: EpisodeConfig,
+                  rng: np.random.Generator) -> tuple[float, float, float]:
+    """Where an episode starts: the problem's start (always without ``random_start``, else with probability
+    ``problem_start``), a lattice point over the map's edge (probability ``mix.edge_start``) or any lattice
+    point."""
+    if not config.random_start or (config.problem_start > 0 and rng.random() < config.problem_start):
+        return problem.config.start_m
+    if config.mix is not None and rng.random() < config.mix.edge_start:
+        edge = edge_actions(problem)
+        return problem.lattice.position(int(edge[rng.integers(len(edge))]))
+    return problem.lattice.position(int(rng.integers(problem.lattice.size)))
+
+
 def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeConfig,
                  rng: np.random.Generator, truth: NDArray[np.float64] | None = None,
                  alpha: float | None = None) -> Episode:
@@ -170,14 +186,7 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
     if truth is None:
         truth = gaussian_random_field(grid, rng, config.field_alpha if alpha is None else alpha).ravel()
     belief = Belief.prior(grid, perturbed_prior(problem.config.gp, config.prior_perturbation, rng))
-    if config.random_start and config.mix is not None and rng.random() < config.mix.edge_start:
-        edge = edge_actions(problem)
-        start = problem.lattice.position(int(edge[rng.integers(len(edge))]))
-    elif config.random_start:
-        start = problem.lattice.position(int(rng.integers(problem.lattice.size)))
-    else:
-        start = problem.config.start_m
-    state = PlanningState(belief, start, problem.config.budget_s)
+    state = PlanningState(belief, episode_start(problem, config, rng), problem.config.budget_s)
     eval_roi = evaluation_roi(truth)
     initial = roi_trace(belief.cov, eval_roi)
     feats, valids, policies, rewards, actions = [], [], [], [], []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -15,13 +16,17 @@ import pytest
 from companion.cli import main
 from companion.missionlog import MissionLogWriter, read_log
 from companion.retrain import decide, read_missions
-from mapping import CameraModel, GPParams, Grid, fit_hyperparameters, prior_covariance
+from mapping import CameraModel, GPParams, Grid, fit_hyperparameters, load_raster, prior_covariance
 from planning.alphazero.logworlds import (
     FinetuneConfig,
     WorldConfig,
     episode_truths,
+    holdout_starts,
     mission_worlds,
     observations,
+    prior_fields,
+    site_worlds,
+    verdict,
 )
 from planning.alphazero.model import load_model
 from tests.logs.conftest import Flown
@@ -98,6 +103,69 @@ def test_worlds_are_the_logged_mean_and_perturbations_tied_to_the_measurements(m
     again = mission_worlds(grid, mission.data, mission.problem.gp, WorldConfig(worlds=40, holdout=3), 7, 0)
     np.testing.assert_array_equal(again.holdout, worlds.holdout)
     assert 0.0 < worlds.fitted.variance and 0.0 < worlds.fitted.lengthscale_m
+
+
+def test_site_worlds_fit_all_logs_together_and_keep_what_any_of_them_measured(missions: list[Flown],
+                                                                              field_file: Path) -> None:
+    read, _ = read_missions([m.directory for m in missions])
+    grid = read[0].problem.grid
+    site = site_worlds(grid, [m.data for m in read], read[0].problem.gp, WorldConfig(), 7, 30, 4)
+    assert site.train.shape == (30, grid.n_cells) and site.holdout.shape == (4, grid.n_cells)
+    assert site.fitted.n_observations == sum(int(sum(x.n_measurements for x in m.data.models)) for m in read)
+    np.testing.assert_array_equal(site.train[0], site.mean)
+    seen = np.unique(np.concatenate([x.cells for m in read for x in m.data.models]))
+    unseen = np.setdiff1d(np.arange(grid.n_cells), seen)
+    assert seen.size >= max(np.unique(np.concatenate([x.cells for x in m.data.models])).size for m in read)
+    spread = np.abs(site.train[1:] - site.mean).mean(axis=0)
+    if unseen.size:
+        assert spread[unseen].mean() > 1.5 * spread[seen].mean()
+    truth = load_raster(field_file, grid).ravel()  # the SITL's ground truth (north-up file, south-first map)
+    site_error = np.sqrt(np.mean((site.mean[seen] - truth[seen]) ** 2))
+    prior_error = np.sqrt(np.mean((site.fitted.mean - truth[seen]) ** 2))
+    assert site_error < 0.7 * prior_error  # what the missions measured is in the worlds
+    again = site_worlds(grid, [m.data for m in read], read[0].problem.gp, WorldConfig(), 7, 30, 4)
+    np.testing.assert_array_equal(again.holdout, site.holdout)
+    assert not np.isclose(site.holdout[:, None, :], site.train[None, 1:, :]).all(axis=2).any()
+
+
+def test_prior_fields_have_the_prior_s_mean_variance_and_correlation() -> None:
+    grid = Grid(15, 15, 2.5)
+    prior = GPParams(0.02, 6.0, 0.5)  # small enough that clipping to [0, 1] hardly happens
+    fields = prior_fields(grid, prior, 400, np.random.default_rng(3))
+    assert fields.shape == (400, grid.n_cells) and fields.min() >= 0.0 and fields.max() <= 1.0
+    assert abs(fields.mean() - 0.5) < 0.02
+    assert fields.var(axis=0).mean() == pytest.approx(0.02, rel=0.1)
+    cov = prior_covariance(grid, prior)
+    empirical = np.cov(fields.T)
+    assert np.abs(empirical - cov).max() < 0.3 * prior.variance
+
+
+def test_held_out_missions_start_at_the_mission_start_and_on_the_edge() -> None:
+    from planning.problem import PlanningProblem
+
+    problem = PlanningProblem.from_preset("benchmark")
+    starts = holdout_starts(problem, 6, 1)
+    assert starts[0::2] == [problem.config.start_m] * 3
+    g = problem.grid
+    for x, y, z in starts[1::2]:
+        col, row = int(x // g.resolution_m), int(y // g.resolution_m)
+        assert row in (0, g.rows - 1) or col in (0, g.cols - 1)
+        assert z in problem.config.altitudes_m
+    assert len(set(starts[1::2])) > 1 and holdout_starts(problem, 6, 1) == starts
+
+
+def test_episode_start_honours_the_share_of_mission_starts() -> None:
+    from planning.alphazero.selfplay import EpisodeConfig, episode_start
+    from planning.problem import PlanningProblem
+
+    problem = PlanningProblem.from_preset("benchmark")
+    rng = np.random.default_rng(0)
+    starts = [episode_start(problem, EpisodeConfig(problem_start=0.5), rng) for _ in range(400)]
+    share = np.mean([s == problem.config.start_m for s in starts])
+    assert 0.42 < share < 0.58
+    assert all(episode_start(problem, EpisodeConfig(random_start=False), rng) == problem.config.start_m
+               for _ in range(5))
+    assert not any(episode_start(problem, EpisodeConfig(), rng) == problem.config.start_m for _ in range(50))
 
 
 def test_episode_mix_takes_log_worlds_in_turn_and_random_fields_for_the_rest() -> None:
@@ -177,7 +245,13 @@ def test_retrain_smoke_run_in_a_subprocess(missions: list[Flown], tiny_model_fil
     assert "final ROI uncertainty" in done.stdout and "ML-II fit" in done.stderr
     model = load_model(out / "model.pt")
     assert model.provenance["iterations_done"] == 1
-    assert model.provenance["retrained"][-1]["logs"] == [str(m.directory) for m in missions]
+    retrained = model.provenance["retrained"][-1]
+    assert [entry["log"] for entry in retrained["logs"]] == [str(m.directory) for m in missions]
+    for entry, m in zip(retrained["logs"], missions, strict=True):
+        assert entry["sha256"] == hashlib.sha256((m.directory / "mission.log").read_bytes()).hexdigest()
+    assert retrained["recipe"]["finetune"]["prior"] == "site" and "workers" not in retrained["recipe"]["train"]
+    assert retrained["wall_s"] > 0 and retrained["prior"]["variance"] == pytest.approx(
+        json.loads((out / "report.json").read_text())["site"]["fit"]["variance"])
     report = json.loads((out / "report.json").read_text())
     assert [m["log"] for m in report["missions"]] == [str(m.directory) for m in missions]
     for m, flown in zip(report["missions"], missions, strict=True):
@@ -193,3 +267,21 @@ def test_retrain_smoke_run_in_a_subprocess(missions: list[Flown], tiny_model_fil
     assert (out / "report.png").stat().st_size > 20_000
     assert not list(out.glob(".candidate-*"))
     assert read_log(missions[0].directory).finished  # the logs are read, never written
+
+
+def test_the_control_fine_tunes_on_the_generic_prior_without_log_worlds(missions: list[Flown], tiny_model_file: Path,
+                                                                        tmp_path: Path) -> None:
+    config = tmp_path / "tiny.yaml"
+    config.write_text("simulations: 3\nbatch_size: 16\nepisode: {max_steps: 5}\n")
+    out = tmp_path / "control"
+    assert main(["retrain", "--logs", *(str(m.directory) for m in missions), "--model", str(tiny_model_file),
+                 "--out", str(out), "--iterations", "1", "--episodes", "4", "--worlds", "3", "--holdout", "1",
+                 "--prior", "generic", "--eval-simulations", "3", "--workers", "1", "--config", str(config),
+                 "--force", "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["finetune"]["iterations_log"][0]["log_episodes"] == 0
+    assert report["finetune"]["prior"] == "generic" and report["finetune"]["random_worlds"] == "generic"
+    trained, site = report["prior_used_for_training"], report["site"]["fit"]
+    assert trained["variance"] != pytest.approx(site["variance"], rel=0.01)
+    assert report["prior_used_for_planning"]["variance"] == pytest.approx(site["variance"])  # judged on the site
+    assert report["evaluation"]["worlds"] == 2
