@@ -52,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission-start", type=float, default=0.5,
                         help="share of episodes starting where the missions started (default 0.5), the rest at "
                              "random lattice points")
+    parser.add_argument("--teacher", type=float, default=0.0,
+                        help="share of episodes that are greedy demonstrations instead of self-play (default 0)")
     parser.add_argument("--eval-simulations", type=int,
                         help="search simulations per step in the comparison (default: the missions' setting)")
     parser.add_argument("--config", type=Path, help="YAML with TrainConfig keys")
@@ -106,12 +108,12 @@ def run(args: argparse.Namespace) -> int:
         finetune = FinetuneConfig(iterations=args.iterations, episodes=args.episodes,
                                   log_share=0.0 if args.prior == "generic" else args.mix, prior=args.prior,
                                   random_worlds="generic" if args.prior == "generic" else args.random_worlds,
-                                  mission_start=args.mission_start)
+                                  mission_start=args.mission_start, teacher_share=args.teacher)
         worlds = WorldConfig(worlds=args.worlds, holdout=args.holdout, perturbation_scale=args.perturbation_scale)
     except ConfigError as exc:
         # Flags map onto config keys: name the flag the user typed.
         flags = {"iterations": "--iterations", "episodes": "--episodes", "log_share": "--mix",
-                 "mission_start": "--mission-start",
+                 "mission_start": "--mission-start", "teacher_share": "--teacher",
                  "worlds": "--worlds", "holdout": "--holdout", "perturbation_scale": "--perturbation-scale"}
         return _fail(f"{flags[exc.key]} {exc.problem}" if exc.key in flags else str(exc))
     except ValueError as exc:

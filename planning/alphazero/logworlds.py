@@ -31,6 +31,7 @@ ROI uncertainty (``Tr_ROI`` at 100 % of the budget) world by world.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar, Literal
@@ -115,6 +116,9 @@ class FinetuneConfig:
     mission_start: float = setting(0.5, ge=0.0, le=1.0)
     """Share of the episodes that start where the missions started (the problem's start); the rest start at a
     random lattice point."""
+    teacher_share: float = setting(0.0, ge=0.0, le=1.0)
+    """Share of the episodes that are greedy demonstrations (``EpisodeConfig.teacher``), spread evenly over the
+    log worlds and the others; the rest are self-play."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -226,6 +230,24 @@ def episode_truths(worlds: FloatArray, config: FinetuneConfig, iteration: int) -
     return [worlds[(iteration * n_log + j) % len(worlds)] if j < n_log else None for j in range(config.episodes)]
 
 
+def teacher_flags(config: FinetuneConfig) -> list[bool]:
+    """Which of an iteration's episodes are greedy demonstrations: ``⌊(k + 1) s⌋ > ⌊k s⌋`` for share ``s``, so
+    they spread evenly over the episode indices (log worlds first, then the others)."""
+    s = config.teacher_share
+    return [math.floor((k + 1) * s + 1e-9) > math.floor(k * s + 1e-9) for k in range(config.episodes)]
+
+
+def episode_groups(config: FinetuneConfig, chunk: int) -> list[tuple[bool, list[int]]]:
+    """``(demonstration?, episode indices)`` of each task: runs of one kind, at most ``chunk`` long."""
+    groups: list[tuple[bool, list[int]]] = []
+    for k, taught in enumerate(teacher_flags(config)):
+        if groups and groups[-1][0] == taught and len(groups[-1][1]) < chunk:
+            groups[-1][1].append(k)
+        else:
+            groups.append((taught, [k]))
+    return groups
+
+
 def fine_tune(model: Model, problem: PlanningProblem, worlds: FloatArray, recipe: TrainConfig,
               config: FinetuneConfig, executor: Executor, chunk: int = 1,
               progress: Callable[[dict[str, Any]], None] | None = None,
@@ -252,11 +274,12 @@ def fine_tune(model: Model, problem: PlanningProblem, worlds: FloatArray, recipe
                                  np.random.default_rng([recipe.seed, i, 2]))
             for k, world in zip(rest, drawn, strict=True):
                 truths[k] = world
-        tasks = [task_payload(EpisodeTask(problem.config, tuned.config.architecture, search_config(recipe, i),
-                                          episode_config, recipe.engine, recipe.seed, i,
-                                          tuple(range(s, min(s + chunk, config.episodes))),
-                                          tuple(truths[s:s + chunk])))
-                 for s in range(0, config.episodes, chunk)]
+        tasks = []
+        for taught, indices in episode_groups(config, chunk):
+            played = replace(episode_config, teacher="greedy") if taught else episode_config
+            tasks.append(task_payload(EpisodeTask(problem.config, tuned.config.architecture,
+                                                  search_config(recipe, i), played, recipe.engine, recipe.seed, i,
+                                                  tuple(indices), tuple(truths[k] for k in indices))))
         episodes = []
         for part in executor.map(generate_episodes, tasks, weights_payload(tuned.net.state_dict())):
             episodes.extend(part)
@@ -268,6 +291,7 @@ def fine_tune(model: Model, problem: PlanningProblem, worlds: FloatArray, recipe
                      newest=len(newest))
         on_logs = [e for e, log in zip(episodes, on_log, strict=True) if log]
         rows.append({"iteration": i, "episodes": len(episodes), "log_episodes": len(on_logs),
+                     "demonstrations": sum(teacher_flags(config)),
                      "samples": len(newest), "window_samples": sum(len(s) for s in window),
                      "loss": losses.total, "loss_value": losses.value, "loss_policy": losses.policy,
                      "mean_final_roi_trace_logs": _mean([e["final_roi_trace"] for e in on_logs]),

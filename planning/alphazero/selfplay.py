@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -126,6 +126,11 @@ class EpisodeConfig:
     temperature: float = setting(0.5, gt=0.0)
     """``τ``: actions are sampled from ``N(s, a)^{1/τ}`` (the policy target keeps τ = 1). Below 1 the played
     episodes, and so the value targets, stay closer to the mission-time argmax."""
+    teacher: Literal["none", "greedy"] = "none"
+    """``greedy``: the episode is a demonstration: each step plays the greedy planner's choice (the valid
+    action of highest one-step reward, :meth:`PlanningProblem.action_rewards`) instead of a search's, and that
+    choice is the policy target; the value targets are that trajectory's returns. Cheap (no search), and it
+    moves a network towards a regime (prior, noise) its own few-simulation search explores slowly."""
     mix: MissionMix | None = None
     """Draw each episode's map, budget, prior, field and start from this distribution (a ``summary``
     network only); ``None``: every episode on the preset's problem."""
@@ -194,18 +199,22 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         root = search.root(state)
         if root.terminal:
             break
-        result = search.run(root, rng)
         outputs = search.encoder.n_outputs
         policy = np.zeros(outputs, dtype=np.float32)
-        policy[root.logit_index] = result.target
         valid = np.zeros(outputs, dtype=bool)
         valid[root.logit_index] = True
-        if search.config.root == "gumbel":
-            slot = result.action_slot  # sampled already: Gumbel-top-k with sequential halving
+        if config.teacher == "greedy":
+            slot = int(np.argmax(problem.action_rewards(state, root.actions)))
+            policy[root.logit_index[slot]] = 1.0
         else:
-            weights = result.visits ** (1.0 / config.temperature)
-            slot = int(rng.choice(len(result.actions), p=weights / weights.sum()))
-        a = int(result.actions[slot])
+            result = search.run(root, rng)
+            policy[root.logit_index] = result.target
+            if search.config.root == "gumbel":
+                slot = result.action_slot  # sampled already: Gumbel-top-k with sequential halving
+            else:
+                weights = result.visits ** (1.0 / config.temperature)
+                slot = int(rng.choice(len(result.actions), p=weights / weights.sum()))
+        a = int(root.actions[slot])
         feats.append(root.features.astype(np.float16))  # type: ignore[union-attr]
         valids.append(valid)
         policies.append(policy)

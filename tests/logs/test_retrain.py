@@ -285,3 +285,50 @@ def test_the_control_fine_tunes_on_the_generic_prior_without_log_worlds(missions
     assert trained["variance"] != pytest.approx(site["variance"], rel=0.01)
     assert report["prior_used_for_planning"]["variance"] == pytest.approx(site["variance"])  # judged on the site
     assert report["evaluation"]["worlds"] == 2
+
+
+def test_a_demonstration_plays_greedy_and_targets_its_choice(tiny_model_file: Path) -> None:
+    from planning.alphazero.features import FeatureEncoder
+    from planning.alphazero.inference import make_evaluator
+    from planning.alphazero.search import SearchConfig, TreeSearch
+    from planning.alphazero.selfplay import EpisodeConfig, play_episode
+    from planning.baselines.simple import greedy_path
+    from planning.problem import PlanningProblem, PlanningState
+
+    problem = PlanningProblem.from_preset("ablation")
+    model = load_model(tiny_model_file)
+    encoder = FeatureEncoder(problem, model.config.architecture.encoding)
+    search = TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
+                        SearchConfig(simulations=2, training=True))
+    config = EpisodeConfig(max_steps=3, prior_perturbation=0.0, random_start=False, teacher="greedy")
+    truth = gaussian_random_field_flat(problem)
+    episode = play_episode(problem, search, config, np.random.default_rng(0), truth)
+    first = greedy_path(problem, PlanningState(problem.prior_belief(), problem.config.start_m,
+                                               problem.config.budget_s), 1, problem.config.radius_m)[0]
+    np.testing.assert_allclose(problem.lattice.position(int(episode.actions[0])), first)
+    for step, action in enumerate(episode.actions):
+        assert episode.policy[step].sum() == pytest.approx(1.0) and episode.policy[step][action] == 1.0
+        assert episode.valid[step][action]
+    assert np.all(np.diff(episode.value) < 0)  # returns to go shrink as the images are taken
+    wide = TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
+                      SearchConfig(simulations=24, training=True, forced_playouts=False))
+    self_play = play_episode(problem, wide, EpisodeConfig(max_steps=3, prior_perturbation=0.0,
+                                                          random_start=False), np.random.default_rng(0), truth)
+    assert (self_play.policy > 0).sum() > len(self_play.policy)  # a search's target spreads over actions
+
+
+def gaussian_random_field_flat(problem) -> np.ndarray:  # type: ignore[no-untyped-def]
+    from mapping import gaussian_random_field
+
+    return gaussian_random_field(problem.grid, np.random.default_rng(5)).ravel()
+
+
+def test_demonstrations_spread_evenly_over_the_episodes() -> None:
+    from planning.alphazero.logworlds import episode_groups, teacher_flags
+
+    flags = teacher_flags(FinetuneConfig(episodes=12, teacher_share=0.25))
+    assert sum(flags) == 3 and flags[:4].count(True) == 1 and flags[4:8].count(True) == 1
+    assert not any(teacher_flags(FinetuneConfig(episodes=12)))
+    groups = episode_groups(FinetuneConfig(episodes=12, teacher_share=0.25), 2)
+    assert sorted(k for _, ks in groups for k in ks) == list(range(12))
+    assert all(len(ks) <= 2 and all(flags[k] == taught for k in ks) for taught, ks in groups)
