@@ -33,13 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--logs", nargs="+", required=True, type=Path, help="mission or state directories")
     parser.add_argument("--model", type=Path, help="model to fine-tune (default: the shipped model)")
     parser.add_argument("--out", type=Path, required=True, help="directory for model.pt, report.json, report.png")
-    parser.add_argument("--iterations", type=int, default=4, help="fine-tuning iterations (default 4)")
-    parser.add_argument("--holdout", type=int, default=2, help="held-out worlds per mission (default 2)")
+    parser.add_argument("--iterations", type=int, default=24, help="fine-tuning iterations (default 24)")
+    parser.add_argument("--holdout", type=int, default=4, help="held-out worlds per mission (default 4)")
     parser.add_argument("--worlds", type=int, default=8,
                         help="training worlds per mission: its posterior mean and perturbations (default 8)")
-    parser.add_argument("--mix", type=float, default=0.5,
-                        help="share of self-play episodes on log worlds, the rest on random fields (default 0.5)")
-    parser.add_argument("--episodes", type=int, default=16, help="self-play episodes per iteration (default 16)")
+    parser.add_argument("--mix", type=float, default=0.75,
+                        help="share of self-play episodes on log worlds, the rest on random fields (default 0.75)")
+    parser.add_argument("--episodes", type=int, default=48, help="self-play episodes per iteration (default 48)")
     parser.add_argument("--perturbation-scale", type=float, default=1.0,
                         help="perturbations in posterior standard deviations (default 1)")
     parser.add_argument("--prior", choices=("site", "logged", "generic"), default="site",
@@ -88,7 +88,17 @@ def _recipe(args: argparse.Namespace) -> Any:
         if not isinstance(data, dict):
             raise ValueError(f"config file {args.config}: must be a mapping of TrainConfig keys")
     overrides = {k: v for k, v in (("workers", args.workers), ("seed", args.seed)) if v is not None}
-    return replace_from_mapping(TrainConfig(), {**data, **overrides}, path="train")
+    episode = {**RECIPE["episode"], **(data.get("episode") or {})} if isinstance(data.get("episode") or {}, dict) \
+        else data.get("episode")
+    return replace_from_mapping(TrainConfig(), {**RECIPE, **data, "episode": episode, **overrides}, path="train")
+
+
+RECIPE: dict[str, Any] = {"root": "gumbel", "episode": {"prior_perturbation": 0.5}}
+"""Where retraining's recipe differs from ``companion train``'s defaults (a ``--config`` file overrides it):
+the Gumbel root's improved-policy targets move a trained network within a few hundred episodes, where visit
+counts of 16 simulations mostly echo its prior (docs/logs.md: held-out 0.67 → 0.62 with ``puct``, → 0.51 with
+``gumbel``); priors drawn ±50 % around the site's fit, since a fit to a few missions' images is loose (ℓ 8.9 m
+from the logs of a site whose raster fits 5.7 m)."""
 
 
 def run(args: argparse.Namespace) -> int:

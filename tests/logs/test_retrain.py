@@ -332,3 +332,18 @@ def test_demonstrations_spread_evenly_over_the_episodes() -> None:
     groups = episode_groups(FinetuneConfig(episodes=12, teacher_share=0.25), 2)
     assert sorted(k for _, ks in groups for k in ks) == list(range(12))
     assert all(len(ks) <= 2 and all(flags[k] == taught for k in ks) for taught, ks in groups)
+
+
+def test_retraining_recipe_defaults_to_the_gumbel_root_and_a_wide_prior_unless_the_config_says(
+        tmp_path: Path) -> None:
+    import argparse
+
+    from companion.commands.retrain import _recipe
+
+    plain = _recipe(argparse.Namespace(config=None, workers=None, seed=None))
+    assert plain.root == "gumbel" and plain.episode.prior_perturbation == 0.5
+    config = tmp_path / "recipe.yaml"
+    config.write_text("root: puct\nepisode: {max_steps: 7}\n")
+    mine = _recipe(argparse.Namespace(config=config, workers=1, seed=4))
+    assert mine.root == "puct" and mine.episode.max_steps == 7 and mine.episode.prior_perturbation == 0.5
+    assert (mine.workers, mine.seed) == (1, 4)
