@@ -179,8 +179,10 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
     except ValueError as exc:
         raise RetrainError(f"the ML-II fit of all {len(missions)} logs together failed ({exc})") from None
     f = site.fitted
+    camera = float(np.mean([x.noise_variance for m in missions for x in m.data.models]))
     log(f"site (all {len(missions)} logs, {f.n_observations} values): ML-II fit σ² {f.variance:.3g}, "
-        f"ℓ {f.lengthscale_m:.3g} m, noise {f.noise_variance:.3g}, mean {f.mean:.3g}")
+        f"ℓ {f.lengthscale_m:.3g} m, noise {f.noise_variance:.3g} (the camera model's: {camera:.3g}), "
+        f"mean {f.mean:.3g}")
     site_prior = _with_prior(base.problem, f.params)
     if finetune.prior == "logged":  # the missions' prior and each mission's own worlds
         train_problem = eval_problem = problem
@@ -259,7 +261,8 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
     report = _report(missions, worlds, logged_prior, source, target if write else None, decision, recipe,
                      finetune, world_config, rows, comparison, paired, settings, eval_settings, warnings,
                      time.perf_counter() - t0)
-    report["site"] = {"fit": _fit_mapping(site.fitted), "train_worlds": len(train_worlds),
+    report["site"] = {"fit": _fit_mapping(site.fitted), "camera_noise_variance": camera,
+                      "train_worlds": len(train_worlds),
                       "holdout_worlds": len(holdout), "holdout_starts": [list(s) for s in starts]}
     report["prior_used_for_training"] = to_mapping(training_prior.params)
     report["prior_used_for_planning"] = to_mapping(eval_problem.config.gp.params)
