@@ -93,12 +93,13 @@ def _recipe(args: argparse.Namespace) -> Any:
     return replace_from_mapping(TrainConfig(), {**RECIPE, **data, "episode": episode, **overrides}, path="train")
 
 
-RECIPE: dict[str, Any] = {"root": "gumbel", "episode": {"prior_perturbation": 0.5}}
+RECIPE: dict[str, Any] = {"root": "gumbel", "episode": {"prior_perturbation": 0.5, "empty_roi": "policy"}}
 """Where retraining's recipe differs from ``companion train``'s defaults (a ``--config`` file overrides it):
 the Gumbel root's improved-policy targets move a trained network within a few hundred episodes, where visit
 counts of 16 simulations mostly echo its prior (docs/logs.md: held-out 0.67 → 0.62 with ``puct``, → 0.51 with
 ``gumbel``); priors drawn ±50 % around the site's fit, since a fit to a few missions' images is loose (ℓ 8.9 m
-from the logs of a site whose raster fits 5.7 m)."""
+from the logs of a site whose raster fits 5.7 m); at roots with an empty planning ROI the network's own policy
+is played and not trained on (``EpisodeConfig.empty_roi``)."""
 
 
 def run(args: argparse.Namespace) -> int:

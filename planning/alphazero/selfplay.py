@@ -131,6 +131,13 @@ class EpisodeConfig:
     action of highest one-step reward, :meth:`PlanningProblem.action_rewards`) instead of a search's, and that
     choice is the policy target; the value targets are that trajectory's returns. Cheap (no search), and it
     moves a network towards a regime (prior, noise) its own few-simulation search explores slowly."""
+    empty_roi: Literal["search", "policy"] = "search"
+    """At a root whose planning ROI is empty (every reward 0: the prior mean is below the ROI threshold and no
+    image has yet shown a value above it), ``search`` plays and targets the search as everywhere else;
+    ``policy`` plays the network's own policy there and leaves the step out of the policy loss (an all-zero
+    target). With nothing to gain the search can only rank actions by the budget they leave, and a Gumbel
+    root's rescaled Q turns that into a strong push towards the cheapest move: a network fine-tuned that way
+    learnt to hop in place (docs/logs.md)."""
     mix: MissionMix | None = None
     """Draw each episode's map, budget, prior, field and start from this distribution (a ``summary``
     network only); ``None``: every episode on the preset's problem."""
@@ -206,6 +213,9 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         if config.teacher == "greedy":
             slot = int(np.argmax(problem.action_rewards(state, root.actions)))
             policy[root.logit_index[slot]] = 1.0
+        elif config.empty_roi == "policy" and not problem.roi(state.belief).any():
+            search.run(root, rng)  # evaluates the root: its prior is the network's policy
+            slot = int(rng.choice(len(root.actions), p=root.prior / root.prior.sum()))
         else:
             result = search.run(root, rng)
             policy[root.logit_index] = result.target

@@ -342,8 +342,33 @@ def test_retraining_recipe_defaults_to_the_gumbel_root_and_a_wide_prior_unless_t
 
     plain = _recipe(argparse.Namespace(config=None, workers=None, seed=None))
     assert plain.root == "gumbel" and plain.episode.prior_perturbation == 0.5
+    assert plain.episode.empty_roi == "policy"
     config = tmp_path / "recipe.yaml"
     config.write_text("root: puct\nepisode: {max_steps: 7}\n")
     mine = _recipe(argparse.Namespace(config=config, workers=1, seed=4))
     assert mine.root == "puct" and mine.episode.max_steps == 7 and mine.episode.prior_perturbation == 0.5
     assert (mine.workers, mine.seed) == (1, 4)
+
+
+def test_roots_with_an_empty_roi_play_the_network_policy_and_are_not_policy_targets(tiny_model_file: Path) -> None:
+    import dataclasses
+
+    from planning.alphazero.features import FeatureEncoder
+    from planning.alphazero.inference import make_evaluator
+    from planning.alphazero.search import SearchConfig, TreeSearch
+    from planning.alphazero.selfplay import EpisodeConfig, play_episode
+    from planning.problem import PlanningProblem
+
+    base = PlanningProblem.from_preset("ablation").config
+    problem = PlanningProblem(dataclasses.replace(base, gp=dataclasses.replace(base.gp, mean=0.2)))
+    assert not problem.roi(problem.prior_belief()).any()  # the prior mean is below the ROI threshold 0.4
+    model = load_model(tiny_model_file)
+    encoder = FeatureEncoder(problem, model.config.architecture.encoding)
+    search = TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
+                        SearchConfig(simulations=4, training=True, root="gumbel"))
+    low = np.full(problem.grid.n_cells, 0.1)  # nothing ever shows a value above the threshold
+    for mode, targeted in (("policy", False), ("search", True)):
+        episode = play_episode(problem, search, EpisodeConfig(max_steps=3, prior_perturbation=0.0,
+                                                              empty_roi=mode), np.random.default_rng(1), low)
+        assert len(episode.actions) == 3 and episode.valid.any(axis=1).all()
+        assert bool(episode.policy.sum(axis=1).all()) is targeted
