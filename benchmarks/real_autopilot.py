@@ -45,7 +45,7 @@ def _builtin(flavour: str, speedup: float) -> tuple[subprocess.Popen[str], str]:
 
 
 def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
-        take_over_after_images: int | None = None) -> dict[str, Any]:
+        take_over_after_images: int | None = None, instance: int = 0) -> dict[str, Any]:
     from sitl.real import start
 
     proc = real = None
@@ -54,7 +54,7 @@ def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
         connection = operator = endpoint
     else:
         assert script is not None
-        real = start(kind, script, 0, work / "autopilot", speedup)
+        real = start(kind, script, instance, work / "autopilot", speedup)
         connection, operator = real.connection, real.operator
     t0 = time.monotonic()
     try:
@@ -116,6 +116,8 @@ def main() -> int:
     p.add_argument("--px4", help="PX4 SITL start script")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--only", nargs="*", help="vehicle@speedup pairs to run, e.g. ardupilot@10 builtin-px4@10")
+    p.add_argument("--instance", type=int, default=0,
+                   help="the real SITLs' instance number (ArduCopter TCP 5760+10N, PX4 UDP 14540+N; default 0)")
     p.add_argument("--json", help="write all rows here")
     p.add_argument("--keep", help="keep each mission's folder (config, mission log, .tlog) under this directory")
     p.add_argument("--takeover", action="store_true",
@@ -132,7 +134,8 @@ def main() -> int:
         for kind, speedup in plan:
             if kind.startswith("builtin-") or scripts[kind]:
                 with tempfile.TemporaryDirectory(prefix=f"takeover-{kind}-") as tmp:
-                    row = one(kind, scripts.get(kind), speedup, args.seeds[0], Path(tmp), take_over_after_images=3)
+                    row = one(kind, scripts.get(kind), speedup, args.seeds[0], Path(tmp), take_over_after_images=3,
+                              instance=args.instance)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
         if args.json:
@@ -147,10 +150,10 @@ def main() -> int:
         for seed in args.seeds:
             if args.keep:
                 work = Path(args.keep) / f"{kind}-x{speedup:g}-seed{seed}"
-                row = one(kind, scripts.get(kind), speedup, seed, work)
+                row = one(kind, scripts.get(kind), speedup, seed, work, instance=args.instance)
             else:
                 with tempfile.TemporaryDirectory(prefix=f"bench-{kind}-") as tmp:
-                    row = one(kind, scripts.get(kind), speedup, seed, Path(tmp))
+                    row = one(kind, scripts.get(kind), speedup, seed, Path(tmp), instance=args.instance)
             rows.append(row)
             print(f"{kind:<18} {speedup:>3g} {seed:>4} {str(row['state']):<6} {_fmt(row['images'], '4d')} "
                   f"{_fmt(row['trace_ratio'] and 100 * row['trace_ratio'], '7.1f')} "

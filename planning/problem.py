@@ -12,6 +12,9 @@ the map's south-west corner, ``z`` altitude above the map plane.
       d_acc = min(d / 2, v² / (2a)),   t(d) = (d − 2 d_acc) / v + 2 √(2 d_acc / a),   c = t(d) + t_m
 
   At the defaults (``a = 2 m/s²``, ``v = 2 m/s``, ``t_m = 0``): 1 m → 1.414 s, 5 m → 3.5 s, 11 m → 6.5 s.
+  Optionally (:class:`FlightModel`) the profile is jerk-limited (an S-curve, as autopilots fly: ArduCopter's
+  WP_JERK, PX4's MPC_JERK_AUTO) and every leg pays an affine overhead ``c0 + c1·d`` (the correction the companion
+  learns in flight, :mod:`companion.legtime`); the defaults are the trapezoid above, exactly.
 - **Valid next actions**: lattice points with ``0 < d ≤ radius_m`` and ``c ≤`` the remaining budget (seconds
   compared with seconds). A zero-length move is not an action: it would re-measure the same footprint for free.
 - **Reward** of measuring at ``a`` from position ``p`` (paper eq. 5, with a deliberate denominator)::
@@ -30,7 +33,7 @@ Everything here is pure: no clocks, no I/O; randomness is a ``numpy.random.Gener
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -54,38 +57,139 @@ _ZERO_MOVE_M = 1e-6
 
 @dataclass(frozen=True)
 class FlightModel:
-    """Trapezoidal speed profile of the multicopter between measurement positions."""
+    """The speed profile of the multicopter between measurement positions: how long a leg of ``d`` metres takes.
+
+    **Profile** ``p(d)``, a rest-to-rest move with speed ≤ ``v``, acceleration ≤ ``a`` and (optionally) jerk ≤ ``j``.
+    Accelerating from rest to a peak speed ``u`` takes ``T(u) = u / a`` without a jerk limit; with one,
+    ``T(u) = u / a + a / j`` when ``u ≥ a² / j`` (the acceleration reaches ``a``), else ``2 √(u / j)`` (a triangle of
+    acceleration). Braking mirrors it, and the speed profile of either phase is point-symmetric, so each covers
+    ``u · T(u) / 2``. Hence::
+
+        d ≥ v · T(v):   p(d) = d / v + T(v)                      (cruise at v in between)
+        d <  v · T(v):  p(d) = 2 T(u) with d = u · T(u), u < v:
+                        d ≤ 2 a³ / j²:  p(d) = 4 ∛(d / (2 j))
+                        else:           u = (a / 2) (√(a² / j² + 4 d / a) − a / j),  p(d) = 2 (u / a + a / j)
+
+    Without a jerk limit this is the trapezoid of the module docstring (``T(u) = u / a``), computed by the same
+    expression as before the jerk limit existed, bit for bit. (ArduCopter's S-curves also limit snap, raised-cosine
+    jerk ramps of ~0.2 s at its defaults; this profile has constant-jerk ramps.)
+
+    **Leg overhead**: ``t(d) = max(p(d) / 2, p(d) + c0 + c1 · d)`` for ``d > 0`` (``t(0) = 0``), with ``c0``
+    = ``overhead_s`` and ``c1`` = ``overhead_s_per_m``: what a real vehicle adds to (or saves on) its profile per leg
+    (blending through waypoints, restarts, acceptance radius; :mod:`companion.legtime` learns it in flight). The
+    floor keeps a leg at no less than half its profile. ``c1 > −1/v`` keeps ``t`` increasing, so
+    :meth:`max_distance_m` is its inverse.
+    """
 
     acceleration_m_s2: float = setting(2.0, gt=0.0)
-    """``a``: constant acceleration and deceleration, m/s²."""
+    """``a``: largest acceleration and deceleration, m/s²."""
     max_speed_m_s: float = setting(2.0, gt=0.0)
     """``v``: top speed, m/s."""
     measurement_time_s: float = setting(0.0, ge=0.0)
     """``t_m``: fixed time charged per measurement (capture, hover), seconds."""
+    jerk_m_s3: float | None = setting(None, gt=0.0)
+    """``j``: largest jerk, m/s³; ``null``: no limit (the trapezoid)."""
+    overhead_s: float = 0.0
+    """``c0``: time every leg takes beyond its profile (negative: less), seconds."""
+    overhead_s_per_m: float = 0.0
+    """``c1``: time per metre of leg beyond the profile, s/m; must be above ``−1 / max_speed_m_s``."""
 
     def __post_init__(self) -> None:
         check_fields(self)
+        for name in ("overhead_s", "overhead_s_per_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value)):
+                raise ConfigError(name, f"must be a finite number, got {value!r}")
+        floor = -1.0 / self.max_speed_m_s
+        if self.overhead_s_per_m <= floor:
+            raise ConfigError("overhead_s_per_m", f"must be > −1/max_speed_m_s = {floor:g} s/m (a longer leg "
+                                                  f"must not take less time), got {self.overhead_s_per_m:g}")
+
+    @property
+    def has_overhead(self) -> bool:
+        return self.overhead_s != 0.0 or self.overhead_s_per_m != 0.0
+
+    def _ramp_s(self, speed_m_s: float) -> float:
+        """``T(u)``: time to accelerate from rest to ``u`` (or to brake from it)."""
+        a, j = self.acceleration_m_s2, self.jerk_m_s3
+        if j is None:
+            return speed_m_s / a
+        if speed_m_s >= a * a / j:
+            return speed_m_s / a + a / j
+        return 2.0 * math.sqrt(speed_m_s / j)
+
+    def profile_s(self, distance_m: NDArray[np.floating] | float) -> FloatArray:
+        """``p(d)``: the rest-to-rest profile alone, for distances of any shape."""
+        d = np.asarray(distance_m, dtype=np.float64)
+        a, v, j = self.acceleration_m_s2, self.max_speed_m_s, self.jerk_m_s3
+        if j is None:
+            d_acc = np.minimum(d / 2.0, v * v / (2.0 * a))
+            return (d - 2.0 * d_acc) / v + 2.0 * np.sqrt(2.0 * d_acc / a)
+        ramp = self._ramp_s(v)
+        d = np.maximum(d, 0.0)
+        cruise = d / v + ramp
+        knee_m = 2.0 * a ** 3 / (j * j)
+        triangle = 4.0 * np.cbrt(d / (2.0 * j))
+        u = 0.5 * a * (np.sqrt((a / j) ** 2 + 4.0 * d / a) - a / j)
+        trapezoid = 2.0 * (u / a + a / j)
+        short = np.where(d <= knee_m, triangle, trapezoid)
+        return np.where(d >= v * ramp, cruise, short)
+
+    def _profile_distance_m(self, time_s: float) -> float:
+        """The inverse of :meth:`profile_s` (closed form)."""
+        a, v, j = self.acceleration_m_s2, self.max_speed_m_s, self.jerk_m_s3
+        if time_s <= 0:
+            return 0.0
+        if j is None:
+            t_ramp = 2.0 * v / a  # accelerate to v and brake again
+            if time_s <= t_ramp:
+                return a * time_s * time_s / 4.0
+            return v * v / a + v * (time_s - t_ramp)
+        ramp = self._ramp_s(v)
+        if time_s >= 2.0 * ramp:
+            return v * (time_s - ramp)
+        half = time_s / 2.0  # T(u) of the peak speed u reached
+        u = a * (half - a / j) if half >= 2.0 * a / j else j * half * half / 4.0
+        return u * half
 
     def flight_time_s(self, distance_m: NDArray[np.floating] | float) -> FloatArray:
         """``t(d)`` for distances of any shape (no per-measurement time)."""
+        p = self.profile_s(distance_m)
+        if not self.has_overhead:
+            return p
         d = np.asarray(distance_m, dtype=np.float64)
-        a, v = self.acceleration_m_s2, self.max_speed_m_s
-        d_acc = np.minimum(d / 2.0, v * v / (2.0 * a))
-        return (d - 2.0 * d_acc) / v + 2.0 * np.sqrt(2.0 * d_acc / a)
+        t = np.maximum(0.5 * p, p + self.overhead_s + self.overhead_s_per_m * d)
+        return np.where(d > 0.0, t, 0.0)
 
     def cost_s(self, distance_m: NDArray[np.floating] | float) -> FloatArray:
         """Budget charged for a measurement at the end of a move: ``t(d) + t_m``."""
         return self.flight_time_s(distance_m) + self.measurement_time_s
 
     def max_distance_m(self, time_s: float) -> float:
-        """The longest move whose flight time fits in ``time_s`` (inverse of ``t``)."""
-        a, v = self.acceleration_m_s2, self.max_speed_m_s
-        if time_s <= 0:
+        """The longest move whose flight time fits in ``time_s`` (the inverse of ``t``: closed form without a leg
+        overhead, else by bisection to machine precision)."""
+        if not self.has_overhead:
+            return self._profile_distance_m(time_s)
+        if time_s <= 0 or float(self.flight_time_s(1e-12)) > time_s:
             return 0.0
-        t_ramp = 2.0 * v / a  # accelerate to v and brake again
-        if time_s <= t_ramp:
-            return a * time_s * time_s / 4.0
-        return v * v / a + v * (time_s - t_ramp)
+        lo, hi = 0.0, max(1.0, self._profile_distance_m(2.0 * time_s))  # t(d) ≥ p(d)/2
+        while float(self.flight_time_s(hi)) <= time_s:
+            lo, hi = hi, 2.0 * hi
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if mid in (lo, hi):
+                break
+            if float(self.flight_time_s(mid)) <= time_s:
+                lo = mid
+            else:
+                hi = mid
+        return lo
+
+    def with_overhead(self, overhead_s: float, overhead_s_per_m: float) -> FlightModel:
+        """This profile with the leg overhead ``c0 + c1·d`` (``c1`` raised to ``−0.5/v`` if below: a learnt
+        correction must not make long legs nearly free)."""
+        return replace(self, overhead_s=float(overhead_s),
+                       overhead_s_per_m=max(float(overhead_s_per_m), -0.5 / self.max_speed_m_s))
 
 
 def distances_m(origin_m: Position | NDArray[np.floating], points_m: NDArray[np.floating]) -> FloatArray:
