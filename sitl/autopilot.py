@@ -50,6 +50,9 @@ class Settings:
     takeoff_altitude_m: float
     auto_disarm_s: float
     """Disarm after this long armed on the ground without moving (0: never)."""
+    jerk_m_s3: float | None = None
+    """The legs' jerk limit (ArduCopter WP_JERK, PX4 MPC_JERK_AUTO): S-curves; ``None`` (the parameter reads 0):
+    trapezoids, the planner's default flight model."""
     trigger_mode: float = 4.0
     """PX4 TRIG_MODE: 0 (PX4's default) takes no images, DO_DIGICAM_CONTROL is only passed on to component 0;
     4 (mission-based) fires the camera. The stand-in starts at 4, as a vehicle set up for this companion is."""
@@ -158,7 +161,8 @@ class Autopilot:
 
     def _start_leg(self, target: FloatArray, speed_m_s: float, t_s: float) -> None:
         start = self.segment.end_m
-        self.segment = leg(start, target, t_s, speed_m_s, self.settings.acceleration_m_s2)
+        self.segment = leg(start, target, t_s, speed_m_s, self.settings.acceleration_m_s2,
+                           self.settings.jerk_m_s3)
         horizontal = self.segment.direction[:2]
         if self.segment.length_m > 0 and float(np.hypot(*horizontal)) > 0.1:
             self._yaw_rad = math.atan2(horizontal[0], horizontal[1])

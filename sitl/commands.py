@@ -193,21 +193,26 @@ class Dispatcher:
             return
         name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
         index = next((i for i, prm in enumerate(params) if prm.name == name), None)
+        by_name = True
         if kind == "PARAM_REQUEST_READ" and msg.param_index >= 0:
             index = msg.param_index if msg.param_index < len(params) else None
+            by_name = False
         if index is None:
-            return
+            return  # an unknown name gets no answer (both firmwares)
         if kind == "PARAM_SET":
             log.info("sitl: received %s", msg)
             value = float(msg.param_value)
+            prm = params[index]
             if not (math.isfinite(value) and value >= 0):
                 self.ap.statustext(M.MAV_SEVERITY_WARNING, f"Param {name}: bad value {value}")
             else:
-                setattr(self.ap.settings, params[index].setting, value * params[index].scale)
-        self._send_param(index)
+                setattr(self.ap.settings, prm.setting, None if prm.zero_is_none and value == 0 else value * prm.scale)
+        # ArduPilot answers a read by name with param_index -1 (65535 on the wire); PX4 with the index.
+        self._send_param(index, by_name and kind == "PARAM_REQUEST_READ" and self.ap.flavour.name == "ardupilot")
 
-    def _send_param(self, index: int) -> None:
+    def _send_param(self, index: int, unindexed: bool = False) -> None:
         prm = self.ap.flavour.params[index]
-        value = getattr(self.ap.settings, prm.setting) / prm.scale
+        setting = getattr(self.ap.settings, prm.setting)
+        value = 0.0 if setting is None else setting / prm.scale
         self.ap.send(self.mav.param_value_encode(prm.name.encode(), value, M.MAV_PARAM_TYPE_REAL32,
-                                                 len(self.ap.flavour.params), index))
+                                                 len(self.ap.flavour.params), 65535 if unindexed else index))

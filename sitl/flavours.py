@@ -49,6 +49,8 @@ class Param:
     name: str
     setting: str
     scale: float
+    zero_is_none: bool = False
+    """The setting may be ``None`` (no limit), which the parameter reads as 0."""
 
 
 _MANUAL = mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
@@ -163,6 +165,7 @@ ARDUPILOT = Flavour(
         # ArduCopter 4.8 names and units (the real V4.8.0-dev: WPNAV_SPEED in cm/s became WP_SPD in m/s, ...).
         Param("WP_SPD", "speed_m_s", 1.0),
         Param("WP_ACC", "acceleration_m_s2", 1.0),
+        Param("WP_JERK", "jerk_m_s3", 1.0, zero_is_none=True),
         Param("RTL_ALT_M", "rtl_altitude_m", 1.0),
         Param("LAND_SPEED", "land_speed_m_s", 0.01),
         Param("DISARM_DELAY", "auto_disarm_s", 1.0),
@@ -220,6 +223,7 @@ PX4 = Flavour(
     params=(
         Param("MPC_XY_CRUISE", "speed_m_s", 1.0),
         Param("MPC_ACC_HOR", "acceleration_m_s2", 1.0),
+        Param("MPC_JERK_AUTO", "jerk_m_s3", 1.0, zero_is_none=True),
         Param("RTL_RETURN_ALT", "rtl_altitude_m", 1.0),
         Param("MPC_LAND_SPEED", "land_speed_m_s", 1.0),
         Param("MIS_TAKEOFF_ALT", "takeoff_altitude_m", 1.0),

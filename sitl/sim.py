@@ -78,6 +78,8 @@ class SitlConfig:
     camera: CameraModel = field(default_factory=CameraModel)
     speed_m_s: float = 2.0
     acceleration_m_s2: float = 2.0
+    jerk_m_s3: float | None = None
+    """The legs' jerk limit (S-curves; the WP_JERK / MPC_JERK_AUTO parameter); ``None``: trapezoids (it reads 0)."""
     gps_fix_delay_s: float = 2.0
     """No position estimate (and no arming) before this simulation time."""
     auto_disarm_s: float = 10.0
@@ -99,6 +101,8 @@ class SitlConfig:
         for name, (value, floor) in checks.items():
             if not (math.isfinite(value) and value > floor):
                 raise ValueError(f"sitl: {name} must be a positive number, got {value!r}")
+        if self.jerk_m_s3 is not None and not (math.isfinite(self.jerk_m_s3) and self.jerk_m_s3 > 0):
+            raise ValueError(f"sitl: jerk_m_s3 must be a positive number or None, got {self.jerk_m_s3!r}")
         if not self.step_s <= 0.1:
             raise ValueError(f"sitl: step_s must be ≤ 0.1 s, got {self.step_s!r}")
         for name in ("gps_fix_delay_s", "auto_disarm_s"):
@@ -157,7 +161,7 @@ class Sitl:
                         config.frames_dir, np.random.default_rng(camera_seq))
         settings = Settings(config.speed_m_s, config.acceleration_m_s2, self.flavour.rtl_altitude_m,
                             self.flavour.land_speed_m_s,
-                            self.flavour.takeoff_altitude_m, config.auto_disarm_s)
+                            self.flavour.takeoff_altitude_m, config.auto_disarm_s, jerk_m_s3=config.jerk_m_s3)
         self.autopilot = Autopilot(self.flavour, config.home, settings, camera, self.faults, self.mav,
                                    self.mav.send, config.gps_fix_delay_s, epoch)
         self.streams = Streams(self.flavour, config.step_s)

@@ -91,6 +91,7 @@ def build(flavour: str, preset_name: str, planner: str, speedup: float, seed: in
         resolution_m=problem.grid.resolution_m, field_path=field,
         frames_dir=str(frames_dir) if sensing == "frames" else None, camera=problem.camera,
         speed_m_s=problem.flight.max_speed_m_s, acceleration_m_s2=problem.flight.acceleration_m_s2,
+        jerk_m_s3=problem.flight.jerk_m_s3,
         faults=FaultConfig.parse(faults or []))
     problem_map = {k: v for k, v in to_mapping(problem).items() if k not in ("grid", "start_m")}
     # The companion's time constants are real-time seconds; the simulated world runs `speedup` times faster,
@@ -197,6 +198,7 @@ def build_from_config(path: str, flavour: str, speedup: float, seed: int, log_di
         grid_rows=area.rows, grid_cols=area.cols, resolution_m=area.resolution_m, field_path=sens["field"],
         frames_dir=str(frames_dir) if frames_dir is not None else None, camera=problem.camera,
         speed_m_s=problem.flight.max_speed_m_s, acceleration_m_s2=problem.flight.acceleration_m_s2,
+        jerk_m_s3=problem.flight.jerk_m_s3,
         faults=FaultConfig.parse(faults or []), signing_key=key)
     return sitl_config, data, notes
 

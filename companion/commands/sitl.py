@@ -63,6 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-px", type=int, default=64, metavar="N", help="frame width and height in pixels")
     parser.add_argument("--speed", type=float, default=2.0, metavar="M_S", help="top speed of a leg")
     parser.add_argument("--accel", type=float, default=2.0, metavar="M_S2", help="acceleration of a leg")
+    parser.add_argument("--jerk", type=float, default=None, metavar="M_S3",
+                        help="jerk limit of a leg (S-curves, as ArduCopter's WP_JERK); default: none (trapezoids)")
     parser.add_argument("--gps-delay", type=float, default=2.0, metavar="S",
                         help="simulation seconds before the position estimate is valid")
     parser.add_argument("--epoch-unix", type=float, default=None, metavar="S",
@@ -88,6 +90,7 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
                         map_rotation_deg=args.rotation, grid_rows=rows, grid_cols=cols,
                         resolution_m=args.resolution, field_path=args.field, frames_dir=args.frames_dir,
                         image_px=args.image_px, speed_m_s=args.speed, acceleration_m_s2=args.accel,
+                        jerk_m_s3=args.jerk,
                         gps_fix_delay_s=args.gps_delay, epoch_unix_s=args.epoch_unix,
                         faults=FaultConfig.parse(args.fault))
     if args.home is not None:

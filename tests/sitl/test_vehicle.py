@@ -46,3 +46,23 @@ def test_brake_stops_within_v_squared_over_2a() -> None:
     assert np.allclose(stop.velocity_m_s(stop.t_end_s), 0.0)
     resting = brake(hover(np.ones(3), 0.0), 1.0, 2.0)
     assert resting.duration_s == 0.0 and np.allclose(resting.end_m, 1.0)
+
+
+@pytest.mark.parametrize("distance_m", [0.3, 1.0, 2.5, 5.0, 10.6, 40.0])
+@pytest.mark.parametrize(("speed", "accel", "jerk"), [(2.0, 2.5, 1.0), (2.0, 3.0, 4.0), (5.0, 1.0, 2.0)])
+def test_s_curve_leg_time_equals_the_jerk_limited_flight_model(distance_m: float, speed: float, accel: float,
+                                                               jerk: float) -> None:
+    expected = float(FlightModel(acceleration_m_s2=accel, max_speed_m_s=speed, jerk_m_s3=jerk)
+                     .flight_time_s(distance_m))
+    start, end = np.array([1.0, 2.0, 8.0]), np.array([1.0, 2.0, 8.0]) + distance_m * np.array([0.6, 0.0, 0.8])
+    segment = leg(start, end, 5.0, speed, accel, jerk)
+    assert segment.duration_s == pytest.approx(expected, rel=1e-9)
+    times = np.linspace(5.0, segment.t_end_s, 4001)
+    positions = np.array([segment.position_m(t) for t in times])
+    speeds = np.array([np.linalg.norm(segment.velocity_m_s(t)) for t in times])
+    accels = np.array([np.linalg.norm(segment.acceleration_m_s2(t)) for t in times])
+    assert np.allclose(positions[0], start) and np.allclose(positions[-1], end, atol=1e-9)
+    assert speeds.max() <= speed + 1e-9 and speeds[-1] == 0.0 and accels.max() <= accel + 1e-9
+    jerks = np.abs(np.diff(accels)) / (times[1] - times[0])
+    assert jerks.max() <= jerk * 1.001  # the acceleration ramps at ±j, never jumps
+    assert np.all(np.diff((positions - start) @ (end - start)) >= -1e-12)  # forward only
