@@ -2,13 +2,15 @@
 
 The budget clock starts when the vehicle leaves the take-off item of the companion's mission (or at hand-over
 without one) and runs on autopilot time (:class:`companion.announcer.AutopilotClock`). What is left for planning
-is ``B − reserve − (elapsed + flight time of the queued legs + the leg correction)``:
+is ``B − reserve − (elapsed + flight time of the queued legs)``:
 
-- the queued legs are costed with the flight model (:class:`planning.problem.PlanningProblem`) from where the
-  vehicle is now;
-- every leg is also charged the correction learnt on the legs flown so far (:mod:`companion.legtime`): legs take
-  longer than the model when the vehicle restarts a command, yaws, fights wind or is jerk-limited, shorter when it
-  blends through waypoints;
+- the queued legs are costed from where the vehicle is now with the planning model
+  (:attr:`companion.flightparams.FlightSource.planning`): the vehicle's profile from its own limits plus the
+  correction learnt on the legs flown so far (:mod:`companion.legtime`; legs take longer than the profile when the
+  vehicle restarts a command, yaws or fights wind, shorter when it blends through waypoints). The planner costs
+  the legs it plans with the same model, so the leg being planned needs no extra charge;
+- every flown leg is compared with what the planning model said before it was flown (``leg_overhead_s``) and
+  with the profile alone (``leg_profile_overhead_s``), then taught to the correction;
 - hover wait is the autopilot time during which the vehicle had reached its last queued waypoint and the next
   one was not uploaded yet.
 """
@@ -57,13 +59,13 @@ class Budget:
         return self.svc.config.problem.budget_s - self.elapsed_s()
 
     def planning_s(self) -> tuple[float, float]:
-        """``(spent, remaining)`` for the next plan: spent = elapsed + queued legs + their correction."""
+        """``(spent, remaining)`` for the next plan: spent = elapsed + the queued legs."""
         svc = self.svc
-        spent = self.elapsed_s() + self.queue_flight_s() + self.queued_charge_s()
+        spent = self.elapsed_s() + self.queue_flight_s()
         return spent, svc.config.problem.budget_s - svc.config.mission.reserve_s - spent
 
     def queue_flight_s(self) -> float:
-        """Flight time from the vehicle through the committed waypoints it has not reached yet."""
+        """Flight time (planning model) from the vehicle through the committed waypoints it has not reached yet."""
         svc, r = self.svc, self.svc.record
         rest = r.waypoints[svc.mission.flying_to():]
         if not rest:
@@ -73,44 +75,28 @@ class Budget:
         else:
             p = svc.vehicle.position
             here = svc.area.to_local(p.lat_deg, p.lon_deg, p.relative_alt_m) if p is not None else rest[0]
-        return svc.problem.path_cost_s(here, np.asarray(rest))
+        points = np.vstack([np.asarray(here, dtype=np.float64)[None, :], np.asarray(rest, dtype=np.float64)])
+        steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        return float(svc.flight.planning.cost_s(steps).sum())
 
     # --- legs -----------------------------------------------------------------------------------------------
-    def leg_charge_s(self, distance_m: float) -> float:
-        """What a leg of ``distance_m`` is charged beyond the flight model: the correction learnt from the legs
-        flown, never so negative that the leg would cost less than half its model."""
-        model = float(self.svc.problem.flight.cost_s(distance_m))
-        return max(-0.5 * model, self.svc.record.leg_model.correction_s(distance_m))
-
-    def queued_charge_s(self) -> float:
-        """The correction for the legs still ahead: into each queued waypoint, and the one being planned (at the
-        mean length of the legs flown so far, or of the queued ones)."""
-        r = self.svc.record
-        wp = r.waypoints
-        lengths = [math.dist(wp[j - 1], wp[j]) for j in range(max(self.svc.mission.flying_to(), 1), len(wp))]
-        flown = r.leg_distance_sum_m / r.legs_timed if r.legs_timed else None
-        typical = flown if flown is not None else (sum(lengths) / len(lengths) if lengths else 0.0)
-        return sum(self.leg_charge_s(d) for d in lengths) + self.leg_charge_s(typical)
-
     def time_leg(self, k: int, capture_time_s: float) -> None:
-        """Waypoint ``k`` was reached at ``capture_time_s``: update the measured per-leg overhead (against the
-        flight model), the residual (against what the budget was charged for the leg: model + correction), and
-        the correction itself."""
-        r = self.svc.record
+        """Waypoint ``k`` was reached at ``capture_time_s``: compare the leg with the planning model it was costed
+        with (``leg_overhead_s``) and with the vehicle's profile (``leg_profile_overhead_s``), then teach the
+        correction (which changes the planning model for the legs ahead)."""
+        svc, r = self.svc, self.svc.record
         if self.last_capture_s is not None and k >= 1 and r.next_waypoint == k:
             distance = math.dist(r.waypoints[k - 1], r.waypoints[k])
-            predicted = float(self.svc.problem.flight.cost_s(distance))
+            planned = float(svc.flight.planning.cost_s(distance))
+            profile = float(svc.flight.profile.cost_s(distance))
             flown = capture_time_s - self.last_capture_s
-            overhead = flown - predicted
-            charged = self.leg_charge_s(distance)
-            residual = overhead - charged
-            r.leg_model.add(distance, overhead)
+            r.leg_model.add(distance, flown - profile)
             r.leg_distance_sum_m += distance
-            self.svc.event("leg", index=k, distance_m=distance, flown_s=flown, model_s=predicted,
-                           charged_s=charged, residual_s=residual)
+            svc.event("leg", index=k, distance_m=distance, flown_s=flown, model_s=profile, planned_s=planned,
+                      overhead_s=flown - planned)
             r.legs_timed += 1
-            r.leg_overhead_s += (overhead - r.leg_overhead_s) / r.legs_timed
-            r.leg_residual_s += (residual - r.leg_residual_s) / r.legs_timed
+            r.leg_overhead_s += (flown - planned - r.leg_overhead_s) / r.legs_timed
+            r.leg_profile_overhead_s += (flown - profile - r.leg_profile_overhead_s) / r.legs_timed
         r.next_waypoint = k + 1
         self.last_capture_s = capture_time_s
 

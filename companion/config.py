@@ -224,6 +224,14 @@ class MissionConfig:
     """Put a DO_CHANGE_SPEED to ``problem.flight.max_speed_m_s`` before the first waypoint, so the vehicle flies
     at the speed the planner costs legs with (ArduCopter's WP_SPD defaults to 10 m/s, PX4's MPC_XY_CRUISE to
     5 m/s). Off: the vehicle flies at its own speed, and ``problem.flight`` must describe it."""
+    flight_model: Literal["vehicle", "configured"] = "vehicle"
+    """``vehicle``: before the hand-over, read the autopilot's acceleration and jerk limits (and its cruise speed
+    when ``set_speed`` is off) with PARAM_REQUEST_READ (ArduCopter WP_ACC, WP_JERK, WP_SPD; PX4 MPC_ACC_HOR,
+    MPC_JERK_AUTO, MPC_XY_CRUISE) and plan with the S-curve they give, ``problem.flight`` for a limit that does
+    not come (one warning); ``configured``: plan with ``problem.flight`` as it is."""
+    learn_leg_time: bool = True
+    """Plan with the leg-time correction learnt in flight (``flown − profile ≈ c0 + c1·d``, companion.legtime)
+    on top of the flight profile, for the planner's costs and the budget alike; off: the profile alone."""
     acceptance_radius_m: float = setting(1.0, ge=0.0, le=10.0)
     """Each waypoint's acceptance radius (NAV_WAYPOINT param2): the camera fires once the vehicle is this close.
     PX4 uses it (its default NAV_ACC_RAD of 2 m makes the images land metres short of where they were planned,

@@ -95,7 +95,8 @@ class Fusion:
         r.belief, trace, refit = future.result()
         r.measurements += 1
         svc.event("measurement", **record, elapsed_s=svc.budget.elapsed_s(), roi_trace=trace,
-                  leg_overhead_s=r.leg_overhead_s, leg_residual_s=r.leg_residual_s, legs_timed=r.legs_timed)
+                  leg_overhead_s=r.leg_overhead_s, leg_profile_overhead_s=r.leg_profile_overhead_s,
+                  legs_timed=r.legs_timed)
         if refit is not None:
             # The refitted map is checkpointed at once: a resume or a rebuild starts from it, not from the prior.
             svc.event(REFIT_KIND, **refit.record())

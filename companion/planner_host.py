@@ -12,8 +12,10 @@ The worker builds the planner itself (``auto`` is resolved there, see :func:`com
 the service process never imports what only the planner needs (torch for the learned planner).
 
 Protocol on the pipe: the worker sends ``("ready", planner name)`` or ``("error", message)`` once, then answers each
-``(state, rng_seed)`` with ``("plan", (plan, planning_ms))`` or ``("error", message)``. ``planning_ms`` is the
-wall-clock time of ``planner.plan`` inside the worker.
+``(state, rng_seed, flight)`` with ``("plan", (plan, planning_ms))`` or ``("error", message)``. ``planning_ms`` is
+the wall-clock time of ``planner.plan`` inside the worker. ``flight`` is the flight model to cost legs with
+(``None``: the problem's own): when it changes, the worker builds its planner again on the problem with that
+model (a fraction of a millisecond: the measurement models are shared, the learned planner's network is cached).
 """
 
 from __future__ import annotations
@@ -24,12 +26,13 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
 from planning.planner import make_planner
-from planning.problem import Plan, PlanningProblem, PlanningState, ProblemConfig
+from planning.problem import FlightModel, Plan, PlanningProblem, PlanningState, ProblemConfig
 
 Isolation = Literal["process", "thread"]
 
@@ -45,7 +48,9 @@ def _serve(conn: multiprocessing.connection.Connection, name: str, problem: Prob
             from companion.config import resolve_auto
 
             name = resolve_auto(problem, settings)
-        planner = make_planner(name, PlanningProblem(problem), settings)
+        base = PlanningProblem(problem)
+        planner = make_planner(name, base, settings)
+        costed_with = problem.flight
     except Exception as exc:  # noqa: BLE001 - reported to the service, which stops with the message
         conn.send(("error", str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"))
         return
@@ -57,8 +62,11 @@ def _serve(conn: multiprocessing.connection.Connection, name: str, problem: Prob
             return
         if request is None:
             return
-        state, seed = request
+        state, seed, flight = request
         try:
+            if flight is not None and flight != costed_with:
+                planner = make_planner(name, base.variant(replace(problem, flight=flight)), settings)
+                costed_with = flight
             t0 = time.perf_counter()
             plan = planner.plan(state, np.random.default_rng(seed))
             conn.send(("plan", (plan, (time.perf_counter() - t0) * 1e3)))
@@ -95,7 +103,7 @@ class PlannerHost:
         self.ready = False
         self.busy = False
         self.submitted_s = 0.0
-        self._outbox: queue.Queue[tuple[Any, list[int]] | None] = queue.Queue()
+        self._outbox: queue.Queue[tuple[Any, list[int], FlightModel | None] | None] = queue.Queue()
         self._sender: threading.Thread | None = None
         self._send_error: str | None = None
         self._sent: PlanningState | None = None
@@ -124,8 +132,10 @@ class PlannerHost:
                 self.ready = True
         return self.ready
 
-    def submit(self, state: PlanningState | Callable[[], PlanningState], seed: Sequence[int]) -> None:
-        """Ask for a plan; returns at once. ``state`` may be a function that makes it: it is called, and the
+    def submit(self, state: PlanningState | Callable[[], PlanningState], seed: Sequence[int],
+               flight: FlightModel | None = None) -> None:
+        """Ask for a plan (with legs costed by ``flight``, else the problem's flight model); returns at once.
+        ``state`` may be a function that makes it: it is called, and the
         state pickled and written to the worker, on a sender thread, so the loop never waits for that (at
         3,000 cells a state holds three 72 MB covariances, and a pipe write blocks until the worker reads)."""
         assert self.ready and not self.busy, "one plan at a time, once the planner is ready"
@@ -134,18 +144,18 @@ class PlannerHost:
         if self._sender is None:
             self._sender = threading.Thread(target=self._send_loop, name=f"planner-{self.name}-send", daemon=True)
             self._sender.start()
-        self._outbox.put((state, list(seed)))
+        self._outbox.put((state, list(seed), flight))
 
     def _send_loop(self) -> None:
         while True:
             item = self._outbox.get()
             if item is None:
                 return
-            make, seed = item
+            make, seed, flight = item
             try:
                 state = make() if callable(make) else make
                 self._sent = state
-                self._conn.send((state, seed))
+                self._conn.send((state, seed, flight))
             except Exception as exc:  # noqa: BLE001 - reported by the next poll, as a worker error would be
                 self._send_error = f"{type(exc).__name__}: {exc}"
 

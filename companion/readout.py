@@ -47,7 +47,7 @@ def summary(svc: Service) -> dict[str, Any]:
         "skipped_captures": r.skipped_captures,
         "mission_restarts": r.mission_restarts,
         "leg_overhead_s": round(r.leg_overhead_s, 3),
-        "leg_residual_s": round(r.leg_residual_s, 3),
+        "leg_profile_overhead_s": round(r.leg_profile_overhead_s, 3),
         "legs_timed": r.legs_timed,
         "dropped_inputs": dict(svc.vehicle.dropped),
         "state": svc.state,

@@ -3,9 +3,11 @@ waypoint and commits its answer.
 
 The plan starts from the last committed waypoint (where the vehicle will be when the plan is ready) on the map
 with the images of the committed, unmeasured waypoints predicted (covariance only), with what the budget leaves
-(:meth:`companion.budget.Budget.planning_s`). An answer that comes back after the mission moved on, or after the
-pilot took over, is stale and dropped. A committed waypoint is clipped to the area and logged (``plan``); in
-flight it is queued for upload, before flight the queue is planned to its depth and uploaded once.
+(:meth:`companion.budget.Budget.planning_s`), costing legs with the planning model
+(:attr:`companion.flightparams.FlightSource.planning`; planning waits until the vehicle's profile is known). An
+answer that comes back after the mission moved on, or after the pilot took over, is stale and dropped. A committed
+waypoint is clipped to the area and logged (``plan``); in flight it is queued for upload, before flight the queue
+is planned to its depth and uploaded once.
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ class Replanner:
         the worker is ready: the plan, and its log record, wait for it)."""
         svc, r = self.svc, self.svc.record
         start = svc.mission.start_position()
-        if start is None or svc.planner.busy or not self.ready():
+        if start is None or svc.planner.busy or not svc.flight.settled or not self.ready():
             return
         r.start_m = start
         r.takeoff_m = start if svc.config.mission.takeoff else None
@@ -74,7 +76,7 @@ class Replanner:
         """Ask for the next waypoint (not while an image is being fused: the plan must see it)."""
         svc, r = self.svc, self.svc.record
         origin = r.waypoints[-1] if r.waypoints else r.start_m
-        if origin is None or svc.planner.busy or svc.fusion.busy or not self.ready():
+        if origin is None or svc.planner.busy or svc.fusion.busy or not svc.flight.settled or not self.ready():
             return
         spent, remaining = svc.budget.planning_s()
         belief, ahead = r.belief, list(r.waypoints[r.next_waypoint:])
@@ -85,7 +87,7 @@ class Replanner:
             return PlanningState(self._predicted(belief, ahead), origin, remaining, spent, history)
 
         self._plan_for = len(r.waypoints)
-        svc.planner.submit(make, (svc.config.planner.seed, len(r.waypoints)))
+        svc.planner.submit(make, (svc.config.planner.seed, len(r.waypoints)), svc.flight.planning)
 
     def _failed(self, why: str) -> None:
         svc, r = self.svc, self.svc.record

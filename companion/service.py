@@ -43,6 +43,7 @@ from companion.announcer import Announcer, AutopilotClock
 from companion.budget import Budget
 from companion.config import CompanionConfig
 from companion.ending import EndAction
+from companion.flightparams import FlightSource
 from companion.fusion import Fusion
 from companion.geo import MissionArea
 from companion.link import Link, Tlog, load_signing_key
@@ -121,6 +122,7 @@ class Service:
         self.budget = Budget(self)
         self.mission = MissionState(self)
         self.ending = EndAction(self)
+        self.flight = FlightSource(self)
 
         state_dir = Path(config.log.state_dir)
         resumed = find_resumable(state_dir, config.as_mapping(), config.planner.name) if config.log.resume else None
@@ -160,6 +162,7 @@ class Service:
         self.budget.last_capture_s = None
         self.fusion.start_mission()
         self._attach_tlog()
+        self.flight.new_mission()
 
     def _attach_tlog(self) -> None:
         if self.link.tlog is not None:
@@ -221,6 +224,7 @@ class Service:
         for msg in msgs:
             self._handle(msg, now)
         self._timers(now)
+        self.flight.poll(now)
         if not self.planner.ready:
             self.replanner.ready()
         self._advance(now)
@@ -265,6 +269,7 @@ class Service:
             self._vehicle_found()
         if self.vehicle.reboots != reboots:
             self.autopilot_clock.reset()
+            self.flight.forget()
             self.event("autopilot_reboot")
         if kind == "TIMESYNC":
             self.autopilot_clock.handle(msg, now)
@@ -276,6 +281,7 @@ class Service:
             if text.startswith(MISSION_RESTART_TEXT) and self.record.budget_start_s is not None:
                 self.record.mission_restarts += 1
         self.protocol.handle(msg, now)
+        self.flight.handle(msg)
         if capture is not None:
             self.fusion.add(capture, now)
 
@@ -366,6 +372,7 @@ class Service:
             self._open_new_log()
         self.protocol.request_rates(self.profile.camera_messages)
         self.uploads.sync()
+        self.flight.start(self.clock())
 
     # --- passive -----------------------------------------------------------------------------------------------
     def _passive(self) -> None:

@@ -21,10 +21,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from companion.flightparams import profile_of
 from companion.legtime import LegTimeModel
 from companion.missionlog import LOG_NAME, LogError, MissionLog, encode_array, read_log
 from mapping import Belief
-from planning.problem import Position
+from planning.problem import FlightModel, Position
 
 if TYPE_CHECKING:
     from companion.config import CompanionConfig
@@ -54,13 +55,16 @@ class MissionRecord:
     """Autopilot time since which the vehicle has had no queued waypoint left (hover wait running)."""
     hover_wait_s: float = 0.0
     leg_overhead_s: float = 0.0
-    """Mean of (measured − modelled) time of the legs flown between consecutive waypoints, seconds."""
-    leg_residual_s: float = 0.0
-    """Mean of (measured − charged) time of those legs, where a leg was charged the flight model plus the
-    correction learnt from the legs before it (:mod:`companion.legtime`): how far the budget's leg costs were off
-    the vehicle, seconds."""
+    """Mean of (flown − planned) time of the legs flown between consecutive waypoints, where a leg is planned with
+    the planning model when it is flown: the vehicle's profile plus the correction learnt from the legs before it
+    (:mod:`companion.flightparams`); what the planner and the budget cost legs with. Seconds."""
+    leg_profile_overhead_s: float = 0.0
+    """Mean of (flown − the vehicle's profile alone) time of those legs: what the correction had to learn, seconds."""
     legs_timed: int = 0
     leg_model: LegTimeModel = field(default_factory=LegTimeModel)
+    """The correction learnt in flight: flown − profile ≈ c0 + c1·d."""
+    flight_profile: FlightModel | None = None
+    """The vehicle's flight profile from its own limits (``flight_model`` record); ``None`` until read."""
     leg_distance_sum_m: float = 0.0
     replan_ms: list[float] = field(default_factory=list)
     uploads: int = 0
@@ -113,12 +117,14 @@ def restore(log: MissionLog) -> MissionRecord:
         elif kind == "measurement":
             r.measurements += 1
             r.leg_overhead_s = float(rec.get("leg_overhead_s", r.leg_overhead_s))
-            r.leg_residual_s = float(rec.get("leg_residual_s", r.leg_residual_s))
+            r.leg_profile_overhead_s = float(rec.get("leg_profile_overhead_s", r.leg_profile_overhead_s))
             r.legs_timed = int(rec.get("legs_timed", r.legs_timed))
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)
         elif kind == "leg":
             r.leg_model.add(float(rec["distance_m"]), float(rec["flown_s"]) - float(rec["model_s"]))
             r.leg_distance_sum_m += float(rec["distance_m"])
+        elif kind == "flight_model":
+            r.flight_profile = profile_of(rec)
         elif kind == "waypoint_missed":
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)
         elif kind == "capture_skipped":

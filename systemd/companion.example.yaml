@@ -54,10 +54,14 @@ problem:                          # the planning problem (the grid comes from `a
     fit: null                     # refit variance and lengthscale_m by ML-II from the mission's images; e.g.
                                   # {after_images: 10, every_images: 10, variance_bounds: [0.001, 1.0],
                                   #  lengthscale_bounds_m: null (one cell to twice the map side), restarts: 1}
-  flight:                         # the vehicle's speed profile (match WPNAV_SPEED/WPNAV_ACCEL or MPC_XY_CRUISE/MPC_ACC_HOR)
+  flight:                         # the vehicle's speed profile; with mission.flight_model: vehicle the companion reads
+                                  # the acceleration and jerk (WP_ACC/WP_JERK, MPC_ACC_HOR/MPC_JERK_AUTO) from the vehicle
     acceleration_m_s2: 2.0
-    max_speed_m_s: 2.0
+    max_speed_m_s: 2.0            # the speed the missions set (mission.set_speed)
     measurement_time_s: 0.0       # extra time charged per image (capture, settling)
+    jerk_m_s3: null               # jerk limit: S-curve legs; null = trapezoids
+    overhead_s: 0.0               # fixed time every leg takes beyond its profile (seconds; may be negative)
+    overhead_s_per_m: 0.0         # and per metre of leg (s/m, above -1/max_speed_m_s)
 
 planner:
   name: auto                      # auto = the learned planner (alphazero) when installed and its model fits, else greedy;
@@ -74,6 +78,9 @@ mission:
   takeoff: true                   # missions uploaded on the ground start with NAV_TAKEOFF (needed to start AUTO there)
   set_speed: true                 # DO_CHANGE_SPEED to problem.flight.max_speed_m_s before the first waypoint, so the
                                   # vehicle flies at the speed the planner costs (off: problem.flight must match it)
+  flight_model: vehicle           # vehicle: read the autopilot's acceleration/jerk limits (and its speed without
+                                  # set_speed) before the hand-over and plan with them; configured: problem.flight as is
+  learn_leg_time: true            # plan with the leg-time correction learnt in flight (flown - profile = c0 + c1 d)
   acceptance_radius_m: 1.0        # each waypoint's acceptance radius (PX4 uses it, default NAV_ACC_RAD 2 m; ArduCopter
                                   # ignores it and keeps whole metres); the camera fires this close to the position
   max_pose_error_m: 5.0           # an image taken further than this from its waypoint (GPS glitch) is not fused

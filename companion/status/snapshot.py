@@ -57,8 +57,8 @@ class Snapshot:
     budget_s: float
     reserve_s: float
     committed_s: float
-    """Budget the queued and planned waypoints not flown yet will take (flight model + learnt leg correction,
-    what the planner is charged), seconds."""
+    """Budget the queued waypoints not flown yet will take (the planning model: the vehicle's profile + the learnt
+    leg correction, what the planner is charged), seconds."""
     roi_trace: float
     belief: Belief
     map_version: int
@@ -191,8 +191,6 @@ class StatusPublisher:
         committed = 0.0
         if r.waypoints and v.profile is not None:
             committed = service.budget.queue_flight_s()
-            if service.state == "active" and not r.planning_done:
-                committed += service.budget.queued_charge_s()
         return Snapshot(
             version=self._version + 1, wall_time_s=time.time(), state=service.state,
             reason=self._reasons.get(service.state), mode=v.mode, armed=v.armed,
