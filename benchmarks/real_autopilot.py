@@ -9,7 +9,10 @@ stop the vehicle; print one row per mission and a JSON file with everything.
 
 Columns: done, images fused, final/initial ROI trace, failed uploads, hover wait as a share of mission time,
 whether ``--until-done`` exited by itself, uploads, ArduCopter's "Auto mission changed" per in-flight upload,
-and the leg timing: mean (flown − flight model) and mean (flown − charged) per leg, in seconds.
+and the leg timing, means per leg in seconds: ``over_s`` = flown − planned (``leg_overhead_s``: the planning
+model, the vehicle's profile from the limits it reported plus the correction learnt in flight before that leg)
+and ``prof_s`` = flown − the profile alone (``leg_profile_overhead_s``). The vehicles run first at 10× / 4×, then
+at 1×, then the built-in stand-in; ``--instance N`` picks the real SITLs' instance (default 0).
 """
 
 from __future__ import annotations
@@ -82,7 +85,8 @@ def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
         return {"vehicle": kind, "speedup": speedup, "seed": seed, "wall_s": round(time.monotonic() - t0, 1),
                 "state": "no end", "images": len(log.of_kind("measurement")) if log else None,
                 "trace_ratio": None, "upload_failures": None, "hover_share": None, "exited_by_itself": False,
-                "uploads": None, "restarts_per_upload": None, "leg_overhead_s": None, "leg_residual_s": None,
+                "uploads": None, "restarts_per_upload": None, "leg_overhead_s": None,
+                "leg_profile_overhead_s": None,
                 "states": [(r["previous"], r["state"], r["reason"]) for r in log.of_kind("state")] if log else []}
     start_s = log.of_kind("budget_start")[0]["budget_start_s"] if log and log.of_kind("budget_start") else None
     in_flight = [r for r in (log.of_kind("upload") if log else []) if r["ok"] and start_s is not None
@@ -101,8 +105,9 @@ def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
         "mission_time_s": mission_time, "exited_by_itself": not result.timed_out and result.returncode == 0,
         "landed": bool(log and log.of_kind("landed")), "mission_restarts": s.get("mission_restarts"),
         "restarts_per_upload": (s["mission_restarts"] / len(in_flight)) if in_flight else None,
-        "leg_overhead_s": s.get("leg_overhead_s"), "leg_residual_s": s.get("leg_residual_s"),
+        "leg_overhead_s": s.get("leg_overhead_s"), "leg_profile_overhead_s": s.get("leg_profile_overhead_s"),
         "legs_timed": s.get("legs_timed"), "replan_ms_p50": s.get("replan_ms_p50"),
+        "flight_model": log.of_kind("flight_model")[0] if log and log.of_kind("flight_model") else None,
     }
 
 
@@ -124,7 +129,7 @@ def main() -> int:
                    help="instead: a pilot takeover (LOITER) after 3 images on each vehicle; print what the companion "
                         "sent after the mode switch (from its .tlog)")
     args = p.parse_args()
-    plan = [("ardupilot", 1.0), ("ardupilot", 10.0), ("px4", 1.0), ("px4", 4.0),
+    plan = [("ardupilot", 10.0), ("px4", 4.0), ("ardupilot", 1.0), ("px4", 1.0),
             ("builtin-ardupilot", 10.0), ("builtin-px4", 10.0)]
     if args.only:
         plan = [(k, s) for k, s in plan if f"{k}@{s:g}" in args.only]
@@ -142,7 +147,7 @@ def main() -> int:
             Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
         return 0
     header = (f"{'vehicle':<18} {'x':>3} {'seed':>4} {'state':<6} {'img':>4} {'trace%':>7} {'fail':>4} {'hover%':>6} "
-              f"{'exit':>4} {'upl':>4} {'rst/up':>6} {'over_s':>7} {'resid_s':>7} {'wall':>6}")
+              f"{'exit':>4} {'upl':>4} {'rst/up':>6} {'over_s':>7} {'prof_s':>7} {'wall':>6}")
     print(header, flush=True)
     for kind, speedup in plan:
         if not kind.startswith("builtin-") and not scripts[kind]:
@@ -161,7 +166,7 @@ def main() -> int:
                   f"{_fmt(row['hover_share'] and 100 * row['hover_share'], '6.1f')} "
                   f"{'yes' if row['exited_by_itself'] else 'NO':>4} {_fmt(row['uploads'], '4d')} "
                   f"{_fmt(row['restarts_per_upload'], '6.2f')} {_fmt(row['leg_overhead_s'], '+7.3f')} "
-                  f"{_fmt(row['leg_residual_s'], '+7.3f')} {row['wall_s']:>6.0f}", flush=True)
+                  f"{_fmt(row['leg_profile_overhead_s'], '+7.3f')} {row['wall_s']:>6.0f}", flush=True)
             if args.json:
                 Path(args.json).parent.mkdir(parents=True, exist_ok=True)
                 Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")

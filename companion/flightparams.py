@@ -251,8 +251,9 @@ class FlightSource:
         svc.record.flight_profile = profile
         svc.event("flight_model", **record)
         if missing:
-            svc.announce(f"flight model: {', '.join(missing)} did not come; planning with the configured "
-                         f"{'limits' if len(missing) > 1 else 'limit'}", "warning")
+            # one line, within STATUSTEXT's 50 characters; the log record names them all
+            more = f" +{len(missing) - 1}" if len(missing) > 1 else ""
+            svc.announce(f"{missing[0]}{more} not read: configured value", "warning")
 
 
 def profile_of(record: dict[str, Any]) -> FlightModel | None:

@@ -64,9 +64,10 @@ def _serve(conn: multiprocessing.connection.Connection, name: str, problem: Prob
             return
         state, seed, flight = request
         try:
-            if flight is not None and flight != costed_with:
-                planner = make_planner(name, base.variant(replace(problem, flight=flight)), settings)
-                costed_with = flight
+            wanted = problem.flight if flight is None else flight
+            if wanted != costed_with:
+                planner = make_planner(name, base.variant(replace(problem, flight=wanted)), settings)
+                costed_with = wanted
             t0 = time.perf_counter()
             plan = planner.plan(state, np.random.default_rng(seed))
             conn.send(("plan", (plan, (time.perf_counter() - t0) * 1e3)))

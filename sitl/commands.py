@@ -197,7 +197,7 @@ class Dispatcher:
         if kind == "PARAM_REQUEST_READ" and msg.param_index >= 0:
             index = msg.param_index if msg.param_index < len(params) else None
             by_name = False
-        if index is None:
+        if index is None or params[index].name in self.ap.faults.unknown_params:
             return  # an unknown name gets no answer (both firmwares)
         if kind == "PARAM_SET":
             log.info("sitl: received %s", msg)

@@ -16,6 +16,7 @@ CLI syntax (``--fault SPEC``, repeatable), each also a method of :class:`Faults`
 ``reject-upload[=N]``         refuse the next N mission uploads (MAV_MISSION_ERROR) (``reject_next_upload``)
 ``lose-final-ack[=N]``        swallow the final MISSION_ACK of the next N uploads (``lose_final_ack``)
 ``gps-glitch=AT:DURATION:NORTH:EAST``  reported position jumps by (NORTH, EAST) m  (``gps_glitch``)
+``unknown-param=NAME``        the vehicle has no parameter NAME (an older firmware): reads of it get no answer
 ============================  =======================================================================
 """
 
@@ -61,6 +62,8 @@ class FaultConfig:
     lose_final_acks: int = 0
     """Number of upcoming uploads whose final MISSION_ACK is not sent (the mission is accepted)."""
     gps_glitches: tuple[GpsGlitch, ...] = ()
+    unknown_params: tuple[str, ...] = ()
+    """Parameters the vehicle does not have (as an older firmware): PARAM_REQUEST_READ of them gets no answer."""
 
     def __post_init__(self) -> None:
         for name in ("packet_loss_pct", "duplicate_pct"):
@@ -93,7 +96,7 @@ def _check_window(name: str, at_s: float, duration_s: float) -> None:
 
 
 _SPEC_HELP = ("loss=PCT, latency=S, duplicate=PCT, drop=AT:DURATION, mode-change=AT, reject-upload[=N], "
-              "lose-final-ack[=N], gps-glitch=AT:DURATION:NORTH:EAST")
+              "lose-final-ack[=N], gps-glitch=AT:DURATION:NORTH:EAST, unknown-param=NAME")
 
 
 def _numbers(spec: str, value: str, count: int) -> list[float]:
@@ -129,6 +132,10 @@ def _apply_spec(config: FaultConfig, spec: str) -> FaultConfig:
     if name == "gps-glitch":
         at_s, duration_s, north_m, east_m = _numbers(spec, value, 4)
         return replace(config, gps_glitches=(*config.gps_glitches, GpsGlitch(at_s, duration_s, north_m, east_m)))
+    if name == "unknown-param":
+        if not value.strip():
+            raise ValueError(f"fault: cannot read {spec!r}; accepted: {_SPEC_HELP}")
+        return replace(config, unknown_params=(*config.unknown_params, value.strip()))
     raise ValueError(f"fault: unknown fault {name!r}; accepted: {_SPEC_HELP}")
 
 
@@ -154,6 +161,8 @@ class Faults:
     """
 
     def __init__(self, config: FaultConfig, rng: np.random.Generator) -> None:
+        self.unknown_params = frozenset(config.unknown_params)
+        """Parameters the vehicle does not have (fixed for the simulation)."""
         self._rng = rng
         self._lock = threading.Lock()
         self._s = _State(config.packet_loss_pct, config.latency_s, config.duplicate_pct, list(config.link_drops),

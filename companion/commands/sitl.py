@@ -71,8 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Unix time at boot (default: now); pin it for repeatable timestamps")
     parser.add_argument("--fault", action="append", default=[], metavar="SPEC",
                         help="loss=PCT, latency=S, duplicate=PCT, drop=AT:DURATION, mode-change=AT, "
-                             "reject-upload[=N], lose-final-ack[=N], gps-glitch=AT:DURATION:NORTH:EAST "
-                             "(repeatable; times in simulation seconds)")
+                             "reject-upload[=N], lose-final-ack[=N], gps-glitch=AT:DURATION:NORTH:EAST, "
+                             "unknown-param=NAME (repeatable; times in simulation seconds)")
     parser.add_argument("--signing-key", default=None, metavar="FILE",
                         help="MAVLink 2 signing: a file with the 32-byte key as 64 hex digits, or a passphrase "
                              "(its SHA-256 is the key, as MAVProxy's); unsigned incoming messages are dropped")

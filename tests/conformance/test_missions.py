@@ -41,6 +41,11 @@ def test_a_whole_mission_is_flown_replanned_in_flight_and_ends_with_rtl(vehicle:
     # RTL at budget end, and --until-done exited only once the vehicle was down and disarmed.
     assert log.of_kind("end_action")[0]["action"] == "RTL"
     assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    # The vehicle's own limits were read before the hand-over and planned with: flown legs within ±0.3 s of the
+    # planning model (profile + the correction learnt in flight), on average.
+    [model] = log.of_kind("flight_model")
+    assert model["missing"] == [], model
+    assert abs(s["leg_overhead_s"]) <= 0.3, (s["leg_overhead_s"], s["leg_profile_overhead_s"])
     if vehicle.flavour == "ardupilot":
         # One "Auto mission changed, restarted command" per in-flight upload at most (ArduCopter restarts its
         # waypoint once per write it sees in AUTO; the uploads are single bursts).
