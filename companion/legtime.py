@@ -1,16 +1,17 @@
-"""How long the vehicle really takes for a leg: the planner's flight model plus a correction learnt in flight.
+"""How long the vehicle really takes for a leg: its flight profile plus a correction learnt in flight.
 
-The planner costs a leg of ``d`` metres with its flight model ``t(d)`` (a trapezoidal speed profile). A real
-autopilot differs: ArduCopter is jerk-limited (WP_JERK 1 m/s³ by default: short legs take longer) and blends
-through waypoints it knows the next one of (long legs take less); PX4 reaches a waypoint within its acceptance
-radius. Measured on the real firmware (docs/real-autopilot.md) the error is close to affine in ``d``, so the
+The companion costs a leg of ``d`` metres with the vehicle's profile ``p(d)`` (a rest-to-rest S-curve from the
+limits the autopilot reported, :mod:`companion.flightparams`). A real autopilot differs: ArduCopter blends through
+waypoints whose successor it knows (its S-curves overlap one leg's braking with the next one's acceleration) and
+restarts the leg it flies at every upload; PX4 reaches a waypoint within its acceptance radius and turns at speed.
+Measured on the real firmware (docs/real-autopilot.md) the difference is close to affine in ``d``, so the
 companion fits
 
-    flown(d) − t(d) ≈ c0 + c1 · d
+    flown(d) − p(d) ≈ c0 + c1 · d
 
 by ridge-regularised least squares over the legs flown so far (ridge ``λ`` pulls both towards 0 while few legs
-are known), and charges ``t(d) + c0 + c1 · d`` to the budget for the legs still ahead. The residual of a leg is
-its flown time minus what it was charged before it was flown: how far the budget's leg costs were off.
+are known) and plans the legs ahead with ``p(d) + c0 + c1 · d`` (the planning model, which the planner and the
+budget share). A leg's overhead is its flown time minus what the planning model said before it was flown.
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@ scripts are named, the real ArduCopter SITL and PX4 SITL.
 
 ``ARDUPILOT_SITL`` and ``PX4_SITL`` name start scripts like ``../shared/ardupilot/start-sitl`` and
 ``../shared/px4/start-sitl`` (.ci/run sets them when those exist); without one, its vehicle's tests skip with a
-one-line reason. Every test here is marked ``real_autopilot`` and runs with ``pytest -m real_autopilot``.
+one-line reason. ``REAL_SITL_INSTANCE`` picks the real SITLs' instance number (default 0), so that a second
+checkout can run the suite beside the first. Every test here is marked ``real_autopilot`` and runs with ``pytest -m real_autopilot``.
 """
 
 from __future__ import annotations
@@ -70,7 +71,8 @@ def vehicle(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Vehicle]
         pytest.skip(f"{variable}={script} is not a file")
     from sitl.real import start
 
-    real = start(name, script, 0, tmp_path / "autopilot", SPEEDUP[name])
+    instance = int(os.environ.get("REAL_SITL_INSTANCE", "0"))
+    real = start(name, script, instance, tmp_path / "autopilot", SPEEDUP[name])
     try:
         time.sleep(1.0)
         yield Vehicle(name, name, real.connection, real.operator, SPEEDUP[name], vehicle_home(real.connection, 90.0))

@@ -178,11 +178,12 @@ def test_gps_glitch_moves_the_reported_position_only(make_sitl) -> None:
 
 def test_fault_specs_parse_and_reject_nonsense() -> None:
     config = FaultConfig.parse(["loss=20", "latency=0.3", "duplicate=5", "drop=30:5", "mode-change=40",
-                                "reject-upload", "lose-final-ack=2", "gps-glitch=50:10:20:-5"])
+                                "reject-upload", "lose-final-ack=2", "gps-glitch=50:10:20:-5", "unknown-param=WP_JERK"])
     assert (config.packet_loss_pct, config.latency_s, config.duplicate_pct) == (20.0, 0.3, 5.0)
     assert config.link_drops == ((30.0, 5.0),) and config.mode_changes_s == (40.0,)
     assert (config.reject_uploads, config.lose_final_acks) == (1, 2)
     assert config.gps_glitches[0].north_m == 20.0 and config.gps_glitches[0].east_m == -5.0
-    for bad in ("loss=150", "drop=5", "warp=9", "latency=-1"):
+    assert config.unknown_params == ("WP_JERK",)
+    for bad in ("loss=150", "drop=5", "warp=9", "latency=-1", "unknown-param="):
         with pytest.raises(ValueError, match="fault"):
             FaultConfig.parse([bad])
