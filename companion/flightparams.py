@@ -233,6 +233,9 @@ class FlightSource:
             self._reader.handle(msg)
 
     def poll(self, now_s: float) -> None:
+        svc = self.svc
+        if self._reader is None and not self.settled and svc.vehicle.known and svc.state != "connecting":
+            self.start(now_s)  # a new mission after the autopilot rebooted: read again
         reader = self._reader
         if reader is None:
             return
