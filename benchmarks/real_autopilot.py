@@ -9,7 +9,10 @@ stop the vehicle; print one row per mission and a JSON file with everything.
 
 Columns: done, images fused, final/initial ROI trace, failed uploads, hover wait as a share of mission time,
 whether ``--until-done`` exited by itself, uploads, ArduCopter's "Auto mission changed" per in-flight upload,
-and the leg timing: mean (flown − flight model) and mean (flown − charged) per leg, in seconds.
+and the leg timing, means per leg in seconds: ``over_s`` = flown − planned (``leg_overhead_s``: the planning
+model, the vehicle's profile from the limits it reported plus the correction learnt in flight before that leg)
+and ``prof_s`` = flown − the profile alone (``leg_profile_overhead_s``). The vehicles run first at 10× / 4×, then
+at 1×, then the built-in stand-in; ``--instance N`` picks the real SITLs' instance (default 0).
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ def _builtin(flavour: str, speedup: float) -> tuple[subprocess.Popen[str], str]:
 
 
 def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
-        take_over_after_images: int | None = None) -> dict[str, Any]:
+        take_over_after_images: int | None = None, instance: int = 0) -> dict[str, Any]:
     from sitl.real import start
 
     proc = real = None
@@ -54,7 +57,7 @@ def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
         connection = operator = endpoint
     else:
         assert script is not None
-        real = start(kind, script, 0, work / "autopilot", speedup)
+        real = start(kind, script, instance, work / "autopilot", speedup)
         connection, operator = real.connection, real.operator
     t0 = time.monotonic()
     try:
@@ -82,7 +85,8 @@ def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
         return {"vehicle": kind, "speedup": speedup, "seed": seed, "wall_s": round(time.monotonic() - t0, 1),
                 "state": "no end", "images": len(log.of_kind("measurement")) if log else None,
                 "trace_ratio": None, "upload_failures": None, "hover_share": None, "exited_by_itself": False,
-                "uploads": None, "restarts_per_upload": None, "leg_overhead_s": None, "leg_residual_s": None,
+                "uploads": None, "restarts_per_upload": None, "leg_overhead_s": None,
+                "leg_profile_overhead_s": None,
                 "states": [(r["previous"], r["state"], r["reason"]) for r in log.of_kind("state")] if log else []}
     start_s = log.of_kind("budget_start")[0]["budget_start_s"] if log and log.of_kind("budget_start") else None
     in_flight = [r for r in (log.of_kind("upload") if log else []) if r["ok"] and start_s is not None
@@ -101,8 +105,9 @@ def one(kind: str, script: str | None, speedup: float, seed: int, work: Path,
         "mission_time_s": mission_time, "exited_by_itself": not result.timed_out and result.returncode == 0,
         "landed": bool(log and log.of_kind("landed")), "mission_restarts": s.get("mission_restarts"),
         "restarts_per_upload": (s["mission_restarts"] / len(in_flight)) if in_flight else None,
-        "leg_overhead_s": s.get("leg_overhead_s"), "leg_residual_s": s.get("leg_residual_s"),
+        "leg_overhead_s": s.get("leg_overhead_s"), "leg_profile_overhead_s": s.get("leg_profile_overhead_s"),
         "legs_timed": s.get("legs_timed"), "replan_ms_p50": s.get("replan_ms_p50"),
+        "flight_model": log.of_kind("flight_model")[0] if log and log.of_kind("flight_model") else None,
     }
 
 
@@ -116,13 +121,15 @@ def main() -> int:
     p.add_argument("--px4", help="PX4 SITL start script")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--only", nargs="*", help="vehicle@speedup pairs to run, e.g. ardupilot@10 builtin-px4@10")
+    p.add_argument("--instance", type=int, default=0,
+                   help="the real SITLs' instance number (ArduCopter TCP 5760+10N, PX4 UDP 14540+N; default 0)")
     p.add_argument("--json", help="write all rows here")
     p.add_argument("--keep", help="keep each mission's folder (config, mission log, .tlog) under this directory")
     p.add_argument("--takeover", action="store_true",
                    help="instead: a pilot takeover (LOITER) after 3 images on each vehicle; print what the companion "
                         "sent after the mode switch (from its .tlog)")
     args = p.parse_args()
-    plan = [("ardupilot", 1.0), ("ardupilot", 10.0), ("px4", 1.0), ("px4", 4.0),
+    plan = [("ardupilot", 10.0), ("px4", 4.0), ("ardupilot", 1.0), ("px4", 1.0),
             ("builtin-ardupilot", 10.0), ("builtin-px4", 10.0)]
     if args.only:
         plan = [(k, s) for k, s in plan if f"{k}@{s:g}" in args.only]
@@ -132,14 +139,15 @@ def main() -> int:
         for kind, speedup in plan:
             if kind.startswith("builtin-") or scripts[kind]:
                 with tempfile.TemporaryDirectory(prefix=f"takeover-{kind}-") as tmp:
-                    row = one(kind, scripts.get(kind), speedup, args.seeds[0], Path(tmp), take_over_after_images=3)
+                    row = one(kind, scripts.get(kind), speedup, args.seeds[0], Path(tmp), take_over_after_images=3,
+                              instance=args.instance)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
         return 0
     header = (f"{'vehicle':<18} {'x':>3} {'seed':>4} {'state':<6} {'img':>4} {'trace%':>7} {'fail':>4} {'hover%':>6} "
-              f"{'exit':>4} {'upl':>4} {'rst/up':>6} {'over_s':>7} {'resid_s':>7} {'wall':>6}")
+              f"{'exit':>4} {'upl':>4} {'rst/up':>6} {'over_s':>7} {'prof_s':>7} {'wall':>6}")
     print(header, flush=True)
     for kind, speedup in plan:
         if not kind.startswith("builtin-") and not scripts[kind]:
@@ -147,10 +155,10 @@ def main() -> int:
         for seed in args.seeds:
             if args.keep:
                 work = Path(args.keep) / f"{kind}-x{speedup:g}-seed{seed}"
-                row = one(kind, scripts.get(kind), speedup, seed, work)
+                row = one(kind, scripts.get(kind), speedup, seed, work, instance=args.instance)
             else:
                 with tempfile.TemporaryDirectory(prefix=f"bench-{kind}-") as tmp:
-                    row = one(kind, scripts.get(kind), speedup, seed, Path(tmp))
+                    row = one(kind, scripts.get(kind), speedup, seed, Path(tmp), instance=args.instance)
             rows.append(row)
             print(f"{kind:<18} {speedup:>3g} {seed:>4} {str(row['state']):<6} {_fmt(row['images'], '4d')} "
                   f"{_fmt(row['trace_ratio'] and 100 * row['trace_ratio'], '7.1f')} "
@@ -158,7 +166,7 @@ def main() -> int:
                   f"{_fmt(row['hover_share'] and 100 * row['hover_share'], '6.1f')} "
                   f"{'yes' if row['exited_by_itself'] else 'NO':>4} {_fmt(row['uploads'], '4d')} "
                   f"{_fmt(row['restarts_per_upload'], '6.2f')} {_fmt(row['leg_overhead_s'], '+7.3f')} "
-                  f"{_fmt(row['leg_residual_s'], '+7.3f')} {row['wall_s']:>6.0f}", flush=True)
+                  f"{_fmt(row['leg_profile_overhead_s'], '+7.3f')} {row['wall_s']:>6.0f}", flush=True)
             if args.json:
                 Path(args.json).parent.mkdir(parents=True, exist_ok=True)
                 Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
