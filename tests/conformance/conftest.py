@@ -4,7 +4,8 @@ scripts are named, the real ArduCopter SITL and PX4 SITL.
 ``ARDUPILOT_SITL`` and ``PX4_SITL`` name start scripts like ``../shared/ardupilot/start-sitl`` and
 ``../shared/px4/start-sitl`` (.ci/run sets them when those exist); without one, its vehicle's tests skip with a
 one-line reason. ``REAL_SITL_INSTANCE`` picks the real SITLs' instance number (default 0), so that a second
-checkout can run the suite beside the first. Every test here is marked ``real_autopilot`` and runs with ``pytest -m real_autopilot``.
+checkout can run the suite beside the first. Every test here is marked ``real_autopilot`` and runs with
+``pytest -m real_autopilot``.
 """
 
 from __future__ import annotations

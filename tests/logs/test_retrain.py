@@ -26,7 +26,6 @@ from planning.alphazero.logworlds import (
     observations,
     prior_fields,
     site_worlds,
-    verdict,
 )
 from planning.alphazero.model import load_model
 from tests.logs.conftest import Flown
