@@ -52,8 +52,12 @@ _MAX_ALT_M = 1e5
 """Altitudes (above home or MSL) beyond ±100 km are junk, metres."""
 _CLOCK_AHEAD_S = 30.0
 _CLOCK_RATE = 100.0
-"""An autopilot time more than ``_CLOCK_AHEAD_S`` + ``_CLOCK_RATE`` × (local seconds since the vehicle was last
-heard) ahead of its clock is junk: its clock runs at most this much faster than ours (a sped-up simulator)."""
+"""An autopilot time more than ``_CLOCK_AHEAD_S`` + ``_CLOCK_RATE`` × (local seconds since its clock was last
+read) ahead of that reading is junk: its clock runs at most this much faster than ours (a sped-up simulator).
+Counted from the last accepted time, not from the last message of any kind: after a link outage the vehicle's
+HEARTBEATs (which carry no time) arrive first, and would otherwise reset the allowance while every timed message
+is still rejected as being ahead of a clock that then never moves again (seen on ArduCopter SITL at 10×: after a
+5 s TCP outage, every position and CAMERA_FEEDBACK of the rest of the flight dropped)."""
 _FIELDS: dict[str, tuple[tuple[str, float, float], ...]] = {
     "GLOBAL_POSITION_INT": (("lat", 1e-7, 90.0), ("lon", 1e-7, 180.0), ("alt", 1e-3, _MAX_ALT_M),
                             ("relative_alt", 1e-3, _MAX_ALT_M)),
@@ -137,6 +141,8 @@ class VehicleState:
         self.last_reached: int | None = None
         self.boot_time_s: float | None = None
         """Latest autopilot time since boot seen in any message."""
+        self._boot_time_local_s: float | None = None
+        """Local monotonic time at which :attr:`boot_time_s` was last read from a message."""
         self._unix_minus_boot_us: int | None = None
         self._fixes: deque[PositionFix] = deque()
         self._captured: dict[int, Capture] = {}
@@ -250,6 +256,7 @@ class VehicleState:
         boot_ms = getattr(msg, "time_boot_ms", None)
         if boot_ms is not None:
             self._clock(boot_ms / 1e3)
+            self._boot_time_local_s = local_now_s
         if kind == "GLOBAL_POSITION_INT":
             if msg.lat == 0 and msg.lon == 0:
                 return None  # no EKF origin yet
@@ -306,7 +313,8 @@ class VehicleState:
     def _far_ahead(self, boot_s: float, local_now_s: float) -> bool:
         if self.boot_time_s is None:
             return False
-        gap = 0.0 if self.heard_local_s is None else max(0.0, local_now_s - self.heard_local_s)
+        read_s = self._boot_time_local_s
+        gap = 0.0 if read_s is None else max(0.0, local_now_s - read_s)
         return boot_s > self.boot_time_s + _CLOCK_AHEAD_S + _CLOCK_RATE * gap
 
     def _heartbeat(self, msg: Any, local_now_s: float) -> None:

@@ -164,6 +164,23 @@ def test_junk_from_the_vehicle_is_dropped_and_counted(msg, reason: str) -> None:
     assert not v.rejected and v.position.lat_deg == pytest.approx(47.3978) and v.boot_time_s == 12.0
 
 
+def test_after_an_outage_the_vehicles_clock_is_followed_though_its_heartbeats_come_first() -> None:
+    """A 10× simulator behind a link that was down 5 s: its clock moved 50 s on. Its HEARTBEATs (10 a second,
+    no time in them) arrive between the timed messages; they must not keep the clock check's allowance at zero."""
+    v = _bound(1)  # clock read: 10 s at local 1.0
+    v.pop_notices()
+    boot_ms, local = 60_000, 6.0
+    for _ in range(20):
+        v.handle(_heartbeat(1), local)
+        v.handle(_position(1, boot_ms, lat=47.3979), local + 0.001)
+        boot_ms, local = boot_ms + 1_000, local + 0.1
+    assert v.dropped == {} and v.boot_time_s == pytest.approx(79.0) and v.position.lat_deg == pytest.approx(47.3979)
+    # A time far ahead of a clock read a moment ago is still junk.
+    v.handle(_heartbeat(1), local)
+    v.handle(_position(1, boot_ms + 600_000), local + 0.01)
+    assert v.rejected and v.dropped == {"GLOBAL_POSITION_INT.time_boot_ms ahead of the vehicle's clock": 1}
+
+
 def test_a_good_camera_feedback_still_makes_a_capture() -> None:
     v = _bound(1)
     capture = v.handle(_feedback(time_usec=9_000_000), 1.5)

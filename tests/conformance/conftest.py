@@ -4,7 +4,8 @@ scripts are named, the real ArduCopter SITL and PX4 SITL.
 ``ARDUPILOT_SITL`` and ``PX4_SITL`` name start scripts like ``../shared/ardupilot/start-sitl`` and
 ``../shared/px4/start-sitl`` (.ci/run sets them when those exist); without one, its vehicle's tests skip with a
 one-line reason. ``REAL_SITL_INSTANCE`` picks the real SITLs' instance number (default 0), so that a second
-checkout can run the suite beside the first. Every test here is marked ``real_autopilot`` and runs with ``pytest -m real_autopilot``.
+checkout can run the suite beside the first. Every test here is marked ``real_autopilot`` and runs with
+``pytest -m real_autopilot``.
 """
 
 from __future__ import annotations
@@ -37,9 +38,10 @@ class Vehicle:
     home: tuple[float, float]
 
 
-def _builtin(flavour: str, tmp_path: Path) -> tuple[subprocess.Popen[str], str]:
+def _builtin(flavour: str, tmp_path: Path,
+             endpoint: str = "udpin:127.0.0.1:0") -> tuple[subprocess.Popen[str], str]:
     proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "sitl", "--flavour", flavour, "--endpoint",
-                             "udpin:127.0.0.1:0", "--speedup", f"{SPEEDUP['builtin-' + flavour]:g}", "--quiet"],
+                             endpoint, "--speedup", f"{SPEEDUP['builtin-' + flavour]:g}", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()
