@@ -32,6 +32,9 @@ from planning.problem import Position
 if TYPE_CHECKING:
     from companion.service import Service
 
+_CHECK_AGAIN_S = 0.25
+"""Seconds (the service's clock) between hand-over checks whose mission download failed."""
+
 
 def _link_and_positions(vehicle: VehicleState, now_s: float, heartbeat_timeout_s: float, link_open: bool,
                         positions_m: Iterable[Position], area: MissionArea) -> str | None:
@@ -89,6 +92,8 @@ class Safety:
         """The mode in which the vehicle's mission was last checked for an automatic hand-over."""
         self.switch_mode_pending = False
         """Handed over by command: switch to ``handover.mode`` once the mission is on the vehicle."""
+        self._check_after_s = 0.0
+        """A failed hand-over check is not tried again before this (the service's clock)."""
         self._last_refusal: tuple[str, str] | None = None
 
     # --- the gate -------------------------------------------------------------------------------------------
@@ -219,7 +224,7 @@ class Safety:
         (once per entry into the mode; again when the download was lost)."""
         svc = self.svc
         mode = svc.config.handover.mode
-        if self.checked_mode == svc.vehicle.mode:
+        if self.checked_mode == svc.vehicle.mode or svc.clock() < self._check_after_s:
             return
         self.checked_mode = svc.vehicle.mode
 
@@ -227,7 +232,11 @@ class Safety:
             if items is None:
                 # Lost on a lossy link, not an answer: check again on the next pass (only a mission that is
                 # not the companion's refuses the hand-over in this mode).
+                # Not at once: a refusal comes back at once, and ArduCopter refuses (MISSION_ACK DENIED) for as
+                # long as it still receives an upload that a link loss cut off (8 s of its time, then "Mission
+                # upload timeout"): asked again in a loop, that was ~150 downloads and log records a second.
                 self.checked_mode = None
+                self._check_after_s = svc.clock() + _CHECK_AGAIN_S
                 svc.event("handover_check_failed", reason="mission download failed; downloading again")
                 return
             svc.uploads.vehicle_items = items

@@ -4,6 +4,10 @@
 ``refuse_s`` seconds the companion's reconnection attempts are refused (as when a radio or a network goes away);
 then the relay listens on the same port again and relays the next connection it accepts. The relay runs in its
 own thread and keeps a timeline of what happened (:attr:`TcpRelay.events`, monotonic seconds).
+
+:meth:`TcpRelay.sever_at_next_upload` cuts at the worst moment for the mission protocol: the companion's next
+MISSION_COUNT or MISSION_WRITE_PARTIAL_LIST reaches the vehicle, the items after it do not, so the vehicle is left
+waiting for an upload that the companion no longer knows about.
 """
 
 from __future__ import annotations
@@ -12,6 +16,11 @@ import select
 import socket
 import threading
 import time
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+_UPLOAD_STARTS = frozenset({"MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"})
+_CUT_DELAY_S = 0.2
 
 
 class TcpRelay:
@@ -22,11 +31,19 @@ class TcpRelay:
         self.port: int = self._listener.getsockname()[1]
         self._pairs: dict[socket.socket, socket.socket] = {}
         self._sever_for: float | None = None
+        self._sever_at_upload: float | None = None
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._clients: set[socket.socket] = set()
+        self._cut_at: float | None = None
+        """After an upload's start went through: nothing more from the companion, and the cut at this time."""
         self._listen_at: float | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.events: list[tuple[float, str]] = []
         """``(monotonic s, what)``: "accepted", "upstream refused: ...", "severed", "listening"."""
+        self.severed_wall_s: float | None = None
+        """Unix time of the last cut (for the .tlog, whose stamps are Unix times)."""
         self._thread = threading.Thread(target=self._run, name="tcp-relay", daemon=True)
         self._thread.start()
 
@@ -46,6 +63,12 @@ class TcpRelay:
         """Cut every relayed connection now and refuse new ones for ``refuse_s`` seconds."""
         with self._lock:
             self._sever_for = refuse_s
+
+    def sever_at_next_upload(self, refuse_s: float) -> None:
+        """Let the companion's next MISSION_COUNT / MISSION_WRITE_PARTIAL_LIST through, then cut as
+        :meth:`sever` does (the upload's items are dropped)."""
+        with self._lock:
+            self._sever_at_upload = refuse_s
 
     def times(self, what: str) -> list[float]:
         return [t for t, e in self.events if e.startswith(what)]
@@ -82,6 +105,9 @@ class TcpRelay:
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._pairs[client] = up
         self._pairs[up] = client
+        self._clients = {client}
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
         self._note("accepted")
 
     def _pump(self, sock: socket.socket) -> None:
@@ -98,22 +124,45 @@ class TcpRelay:
                 self._pairs.pop(s, None)
                 s.close()
             return
+        cut = False
+        if sock in self._clients and self._cut_at is not None:
+            return  # the rest of the cut upload: dropped
+        if sock in self._clients:
+            with self._lock:
+                armed = self._sever_at_upload
+            if armed is not None:
+                for msg in self._parser.parse_buffer(data) or []:
+                    if msg.get_type() in _UPLOAD_STARTS:
+                        at = data.find(bytes(msg.get_msgbuf()))
+                        data = data[:at + len(msg.get_msgbuf())] if at >= 0 else data
+                        cut = True
+                        break
         try:
             other.sendall(data)
         except OSError:
             pass  # the other end is gone: its own read sees that
+        if cut:
+            # Cut a moment later, not now: closing a socket with unread data resets the connection, and the
+            # vehicle's side would lose the MISSION_COUNT it has not read yet.
+            self._cut_at = time.monotonic() + _CUT_DELAY_S
+            self._note("upload started: cutting")
 
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
                 with self._lock:
                     sever_for, self._sever_for = self._sever_for, None
+                if self._cut_at is not None and time.monotonic() >= self._cut_at:
+                    with self._lock:
+                        sever_for, self._sever_at_upload = self._sever_at_upload, None
+                    self._cut_at = None
                 if sever_for is not None:
                     self._close_pairs()
                     if self._listener is not None:
                         self._listener.close()
                         self._listener = None
                     self._listen_at = time.monotonic() + sever_for
+                    self.severed_wall_s = time.time()
                     self._note("severed")
                 if self._listener is None and self._listen_at is not None and time.monotonic() >= self._listen_at:
                     self._listener = self._listen(self.port)

@@ -1,9 +1,16 @@
 """Link loss and TCP reconnect mid-mission, on the built-in ArduPilot stand-in and the real ArduCopter SITL.
 
 The companion reaches the vehicle through a loopback TCP relay (:class:`tests.conformance.relay.TcpRelay`); the
-operator has its own link (the vehicle's second port). Once a few images are fused the relay cuts both sockets and
-refuses connections for ``REFUSE_S`` seconds, then accepts again. The companion must notice the loss, reconnect,
-learn the vehicle's mission again by download (not assume it), take the mission back and fly it to the end.
+operator has its own link (the vehicle's second port). Once a few images are fused, the relay lets the companion's
+next in-flight upload start (its MISSION_COUNT or MISSION_WRITE_PARTIAL_LIST reaches the vehicle, its items do
+not), cuts both sockets and refuses connections for ``REFUSE_S`` seconds, then accepts again. The companion must
+notice the loss, reconnect, learn the vehicle's mission again by download (not assume it), take the mission back
+and fly it to the end.
+
+What the real ArduCopter does here (V4.8.0-dev SITL at 10×): it keeps waiting for the cut upload's items and
+answers every MISSION_REQUEST_LIST with MISSION_ACK DENIED until, 8 s of its time after the cut, it sends "Mission
+upload timeout" and gives the upload up; then the download works. It accepts the new TCP connection on its
+SERIAL0 port at once and goes on flying the mission it holds meanwhile.
 """
 
 from __future__ import annotations
@@ -77,6 +84,25 @@ def _tlog_after(tlog: Path, wall_s: float) -> list[Any]:
     return out
 
 
+def _set_current_outcomes(msgs: list[Any]) -> list[tuple[int, int | None, int | None]]:
+    """For each DO_SET_MISSION_CURRENT the companion sent: (target item, COMMAND_ACK result, the vehicle's next
+    MISSION_CURRENT.seq after that ACK)."""
+    out = []
+    for i, m in enumerate(msgs):
+        if m.get_type() != "COMMAND_LONG" or m.command != 224 or m.get_srcComponent() != 191 or m.confirmation:
+            continue
+        result = current = None
+        for later in msgs[i + 1:]:
+            kind = later.get_type()
+            if result is None and kind == "COMMAND_ACK" and later.command == 224:
+                result = int(later.result)
+            elif result is not None and kind == "MISSION_CURRENT":
+                current = int(later.seq)
+                break
+        out.append((int(m.param1), result, current))
+    return out
+
+
 def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on(
         tcp_vehicle: Vehicle, tmp_path: Path) -> None:
     vehicle = tcp_vehicle
@@ -89,14 +115,16 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
             return
         if not any(r["state"] == "active" for r in log.of_kind("state")):
             return
-        cut.update(at=time.monotonic(), wall=time.time(), images=len(log.of_kind("measurement")))
-        relay.sever(REFUSE_S)
+        cut.update(armed=time.monotonic(), images=len(log.of_kind("measurement")))
+        relay.sever_at_next_upload(REFUSE_S)
 
     try:
         result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + REFUSE_S, during=during)
     finally:
         relay.close()
     assert cut, "the mission never reached the cut"
+    assert relay.times("upload started: cutting"), relay.events
+    cut["at"], cut["wall"] = relay.times("severed")[0], relay.severed_wall_s
     s, log = result.summary, result.log
     assert not result.timed_out and result.returncode == 0, (result.operator_log, result.stderr[-2000:])
     assert s["state"] == "done"
@@ -108,11 +136,17 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
     assert "link lost" in lost["reason"], lost
     after_lost = [r for r in records if r["seq"] > lost["seq"]]
     found = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "syncing")
-    # It learnt the vehicle's mission again by download before flying on, and the download showed its own mission.
+    # It asked for the vehicle's mission again after the reconnect (the vehicle may refuse while it still waits
+    # for the cut upload), and took the mission back only on a download that showed its own mission ("handed
+    # over in AUTO" follows only that).
     synced = next(r for r in after_lost if r["kind"] == "synced")
-    assert synced["seq"] > found["seq"] and synced["companion_mission"] is True, synced
+    assert synced["seq"] > found["seq"]
     back = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "active")
-    assert back["seq"] > synced["seq"]
+    assert back["seq"] > synced["seq"] and back["reason"] == "handed over in AUTO", back
+    # Refused downloads are asked again a few times a second, not in a loop (it was ~150 a second).
+    failed_checks = [r for r in after_lost if r["kind"] == "handover_check_failed" and r["seq"] < back["seq"]]
+    refused_s = (back["wall_time_s"] - found["wall_time_s"])
+    assert len(failed_checks) <= 10 * refused_s + 3, (len(failed_checks), refused_s)
     # The relay accepted a second connection (the companion's TCP reconnect).
     accepted = relay.times("accepted")
     assert len(accepted) >= 2 and accepted[-1] >= cut["at"] + REFUSE_S, relay.events
@@ -134,11 +168,26 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
     sent = [m.get_type() for m in later if m.get_srcComponent() == 191]
     heard = [m for m in later if m.get_srcComponent() == 1]
     assert "MISSION_REQUEST_LIST" in sent
+    assert any(m.get_type() == "MISSION_COUNT" for m in heard)  # a download answered
     assert any(m.get_type() == "MISSION_CURRENT" for m in heard)
+    denied = sum(1 for m in heard if m.get_type() == "MISSION_ACK" and m.type == 14)  # MAV_MISSION_DENIED
+    texts = [r["text"] for r in after_lost if r["kind"] == "autopilot_statustext"]
+    set_current = [u["set_current"] for u in ups_after if u["set_current"] is not None]
+    # The vehicle flew past the end of what it held while the link was down: the companion's first upload after
+    # the reconnect points it at the first new item with DO_SET_MISSION_CURRENT, and the vehicle goes there.
+    jumps = _set_current_outcomes(later)
+    if set_current:
+        assert jumps, "set_current planned but no DO_SET_MISSION_CURRENT in the .tlog"
+    for target, result, current in jumps:
+        assert result == 0 and current == target, jumps
     print(f"\nlink loss [{vehicle.name}]: images {len(before)} before the cut, {len(after)} after the reconnect "
           f"({s['measurements']} in all); relay refused {REFUSE_S:g} s, companion reconnected "
           f"{reconnect_s:.2f} s after the cut; link lost logged {lost['wall_time_s'] - cut['wall']:.2f} s after "
           f"the cut, active again {back['wall_time_s'] - cut['wall']:.2f} s after; uploads {s['uploads']} "
           f"({len(ups_after)} after the reconnect), failures {s['upload_failures']}; synced "
-          f"{synced['items']} items, companion_mission={synced['companion_mission']}; state {s['state']}; "
+          f"{synced['items']} items, companion_mission={synced['companion_mission']}; downloads refused (DENIED) "
+          f"{denied}, failed hand-over checks {len(failed_checks)} over {refused_s:.2f} s; upload timeout text "
+          f"{[t for t in texts if 'timeout' in t.lower() or 'timed out' in t.lower()]}; set_current after "
+          f"reconnect {set_current}, DO_SET_MISSION_CURRENT (target, ack, next MISSION_CURRENT) {jumps}; "
+          f"state {s['state']}; "
           f"ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}; relay {relay.events}")
