@@ -4,7 +4,8 @@ Each upload passes the safety gate with every position it sends, then :func:`com
 picks the cheapest transfer from what the vehicle holds (:attr:`Uploads.vehicle_items`, learnt by download and
 kept up to date by every upload): nothing (the same mission), a partial write, or the whole mission; ArduPilot
 takes it as one burst (every write restarts its current command, so one write is one restart). A burst that gets
-no ACK (a lossy link) falls back to item by item and bursts stay off until the link reconnects. A failed upload
+no ACK (a lossy link) falls back to item by item and bursts stay off until the link reconnects (a lost link, or
+the connection reopened: a TCP cut shorter than the heartbeat timeout loses a burst once, not for good). A failed upload
 is retried on the next pass; one this side cancelled (a takeover) is neither a failure nor retried. When the
 autopilot needs it (not atomic), the vehicle is pointed at the right item afterwards with
 DO_SET_MISSION_CURRENT.
@@ -34,6 +35,8 @@ class Uploads:
         """An upload is due (a new waypoint in flight, a failed upload to retry, a hand-over by command)."""
         self.bursts = True
         """ArduPilot uploads go as bursts (see :class:`MissionUpload`) until one is lost on this link."""
+        self._bursts_off_opens = 0
+        """:attr:`Link.opens` when bursts went off: a reopened connection turns them on again."""
 
     def sync(self) -> None:
         """After (re)connection: learn what the vehicle holds by download (a failed download: "not the
@@ -63,6 +66,9 @@ class Uploads:
         if why is not None:
             svc.safety.refused("upload", why)
             return
+        if not self.bursts and svc.link.opens != self._bursts_off_opens:
+            self.bursts = True
+            svc.event("bursts_on", reason="the connection was reopened")
         profile = svc.profile
         items = mission.items(svc.area, profile)
         up = plan_upload(profile, self.vehicle_items, items, svc.vehicle.mission_current, self.bursts)
@@ -73,7 +79,7 @@ class Uploads:
         n_waypoints = len(mission.waypoints_m)
         skip = profile.first_seq if profile.home_is_item0 else 0
         totals: dict[str, Any] = {"items_sent": 0, "resends": 0, "restarts": 0, "verified": False,
-                                  "started": svc.clock()}
+                                  "started": svc.clock(), "opens": svc.link.opens}
         link, cfg = svc.link, svc.config.link
 
         def same(got: list[MissionItem], ref: tuple[MissionItem, ...]) -> bool:
@@ -99,6 +105,7 @@ class Uploads:
                 # A lossy link: a burst of many items rarely arrives whole. Item by item from now on (until the
                 # link is reconnected): one restart per item on ArduCopter, but no hover.
                 self.bursts = False
+                self._bursts_off_opens = int(totals["opens"])  # (the connection the burst was lost on)
                 svc.event("bursts_off", reason="a burst upload got no ACK")
             if ok:
                 self.vehicle_items = list(up.steps[i].items)

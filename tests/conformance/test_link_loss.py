@@ -103,9 +103,8 @@ def _set_current_outcomes(msgs: list[Any]) -> list[tuple[int, int | None, int | 
     return out
 
 
-def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on(
-        tcp_vehicle: Vehicle, tmp_path: Path) -> None:
-    vehicle = tcp_vehicle
+def _fly_with_a_cut(vehicle: Vehicle, tmp_path: Path, refuse_s: float) -> tuple[Any, TcpRelay, dict[str, Any]]:
+    """The mission through the relay, cut at the first upload after ``CUT_AFTER_IMAGES`` images."""
     relay = TcpRelay(_upstream(vehicle.connection))
     test = FieldTest(relay.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3)
     cut: dict[str, Any] = {}
@@ -116,18 +115,31 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
         if not any(r["state"] == "active" for r in log.of_kind("state")):
             return
         cut.update(armed=time.monotonic(), images=len(log.of_kind("measurement")))
-        relay.sever_at_next_upload(REFUSE_S)
+        relay.sever_at_next_upload(refuse_s)
 
     try:
-        result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + REFUSE_S, during=during)
+        result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + refuse_s, during=during)
     finally:
         relay.close()
     assert cut, "the mission never reached the cut"
     assert relay.times("upload started: cutting"), relay.events
     cut["at"], cut["wall"] = relay.times("severed")[0], relay.severed_wall_s
-    s, log = result.summary, result.log
+    s = result.summary
     assert not result.timed_out and result.returncode == 0, (result.operator_log, result.stderr[-2000:])
     assert s["state"] == "done"
+    # The relay accepted a second connection (the companion's TCP reconnect) once it listened again.
+    accepted = relay.times("accepted")
+    assert len(accepted) >= 2 and accepted[-1] >= cut["at"] + refuse_s, relay.events
+    cut["reconnect_s"] = accepted[-1] - cut["at"]
+    cut["reconnect_wall"] = cut["wall"] + cut["reconnect_s"]
+    return result, relay, cut
+
+
+def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on(
+        tcp_vehicle: Vehicle, tmp_path: Path) -> None:
+    vehicle = tcp_vehicle
+    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, REFUSE_S)
+    s, log = result.summary, result.log
 
     # The cut, seen by the companion: active → connecting (link lost) → syncing → passive → active again.
     records = log.records
@@ -147,10 +159,7 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
     failed_checks = [r for r in after_lost if r["kind"] == "handover_check_failed" and r["seq"] < back["seq"]]
     refused_s = (back["wall_time_s"] - found["wall_time_s"])
     assert len(failed_checks) <= 10 * refused_s + 3, (len(failed_checks), refused_s)
-    # The relay accepted a second connection (the companion's TCP reconnect).
-    accepted = relay.times("accepted")
-    assert len(accepted) >= 2 and accepted[-1] >= cut["at"] + REFUSE_S, relay.events
-    reconnect_s = accepted[-1] - cut["at"]
+    reconnect_s = cut["reconnect_s"]
     # The mission carried on: images fused after the companion was active again.
     before = [r for r in records if r["kind"] == "measurement" and r["seq"] < lost["seq"]]
     after = [r for r in records if r["kind"] == "measurement" and r["seq"] > back["seq"]]
@@ -178,8 +187,8 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
     jumps = _set_current_outcomes(later)
     if set_current:
         assert jumps, "set_current planned but no DO_SET_MISSION_CURRENT in the .tlog"
-    for target, result, current in jumps:
-        assert result == 0 and current == target, jumps
+    for target, ack, current in jumps:
+        assert ack == 0 and current == target, jumps
     print(f"\nlink loss [{vehicle.name}]: images {len(before)} before the cut, {len(after)} after the reconnect "
           f"({s['measurements']} in all); relay refused {REFUSE_S:g} s, companion reconnected "
           f"{reconnect_s:.2f} s after the cut; link lost logged {lost['wall_time_s'] - cut['wall']:.2f} s after "
@@ -191,3 +200,48 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
           f"reconnect {set_current}, DO_SET_MISSION_CURRENT (target, ack, next MISSION_CURRENT) {jumps}; "
           f"state {s['state']}; "
           f"ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}; relay {relay.events}")
+
+
+SHORT_REFUSE_S = 0.5
+"""A cut shorter than the heartbeat timeout: the companion's TCP reconnect (``link.reconnect_interval_s``, 1 s)
+comes back before the link counts as lost."""
+
+
+def test_a_short_cut_is_reconnected_and_the_cut_upload_completed(tcp_vehicle: Vehicle, tmp_path: Path) -> None:
+    vehicle = tcp_vehicle
+    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, SHORT_REFUSE_S)
+    s, log = result.summary, result.log
+    records = log.records
+    states = [(r["previous"], r["state"], r["reason"]) for r in log.of_kind("state")]
+    lost = [st for st in states if st[1] == "connecting" and st[0] != "connecting"]
+    after = [r for r in records if r["kind"] == "measurement" and r["wall_time_s"] > cut["reconnect_wall"]]
+    before = [r for r in records if r["kind"] == "measurement" and r["wall_time_s"] < cut["wall"]]
+    assert len(after) >= 3, (len(before), len(after))
+    assert s["upload_failures"] == 0, s
+    assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    ups = log.of_kind("upload")
+    first_after = next(u for u in ups if u["wall_time_s"] > cut["wall"])
+    assert first_after["ok"], first_after
+    bursts_off = log.of_kind("bursts_off")
+    # The burst cut by the relay fell back to item by item (one restart per item sent, that upload only); the
+    # reopened connection turns bursts on again, so ArduCopter restarts its waypoint once per upload as before
+    # the cut, not once per item for the rest of the flight (seen on the real one before the fix: 123 restarts
+    # for 25 uploads).
+    if s["mission_restarts"] is not None:
+        allowed = s["uploads"] + (s["uploads"] // 2 if vehicle.name.startswith("builtin-") else 0) \
+            + first_after["items_sent"]
+        assert s["mission_restarts"] <= allowed, (s["mission_restarts"], s["uploads"])
+    assert result.tlog is not None
+    later = _tlog_after(result.tlog, cut["wall"])
+    jumps = _set_current_outcomes(later)
+    for target, ack, current in jumps:
+        assert ack == 0 and current == target, jumps
+    print(f"\nshort cut [{vehicle.name}]: images {len(before)} before the cut, {len(after)} after the reconnect "
+          f"({s['measurements']} in all); relay refused {SHORT_REFUSE_S:g} s, companion reconnected "
+          f"{cut['reconnect_s']:.2f} s after the cut; link-lost states {lost}; first upload after the cut "
+          f"ok={first_after['ok']} resends={first_after['resends']} restarts={first_after['restarts']} "
+          f"steps={first_after['steps']} {first_after['duration_ms']:.0f} ms; bursts_off {len(bursts_off)}, "
+          f"bursts_on {len(log.of_kind('bursts_on'))}; "
+          f"uploads {s['uploads']}, failures {s['upload_failures']}, retries {s['upload_retries']}, "
+          f"mission restarts {s['mission_restarts']}; DO_SET_MISSION_CURRENT {jumps}; state {s['state']}; "
+          f"ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}")
