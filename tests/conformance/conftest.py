@@ -38,9 +38,10 @@ class Vehicle:
     home: tuple[float, float]
 
 
-def _builtin(flavour: str, tmp_path: Path) -> tuple[subprocess.Popen[str], str]:
+def _builtin(flavour: str, tmp_path: Path,
+             endpoint: str = "udpin:127.0.0.1:0") -> tuple[subprocess.Popen[str], str]:
     proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "sitl", "--flavour", flavour, "--endpoint",
-                             "udpin:127.0.0.1:0", "--speedup", f"{SPEEDUP['builtin-' + flavour]:g}", "--quiet"],
+                             endpoint, "--speedup", f"{SPEEDUP['builtin-' + flavour]:g}", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     assert proc.stdout is not None
     line = proc.stdout.readline()

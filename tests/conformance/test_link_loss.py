@@ -1,0 +1,247 @@
+"""Link loss and TCP reconnect mid-mission, on the built-in ArduPilot stand-in and the real ArduCopter SITL.
+
+The companion reaches the vehicle through a loopback TCP relay (:class:`tests.conformance.relay.TcpRelay`); the
+operator has its own link (the vehicle's second port). Once a few images are fused, the relay lets the companion's
+next in-flight upload start (its MISSION_COUNT or MISSION_WRITE_PARTIAL_LIST reaches the vehicle, its items do
+not), cuts both sockets and refuses connections for ``REFUSE_S`` seconds, then accepts again. The companion must
+notice the loss, reconnect, learn the vehicle's mission again by download (not assume it), take the mission back
+and fly it to the end.
+
+What the real ArduCopter does here (V4.8.0-dev SITL at 10×): it keeps waiting for the cut upload's items and
+answers every MISSION_REQUEST_LIST with MISSION_ACK DENIED until, 8 s of its time after the cut, it sends "Mission
+upload timeout" and gives the upload up; then the download works. It accepts the new TCP connection on its
+SERIAL0 port at once and goes on flying the mission it holds meanwhile.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companion.commands.dryrun import vehicle_home
+from companion.fieldtest import FieldTest
+from tests.conformance.conftest import SPEEDUP, Vehicle, _builtin
+from tests.conformance.relay import TcpRelay
+
+pytestmark = pytest.mark.real_autopilot
+
+REFUSE_S = 4.0
+"""Wall seconds the relay refuses the companion: longer than ``link.heartbeat_timeout_s`` (3 s), so the
+companion counts the link as lost, not just slow."""
+CUT_AFTER_IMAGES = 4
+
+
+@pytest.fixture(params=("builtin-ardupilot", "ardupilot"))
+def tcp_vehicle(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Vehicle]:
+    """An ArduPilot vehicle whose companion port is TCP (the stand-in as a TCP server, or the real SITL)."""
+    name: str = request.param
+    if name.startswith("builtin-"):
+        proc, endpoint = _builtin("ardupilot", tmp_path, "tcpin:127.0.0.1:0")
+        try:
+            yield Vehicle(name, "ardupilot", endpoint, endpoint, SPEEDUP[name], vehicle_home(endpoint, 30.0))
+        finally:
+            proc.terminate()
+            proc.wait(10)
+        return
+    script = os.environ.get("ARDUPILOT_SITL")
+    if not script:
+        pytest.skip("ARDUPILOT_SITL is not set: no real ardupilot SITL to fly against "
+                    "(set it to its start-sitl script)")
+    if not Path(script).is_file():
+        pytest.skip(f"ARDUPILOT_SITL={script} is not a file")
+    from sitl.real import start
+
+    instance = int(os.environ.get("REAL_SITL_INSTANCE", "0"))
+    real = start("ardupilot", script, instance, tmp_path / "autopilot", SPEEDUP[name])
+    try:
+        yield Vehicle(name, "ardupilot", real.connection, real.operator, SPEEDUP[name],
+                      vehicle_home(real.connection, 90.0))
+    finally:
+        real.stop()
+
+
+def _upstream(connection: str) -> tuple[str, int]:
+    found = re.fullmatch(r"tcp:([^:]+):(\d+)", connection)
+    assert found, connection
+    return found.group(1), int(found.group(2))
+
+
+def _tlog_after(tlog: Path, wall_s: float) -> list[Any]:
+    """Messages in the .tlog stamped at or after ``wall_s`` (Unix seconds)."""
+    from pymavlink import mavutil
+
+    out = []
+    reader = mavutil.mavlink_connection(str(tlog))
+    while (m := reader.recv_match()) is not None:
+        if getattr(m, "_timestamp", 0.0) >= wall_s:
+            out.append(m)
+    return out
+
+
+def _set_current_outcomes(msgs: list[Any]) -> list[tuple[int, int | None, int | None]]:
+    """For each DO_SET_MISSION_CURRENT the companion sent: (target item, COMMAND_ACK result, the vehicle's next
+    MISSION_CURRENT.seq after that ACK)."""
+    out = []
+    for i, m in enumerate(msgs):
+        if m.get_type() != "COMMAND_LONG" or m.command != 224 or m.get_srcComponent() != 191 or m.confirmation:
+            continue
+        result = current = None
+        for later in msgs[i + 1:]:
+            kind = later.get_type()
+            if result is None and kind == "COMMAND_ACK" and later.command == 224:
+                result = int(later.result)
+            elif result is not None and kind == "MISSION_CURRENT":
+                current = int(later.seq)
+                break
+        out.append((int(m.param1), result, current))
+    return out
+
+
+def _fly_with_a_cut(vehicle: Vehicle, tmp_path: Path, refuse_s: float) -> tuple[Any, TcpRelay, dict[str, Any]]:
+    """The mission through the relay, cut at the first upload after ``CUT_AFTER_IMAGES`` images."""
+    relay = TcpRelay(_upstream(vehicle.connection))
+    test = FieldTest(relay.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3)
+    cut: dict[str, Any] = {}
+
+    def during(log: Any) -> None:
+        if cut or len(log.of_kind("measurement")) < CUT_AFTER_IMAGES:
+            return
+        if not any(r["state"] == "active" for r in log.of_kind("state")):
+            return
+        cut.update(armed=time.monotonic(), images=len(log.of_kind("measurement")))
+        relay.sever_at_next_upload(refuse_s)
+
+    try:
+        result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + refuse_s, during=during)
+    finally:
+        relay.close()
+    assert cut, "the mission never reached the cut"
+    assert relay.times("upload started: cutting"), relay.events
+    cut["at"], cut["wall"] = relay.times("severed")[0], relay.severed_wall_s
+    s = result.summary
+    assert not result.timed_out and result.returncode == 0, (result.operator_log, result.stderr[-2000:])
+    assert s["state"] == "done"
+    # The relay accepted a second connection (the companion's TCP reconnect) once it listened again.
+    accepted = relay.times("accepted")
+    assert len(accepted) >= 2 and accepted[-1] >= cut["at"] + refuse_s, relay.events
+    cut["reconnect_s"] = accepted[-1] - cut["at"]
+    cut["reconnect_wall"] = cut["wall"] + cut["reconnect_s"]
+    return result, relay, cut
+
+
+def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on(
+        tcp_vehicle: Vehicle, tmp_path: Path) -> None:
+    vehicle = tcp_vehicle
+    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, REFUSE_S)
+    s, log = result.summary, result.log
+
+    # The cut, seen by the companion: active → connecting (link lost) → syncing → passive → active again.
+    records = log.records
+    lost = next(r for r in records if r["kind"] == "state" and r["state"] == "connecting"
+                and r["previous"] == "active")
+    assert "link lost" in lost["reason"], lost
+    after_lost = [r for r in records if r["seq"] > lost["seq"]]
+    found = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "syncing")
+    # It asked for the vehicle's mission again after the reconnect (the vehicle may refuse while it still waits
+    # for the cut upload), and took the mission back only on a download that showed its own mission ("handed
+    # over in AUTO" follows only that).
+    synced = next(r for r in after_lost if r["kind"] == "synced")
+    assert synced["seq"] > found["seq"]
+    back = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "active")
+    assert back["seq"] > synced["seq"] and back["reason"] == "handed over in AUTO", back
+    # Refused downloads are asked again a few times a second, not in a loop (it was ~150 a second).
+    failed_checks = [r for r in after_lost if r["kind"] == "handover_check_failed" and r["seq"] < back["seq"]]
+    refused_s = (back["wall_time_s"] - found["wall_time_s"])
+    assert len(failed_checks) <= 10 * refused_s + 3, (len(failed_checks), refused_s)
+    reconnect_s = cut["reconnect_s"]
+    # The mission carried on: images fused after the companion was active again.
+    before = [r for r in records if r["kind"] == "measurement" and r["seq"] < lost["seq"]]
+    after = [r for r in records if r["kind"] == "measurement" and r["seq"] > back["seq"]]
+    assert len(after) >= 3, (len(before), len(after))
+    # No failed uploads; one in flight at the cut is cancelled, not failed.
+    assert s["upload_failures"] == 0, s
+    ups = log.of_kind("upload")
+    ups_after = [u for u in ups if u["seq"] > back["seq"] and u["ok"]]
+    assert ups_after, "no upload after the reconnect"
+    assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    # From the .tlog: after the cut the companion asked for the vehicle's mission list (it re-checked), and the
+    # vehicle's MISSION_CURRENT was heard again.
+    assert result.tlog is not None
+    later = _tlog_after(result.tlog, cut["wall"])
+    sent = [m.get_type() for m in later if m.get_srcComponent() == 191]
+    heard = [m for m in later if m.get_srcComponent() == 1]
+    assert "MISSION_REQUEST_LIST" in sent
+    assert any(m.get_type() == "MISSION_COUNT" for m in heard)  # a download answered
+    assert any(m.get_type() == "MISSION_CURRENT" for m in heard)
+    denied = sum(1 for m in heard if m.get_type() == "MISSION_ACK" and m.type == 14)  # MAV_MISSION_DENIED
+    texts = [r["text"] for r in after_lost if r["kind"] == "autopilot_statustext"]
+    set_current = [u["set_current"] for u in ups_after if u["set_current"] is not None]
+    # The vehicle flew past the end of what it held while the link was down: the companion's first upload after
+    # the reconnect points it at the first new item with DO_SET_MISSION_CURRENT, and the vehicle goes there.
+    jumps = _set_current_outcomes(later)
+    if set_current:
+        assert jumps, "set_current planned but no DO_SET_MISSION_CURRENT in the .tlog"
+    for target, ack, current in jumps:
+        assert ack == 0 and current == target, jumps
+    print(f"\nlink loss [{vehicle.name}]: images {len(before)} before the cut, {len(after)} after the reconnect "
+          f"({s['measurements']} in all); relay refused {REFUSE_S:g} s, companion reconnected "
+          f"{reconnect_s:.2f} s after the cut; link lost logged {lost['wall_time_s'] - cut['wall']:.2f} s after "
+          f"the cut, active again {back['wall_time_s'] - cut['wall']:.2f} s after; uploads {s['uploads']} "
+          f"({len(ups_after)} after the reconnect), failures {s['upload_failures']}; synced "
+          f"{synced['items']} items, companion_mission={synced['companion_mission']}; downloads refused (DENIED) "
+          f"{denied}, failed hand-over checks {len(failed_checks)} over {refused_s:.2f} s; upload timeout text "
+          f"{[t for t in texts if 'timeout' in t.lower() or 'timed out' in t.lower()]}; set_current after "
+          f"reconnect {set_current}, DO_SET_MISSION_CURRENT (target, ack, next MISSION_CURRENT) {jumps}; "
+          f"state {s['state']}; "
+          f"ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}; relay {relay.events}")
+
+
+SHORT_REFUSE_S = 0.5
+"""A cut shorter than the heartbeat timeout: the companion's TCP reconnect (``link.reconnect_interval_s``, 1 s)
+comes back before the link counts as lost."""
+
+
+def test_a_short_cut_is_reconnected_and_the_cut_upload_completed(tcp_vehicle: Vehicle, tmp_path: Path) -> None:
+    vehicle = tcp_vehicle
+    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, SHORT_REFUSE_S)
+    s, log = result.summary, result.log
+    records = log.records
+    states = [(r["previous"], r["state"], r["reason"]) for r in log.of_kind("state")]
+    lost = [st for st in states if st[1] == "connecting" and st[0] != "connecting"]
+    after = [r for r in records if r["kind"] == "measurement" and r["wall_time_s"] > cut["reconnect_wall"]]
+    before = [r for r in records if r["kind"] == "measurement" and r["wall_time_s"] < cut["wall"]]
+    assert len(after) >= 3, (len(before), len(after))
+    assert s["upload_failures"] == 0, s
+    assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    ups = log.of_kind("upload")
+    first_after = next(u for u in ups if u["wall_time_s"] > cut["wall"])
+    assert first_after["ok"], first_after
+    bursts_off = log.of_kind("bursts_off")
+    # The burst cut by the relay fell back to item by item (one restart per item sent, that upload only); the
+    # reopened connection turns bursts on again, so ArduCopter restarts its waypoint once per upload as before
+    # the cut, not once per item for the rest of the flight (seen on the real one before the fix: 123 restarts
+    # for 25 uploads).
+    if s["mission_restarts"] is not None:
+        allowed = s["uploads"] + (s["uploads"] // 2 if vehicle.name.startswith("builtin-") else 0) \
+            + first_after["items_sent"]
+        assert s["mission_restarts"] <= allowed, (s["mission_restarts"], s["uploads"])
+    assert result.tlog is not None
+    later = _tlog_after(result.tlog, cut["wall"])
+    jumps = _set_current_outcomes(later)
+    for target, ack, current in jumps:
+        assert ack == 0 and current == target, jumps
+    print(f"\nshort cut [{vehicle.name}]: images {len(before)} before the cut, {len(after)} after the reconnect "
+          f"({s['measurements']} in all); relay refused {SHORT_REFUSE_S:g} s, companion reconnected "
+          f"{cut['reconnect_s']:.2f} s after the cut; link-lost states {lost}; first upload after the cut "
+          f"ok={first_after['ok']} resends={first_after['resends']} restarts={first_after['restarts']} "
+          f"steps={first_after['steps']} {first_after['duration_ms']:.0f} ms; bursts_off {len(bursts_off)}, "
+          f"bursts_on {len(log.of_kind('bursts_on'))}; "
+          f"uploads {s['uploads']}, failures {s['upload_failures']}, retries {s['upload_retries']}, "
+          f"mission restarts {s['mission_restarts']}; DO_SET_MISSION_CURRENT {jumps}; state {s['state']}; "
+          f"ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}")
