@@ -30,6 +30,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from paired_differences import value_at  # the same read-out as benchmarks/paired_differences.py
+
 ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 METRICS = ("roi_trace", "roi_rmse")
 READOUTS = {"67": 2.0 / 3.0, "100": 1.0}
@@ -39,15 +41,6 @@ def companion(*args: str) -> None:
     cmd = [sys.executable, "-m", "companion.cli", *args]
     print("$ companion " + " ".join(args), flush=True)
     subprocess.run(cmd, env=ENV, check=True)
-
-
-def value_at(steps: list[dict[str, float]], t_s: float, metric: str) -> float:
-    """The metric after the last image at or before effective time ``t_s``."""
-    value = steps[0][metric]
-    for step in steps:
-        if step["elapsed_s"] <= t_s + 1e-9:
-            value = step[metric]
-    return value
 
 
 def missions(runs_csv: Path, planner: str) -> dict[int, list[dict[str, float]]]:

@@ -176,18 +176,24 @@ def test_episode_mix_takes_log_worlds_in_turn_and_random_fields_for_the_rest() -
     assert all(t is None for t in episode_truths(worlds, FinetuneConfig(episodes=4, log_share=0.0), 0))
 
 
-def test_self_play_flies_the_given_world(tiny_model_file: Path) -> None:
+def training_search(problem, model_file: Path, **settings):  # type: ignore[no-untyped-def]
+    """A training search of the tiny model on ``problem``."""
     from planning.alphazero.features import FeatureEncoder
     from planning.alphazero.inference import make_evaluator
     from planning.alphazero.search import SearchConfig, TreeSearch
+
+    model = load_model(model_file)
+    encoder = FeatureEncoder(problem, model.config.architecture.encoding)
+    return TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
+                      SearchConfig(training=True, **settings))
+
+
+def test_self_play_flies_the_given_world(tiny_model_file: Path) -> None:
     from planning.alphazero.selfplay import EpisodeConfig, play_episode
     from planning.problem import PlanningProblem
 
     problem = PlanningProblem.from_preset("ablation")
-    model = load_model(tiny_model_file)
-    encoder = FeatureEncoder(problem, model.config.architecture.encoding)
-    search = TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
-                        SearchConfig(simulations=2, training=True))
+    search = training_search(problem, tiny_model_file, simulations=2)
     config = EpisodeConfig(max_steps=2, prior_perturbation=0.0)
     low = play_episode(problem, search, config, np.random.default_rng(0), np.full(100, 0.1))
     high = play_episode(problem, search, config, np.random.default_rng(0), np.full(100, 0.9))
@@ -287,18 +293,12 @@ def test_the_control_fine_tunes_on_the_generic_prior_without_log_worlds(missions
 
 
 def test_a_demonstration_plays_greedy_and_targets_its_choice(tiny_model_file: Path) -> None:
-    from planning.alphazero.features import FeatureEncoder
-    from planning.alphazero.inference import make_evaluator
-    from planning.alphazero.search import SearchConfig, TreeSearch
     from planning.alphazero.selfplay import EpisodeConfig, play_episode
     from planning.baselines.simple import greedy_path
     from planning.problem import PlanningProblem, PlanningState
 
     problem = PlanningProblem.from_preset("ablation")
-    model = load_model(tiny_model_file)
-    encoder = FeatureEncoder(problem, model.config.architecture.encoding)
-    search = TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
-                        SearchConfig(simulations=2, training=True))
+    search = training_search(problem, tiny_model_file, simulations=2)
     config = EpisodeConfig(max_steps=3, prior_perturbation=0.0, random_start=False, teacher="greedy")
     truth = gaussian_random_field_flat(problem)
     episode = play_episode(problem, search, config, np.random.default_rng(0), truth)
@@ -309,8 +309,7 @@ def test_a_demonstration_plays_greedy_and_targets_its_choice(tiny_model_file: Pa
         assert episode.policy[step].sum() == pytest.approx(1.0) and episode.policy[step][action] == 1.0
         assert episode.valid[step][action]
     assert np.all(np.diff(episode.value) < 0)  # returns to go shrink as the images are taken
-    wide = TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
-                      SearchConfig(simulations=24, training=True, forced_playouts=False))
+    wide = training_search(problem, tiny_model_file, simulations=24, forced_playouts=False)
     self_play = play_episode(problem, wide, EpisodeConfig(max_steps=3, prior_perturbation=0.0,
                                                           random_start=False), np.random.default_rng(0), truth)
     assert (self_play.policy > 0).sum() > len(self_play.policy)  # a search's target spreads over actions
@@ -352,19 +351,13 @@ def test_retraining_recipe_defaults_to_the_gumbel_root_and_a_wide_prior_unless_t
 def test_roots_with_an_empty_roi_play_the_network_policy_and_are_not_policy_targets(tiny_model_file: Path) -> None:
     import dataclasses
 
-    from planning.alphazero.features import FeatureEncoder
-    from planning.alphazero.inference import make_evaluator
-    from planning.alphazero.search import SearchConfig, TreeSearch
     from planning.alphazero.selfplay import EpisodeConfig, play_episode
     from planning.problem import PlanningProblem
 
     base = PlanningProblem.from_preset("ablation").config
     problem = PlanningProblem(dataclasses.replace(base, gp=dataclasses.replace(base.gp, mean=0.2)))
     assert not problem.roi(problem.prior_belief()).any()  # the prior mean is below the ROI threshold 0.4
-    model = load_model(tiny_model_file)
-    encoder = FeatureEncoder(problem, model.config.architecture.encoding)
-    search = TreeSearch(problem, encoder, make_evaluator(model.net, encoder.shape, "torch"),
-                        SearchConfig(simulations=4, training=True, root="gumbel"))
+    search = training_search(problem, tiny_model_file, simulations=4, root="gumbel")
     low = np.full(problem.grid.n_cells, 0.1)  # nothing ever shows a value above the threshold
     for mode, targeted in (("policy", False), ("search", True)):
         episode = play_episode(problem, search, EpisodeConfig(max_steps=3, prior_perturbation=0.0,
