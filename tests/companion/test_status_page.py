@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import re
 import shutil
 import subprocess
 import sys
@@ -171,7 +172,7 @@ def test_the_page_draws_the_mission_in_a_real_browser(tmp_path) -> None:
         if os.environ.get("STATUS_PAGE_SCREENSHOT"):
             shutil.copyfile(shot, os.environ["STATUS_PAGE_SCREENSHOT"])
         assert dry_run.wait(timeout=120) == 0  # and the dry run of the example config flew to done
-        assert "state              done" in dry_run.stdout.read()
+        assert re.search(r"^state +done$", dry_run.stdout.read(), re.MULTILINE)  # the summary's column width varies
     finally:
         driver.quit()
         if dry_run.poll() is None:
