@@ -110,6 +110,11 @@ class _Transfer:
     def _arm_timer(self, now_s: float) -> None:
         self._deadline_s = now_s + self.timeout_s
 
+    def expire(self) -> None:
+        """Treat what is awaited as lost now: the next :meth:`poll` acts as on a timeout (e.g. the connection was
+        reopened, so what was in flight on the old one will not be answered)."""
+        self._deadline_s = 0.0
+
     def _finish(self, outcome: Outcome, now_s: float, error: str | None = None) -> None:
         self.outcome = outcome
         self.stats.finished_s = now_s
@@ -389,6 +394,11 @@ class MissionUpload(_Transfer):
         else:
             self._restart(now_s, "upload not confirmed and the downloaded mission differs")
 
+    def expire(self) -> None:
+        super().expire()
+        if self._verify is not None:
+            self._verify.expire()
+
     def poll(self, now_s: float) -> None:
         if self.outcome is not Outcome.RUNNING:
             return
@@ -451,6 +461,10 @@ class CommandLong:
 
     def start(self, now_s: float) -> None:
         self._send(now_s)
+
+    def expire(self) -> None:
+        """Treat the send in flight as lost: the next :meth:`poll` resends (if a retry is left)."""
+        self._deadline_s = 0.0
 
     def cancel(self) -> None:
         """Stop: nothing more is sent for this command (its outcome is FAILED, its result stays unknown)."""

@@ -56,6 +56,7 @@ class ProtocolRunner:
         self._transfer_done: Callable[[Any], None] | None = None
         self._commands: deque[tuple[CommandLong, Done | None]] = deque()
         self._command: tuple[CommandLong, Done | None] | None = None
+        self._opens = link.opens
 
     # --- what is going on ---------------------------------------------------------------------------------------
     @property
@@ -117,6 +118,14 @@ class ProtocolRunner:
 
     def poll(self, now: float) -> None:
         """Timeouts and resends; finished work reports to its ``done``; the next command starts."""
+        if self.link.opens != self._opens and self.link.is_open:
+            # The connection was reopened (a TCP cut shorter than the heartbeat timeout): what was in flight on the
+            # old one is gone, so resend now rather than after a timeout (at 1.5 s that doubled a short cut).
+            self._opens = self.link.opens
+            if self._transfer is not None:
+                self._transfer.expire()
+            if self._command is not None:
+                self._command[0].expire()
         if self._transfer is not None:
             self._transfer.poll(now)
             if self._transfer.outcome is not Outcome.RUNNING:

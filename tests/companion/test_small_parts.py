@@ -234,3 +234,38 @@ def test_a_lost_final_ack_of_a_partial_write_is_checked_by_reading_the_range_bac
     else:
         assert upload.outcome is Outcome.RUNNING and upload.stats.restarts == 1
         assert sent[-1].get_type() == "MISSION_WRITE_PARTIAL_LIST"  # written again
+
+
+def test_a_reopened_connection_resends_what_was_in_flight_at_once() -> None:
+    """A TCP cut shorter than the heartbeat timeout: the link reopens, and the upload and the command in flight
+    on the old connection are sent again on the next poll, not after their timeouts (a burst cut by the relay
+    used to wait its whole 1.5 s first)."""
+    from types import SimpleNamespace
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from companion.config import LinkConfig
+    from companion.geo import MissionItem
+    from companion.mission import MissionUpload
+    from companion.protocol import ProtocolRunner
+
+    sent: list = []
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+    link = SimpleNamespace(mav=mav, send=lambda m: sent.append(m) or True, opens=1, is_open=True)
+    now = [0.0]
+    runner = ProtocolRunner(link, LinkConfig(), lambda: (1, 1), lambda: now[0], lambda *a, **k: None,
+                            lambda c: None)
+    item = MissionItem(16, 6, 0.0, 0.0, 0.0, 0.0, 473900000, 85400000, 14.0, 1)
+    runner.start_transfer(MissionUpload(mav, link.send, (1, 1), [item, item], timeout_s=1.5), lambda t: None)
+    runner.queue_command(511, (33.0, 1e5))
+    runner.poll(0.0)
+    assert [m.get_type() for m in sent] == ["MISSION_COUNT", "COMMAND_LONG"]
+    now[0] = 0.5
+    runner.poll(0.5)  # the same connection, before the timeouts: nothing is resent
+    assert len(sent) == 2
+    link.opens = 2  # the connection was reopened
+    now[0] = 0.6
+    runner.poll(0.6)
+    assert [m.get_type() for m in sent[2:]] == ["MISSION_COUNT", "COMMAND_LONG"]
+    runner.poll(0.7)  # once only
+    assert len(sent) == 4

@@ -103,10 +103,12 @@ def _set_current_outcomes(msgs: list[Any]) -> list[tuple[int, int | None, int | 
     return out
 
 
-def _fly_with_a_cut(vehicle: Vehicle, tmp_path: Path, refuse_s: float) -> tuple[Any, TcpRelay, dict[str, Any]]:
+def _fly_with_a_cut(vehicle: Vehicle, tmp_path: Path, refuse_s: float,
+                    overrides: dict[str, Any] | None = None) -> tuple[Any, TcpRelay, dict[str, Any]]:
     """The mission through the relay, cut at the first upload after ``CUT_AFTER_IMAGES`` images."""
     relay = TcpRelay(_upstream(vehicle.connection))
-    test = FieldTest(relay.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3)
+    test = FieldTest(relay.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
+                     overrides=overrides or {})
     cut: dict[str, Any] = {}
 
     def during(log: Any) -> None:
@@ -205,11 +207,17 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
 SHORT_REFUSE_S = 0.5
 """A cut shorter than the heartbeat timeout: the companion's TCP reconnect (``link.reconnect_interval_s``, 1 s)
 comes back before the link counts as lost."""
+SHORT_HOLD_WALL_S = 3.0
+"""The mission's end hold in wall seconds for the short cut. At 1× the default 10 s hold covers the ~1 s
+reconnect ten times over; at 10× it is 1 s of wall time, no longer than the reconnect, so a cut that fell just
+before the vehicle reached the end of what it held let it start its RTL (seen once in CI: 5 images, then the end
+action). Scaled with the speedup, the hold covers the gap as it does in the field."""
 
 
 def test_a_short_cut_is_reconnected_and_the_cut_upload_completed(tcp_vehicle: Vehicle, tmp_path: Path) -> None:
     vehicle = tcp_vehicle
-    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, SHORT_REFUSE_S)
+    hold_s = max(10.0, SHORT_HOLD_WALL_S * vehicle.speedup)
+    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, SHORT_REFUSE_S, {"mission": {"hold_s": hold_s}})
     s, log = result.summary, result.log
     records = log.records
     states = [(r["previous"], r["state"], r["reason"]) for r in log.of_kind("state")]
