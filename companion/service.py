@@ -32,7 +32,6 @@ next one was not uploaded yet.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -46,8 +45,11 @@ from companion.ending import EndAction
 from companion.flightparams import FlightSource
 from companion.fusion import Fusion
 from companion.geo import MissionArea
-from companion.link import Link, Tlog, load_signing_key
-from companion.missionlog import MissionLogWriter, read_log
+from companion.housekeeping import Housekeeping
+from companion.inbox import Inbox
+from companion.link import Link, load_signing_key
+from companion.missionfiles import MissionFiles
+from companion.missionlog import MissionLogWriter
 from companion.missionstate import MissionState
 from companion.planner_host import PlannerHost
 from companion.profiles import AutopilotProfile
@@ -56,20 +58,11 @@ from companion.replanner import Replanner
 from companion.safety import Safety
 from companion.sdnotify import Notifier
 from companion.sensing import SensingSource
-from companion.state import (
-    MISSION_RESTART_TEXT,
-    MissionRecord,
-    belief_digest,
-    find_resumable,
-    mission_header,
-    new_mission_dir,
-)
+from companion.state import MissionRecord, find_resumable
 from companion.status.snapshot import StatusPublisher
 from companion.uploads import Uploads
-from companion.vehicle import VehicleState, text_of
+from companion.vehicle import VehicleState
 from planning.problem import PlanningProblem
-
-_TLOG_FLUSH_S = 0.25
 
 
 class Service:
@@ -80,8 +73,10 @@ class Service:
     :class:`~companion.replanner.Replanner`, :class:`~companion.budget.Budget`,
     :class:`~companion.safety.Safety` (gate, hand-over, takeover), :class:`~companion.missionstate.MissionState`
     (the mission's queries), :class:`~companion.ending.EndAction` (into ``ending`` and ``done``),
-    :class:`~companion.announcer.Announcer` and :class:`~companion.announcer.AutopilotClock`. Read-outs
-    (summary, progress): :mod:`companion.readout`.
+    :class:`~companion.announcer.Announcer` and :class:`~companion.announcer.AutopilotClock`,
+    :class:`~companion.inbox.Inbox` (message dispatch), :class:`~companion.housekeeping.Housekeeping` (timers),
+    :class:`~companion.missionfiles.MissionFiles` (the log and record). Read-outs (summary, progress):
+    :mod:`companion.readout`.
     """
 
     def __init__(self, config: CompanionConfig, sensing: SensingSource, *,
@@ -105,7 +100,9 @@ class Service:
         self.stop_reason: str | None = None
         self.fatal_error: str | None = None
         """Set when the service cannot work at all (the planner cannot be built); :meth:`run` returns."""
-        self._header_extra = header_extra or {}
+        self.header_extra = header_extra or {}
+        self.log: MissionLogWriter
+        self.record: MissionRecord
 
         key = load_signing_key(config.link.signing_key_file) if config.link.signing_key_file else None
         self.link = Link(config.link.connection, component_id=config.link.component_id,
@@ -123,51 +120,23 @@ class Service:
         self.mission = MissionState(self)
         self.ending = EndAction(self)
         self.flight = FlightSource(self)
+        self.inbox = Inbox(self)
+        self.housekeeping = Housekeeping(self)
+        self.files = MissionFiles(self)
+        self._stay_done = False
+        """``run(until_landed=True)``: after the end action, wait in done for the landing instead of the next
+        flight."""
+        self.landed = False
+        """The vehicle was seen down and disarmed after this mission was done."""
 
         state_dir = Path(config.log.state_dir)
         resumed = find_resumable(state_dir, config.as_mapping(), config.planner.name) if config.log.resume else None
         if resumed is None:
-            self._open_new_log()
+            self.files.open_new()
         else:
-            self.log = MissionLogWriter(resumed.directory, fsync=config.log.fsync)
-            self.record = resumed.record
-            self.fusion.start_mission(read_log(resumed.directory))
-            self.event("resume", measurements=self.record.measurements, waypoints=len(self.record.waypoints),
-                       budget_start_s=self.record.budget_start_s, belief_sha256=belief_digest(self.record.belief),
-                       pid=os.getpid())
-            self._attach_tlog()
-
-        self._next_heartbeat_s = 0.0
-        self._next_watchdog_s = 0.0
-        self._next_flush_s = 0.0
-        self._ready_sent = False
-        self._stay_done = False
-        """``run(until_landed=True)``: after the end action, wait in done for the landing instead of the next
-        flight."""
-        self._landed = False
-        """The vehicle was seen down and disarmed after this mission was done."""
+            self.files.resume(resumed)
         self.status_page = StatusPublisher()
         """What the operator's status page shows (companion.status); idle until a server attaches to it."""
-
-    def _open_new_log(self) -> None:
-        """A new mission: its log (and ``.tlog``), a fresh record, the parts reset."""
-        c = self.config
-        header = mission_header(c, self.sensing.truth, self._header_extra)
-        self.log = MissionLogWriter(new_mission_dir(Path(c.log.state_dir)), header, fsync=c.log.fsync)
-        self.record = MissionRecord.fresh(self.problem.prior_belief())
-        self._landed = False
-        self.replanner.reset()
-        self.mission.reset()
-        self.ending.reset()
-        self.budget.last_capture_s = None
-        self.fusion.start_mission()
-        self._attach_tlog()
-        self.flight.new_mission()
-
-    def _attach_tlog(self) -> None:
-        if self.link.tlog is not None:
-            self.link.tlog.close()
-        self.link.tlog = Tlog(self.log.tlog_path) if self.config.link.tlog else None
 
     @property
     def log_dir(self) -> Path:
@@ -191,7 +160,7 @@ class Service:
                 self.step(0.005)
                 if on_step is not None:
                     on_step()
-                if until_done and self.state == "done" and (not self._stay_done or self._landed):
+                if until_done and self.state == "done" and (not self._stay_done or self.landed):
                     break
                 if self.fatal_error is not None:
                     self.stop_reason = self.fatal_error
@@ -217,13 +186,10 @@ class Service:
         """One pass: read what arrived, then timers, the state machine, transfers, the planner, captures."""
         msgs = self.link.poll(timeout_s)
         now = self.clock()
-        if not self._ready_sent:
-            # systemd's Type=notify: up and heart-beating; the autopilot may come later (STATUS says so).
-            self._ready_sent = True
-            self.notifier.ready(f"{self.state}: waiting for the autopilot on {self.config.link.connection}")
+        self.housekeeping.ready()
         for msg in msgs:
-            self._handle(msg, now)
-        self._timers(now)
+            self.inbox.handle(msg, now)
+        self.housekeeping.poll(now)
         self.flight.poll(now)
         if not self.planner.ready:
             self.replanner.ready()
@@ -252,64 +218,6 @@ class Service:
     def announce(self, text: str, severity: str = "info", replan_note: bool = False) -> None:
         """STATUSTEXT "IPP: ..." to the GCS (:class:`~companion.announcer.Announcer`)."""
         self.announcer.announce(text, severity, replan_note)
-
-    # ---------------------------------------------------------------------------------------------------------
-    # messages and timers
-    def _handle(self, msg: Any, now: float) -> None:
-        kind = msg.get_type()
-        was_known, reboots = self.vehicle.known, self.vehicle.reboots
-        capture = self.vehicle.handle(msg, now)
-        for notice in self.vehicle.pop_notices():
-            self.event(notice.kind, **notice.payload)
-            if notice.text is not None:
-                self.announce(notice.text, "warning")
-        if self.vehicle.rejected:
-            return
-        if not was_known and self.vehicle.known:
-            self._vehicle_found()
-        if self.vehicle.reboots != reboots:
-            self.autopilot_clock.reset()
-            self.flight.forget()
-            self.event("autopilot_reboot")
-        if kind == "TIMESYNC":
-            self.autopilot_clock.handle(msg, now)
-        elif kind == "COMMAND_LONG":
-            self.safety.command_long(msg)
-        elif kind == "STATUSTEXT" and self.vehicle.is_autopilot(msg):
-            text = text_of(msg.text)
-            self.event("autopilot_statustext", severity=int(msg.severity), text=text)
-            if text.startswith(MISSION_RESTART_TEXT) and self.record.budget_start_s is not None:
-                self.record.mission_restarts += 1
-        self.protocol.handle(msg, now)
-        self.flight.handle(msg)
-        if capture is not None:
-            self.fusion.add(capture, now)
-
-    def _vehicle_found(self) -> None:
-        v = self.vehicle
-        assert v.system_id is not None
-        if self.config.link.system_id is None:
-            self.link.set_system_id(v.system_id)
-        self.event("vehicle", autopilot=self.profile.name, system_id=v.system_id, component_id=v.component_id,
-                   type=v.type_name)
-        if not v.multicopter:
-            self.event("vehicle_type_refused", type=v.type_name, reason="not a multicopter: staying passive")
-            self.announce(f"{v.type_name} is not a multicopter: passive", "warning")
-
-    def _timers(self, now: float) -> None:
-        if now >= self._next_heartbeat_s:
-            self._next_heartbeat_s = now + 1.0
-            self.link.heartbeat()
-        if now >= self._next_flush_s and self.link.tlog is not None:
-            self._next_flush_s = now + _TLOG_FLUSH_S
-            self.link.tlog.flush()
-        self.autopilot_clock.poll(now)
-        interval = self.notifier.watchdog_interval_s()
-        if interval is not None and now >= self._next_watchdog_s:
-            self._next_watchdog_s = now + interval
-            self.notifier.watchdog()
-        # (or saying which vehicle to fly, when two autopilots are heard)
-        self.announcer.poll(now, self.vehicle.known or len(self.vehicle.candidates) > 1)
 
     def set_state(self, state: str, reason: str) -> None:
         if state == self.state:
@@ -343,13 +251,12 @@ class Service:
         elif self.state == "ending":
             self.ending.poll(now)
         elif self.state == "done" and not v.armed and not v.airborne(self.config.handover.airborne_altitude_m):
-            if not self._landed:
-                self._landed = True
+            if not self.landed:
+                self.landed = True
                 self.event("landed", mode=v.mode)
             if self._stay_done:
                 return
-            self.log.close()
-            self._open_new_log()
+            self.files.next_mission()
             self.set_state("passive", "ready for the next flight")
 
     def _lose_link(self, now: float) -> None:
@@ -367,9 +274,8 @@ class Service:
         boot = self.vehicle.boot_time_s
         if r.budget_start_s is not None and boot is not None and boot < r.budget_start_s - 1.0:
             # The autopilot rebooted since this mission started: its flight is over.
-            self._finish_log("autopilot rebooted since the mission started")
-            self.log.close()
-            self._open_new_log()
+            self.files.finish("autopilot rebooted since the mission started")
+            self.files.next_mission()
         self.protocol.request_rates(self.profile.camera_messages)
         self.uploads.sync()
         self.flight.start(self.clock())
@@ -429,11 +335,5 @@ class Service:
     def finish(self, reason: str) -> None:
         self.protocol.cancel_all(reason)
         self.set_state("done", reason)
-        self._finish_log(reason)
+        self.files.finish(reason)
         self.fusion.clear()
-
-    def _finish_log(self, reason: str) -> None:
-        self.fusion.collect(wait=True)
-        self.fusion.checkpoint()
-        self.record.finished = True
-        self.event("end", reason=reason, summary=readout.summary(self))
