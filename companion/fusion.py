@@ -80,9 +80,10 @@ class Fusion:
 
     def _fuse(self, belief: Belief, model: MeasurementModel, z: Any) -> tuple[Belief, float, Refit | None]:
         fused = update(belief, model, z)
-        refit = None if self.refit is None else self.refit.add(model, z)
-        if refit is not None and refit.error is None:
-            fused = self.refit.belief()  # type: ignore[union-attr]  (every image again, under the new prior)
+        refitter = self.refit
+        refit = None if refitter is None else refitter.add(model, z)
+        if refitter is not None and refit is not None and refit.error is None:
+            fused = refitter.belief()  # every image again, under the new prior
         return fused, self.roi_trace(fused), refit
 
     def collect(self, wait: bool = False) -> None:

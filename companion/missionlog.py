@@ -140,7 +140,7 @@ def encode_record_pieces(record: Mapping[str, Any]) -> list[bytes]:
         arr = _little_endian(a)
         pieces.append(f'{{"dtype":"{arr.dtype.str}","shape":{json.dumps(list(arr.shape))},"b64":"'
                       .replace(", ", ",").encode())
-        raw = memoryview(arr).cast("B") if arr.size else memoryview(b"")
+        raw = arr.data.cast("B") if arr.size else memoryview(b"")
         pieces.extend(base64.b64encode(raw[j:j + _B64_CHUNK]) for j in range(0, len(raw), _B64_CHUNK))
         pieces.append(b'"}')
     pieces.append(rest.encode())

@@ -101,7 +101,7 @@ class MissionItem:
                 p[0] = p[1] = p[2] = 0.0
             elif self.command == mavlink.MAV_CMD_NAV_WAYPOINT:
                 p[2] = 0.0
-        return MissionItem(frame, self.command, 0, self.autocontinue, *p, self.x, self.y, self.z)
+        return MissionItem(frame, self.command, 0, self.autocontinue, p[0], p[1], p[2], p[3], self.x, self.y, self.z)
 
     def to_message(self, mav: mavlink.MAVLink, seq: int, target: tuple[int, int], as_int: bool,
                    current: bool = False, flavour: str = "ardupilot") -> mavlink.MAVLink_message:

@@ -87,7 +87,8 @@ def onnx_bytes(net: PolicyValueNet, example: Batch) -> bytes:
         spatial = net.config.architecture.encoding == "spatial"
         axes = {"x": {0: "batch", 2: "rows", 3: "cols"}, "logits": {0: "batch", 1: "actions"},
                 "value": {0: "batch"}} if spatial else {"x": {0: "batch"}}
-        torch.onnx.export(net, (torch.from_numpy(example[:1]),), buffer, input_names=["x"],
+        torch.onnx.export(net, (torch.from_numpy(example[:1]),), buffer,  # type: ignore[arg-type]
+                          input_names=["x"],
                           output_names=["logits", "value"], dynamic_axes=axes, dynamo=False)
     return buffer.getvalue()
 
