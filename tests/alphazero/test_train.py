@@ -147,6 +147,7 @@ def _two_iterations(tmp_path: Path) -> Path:
     return out
 
 
+@pytest.mark.slow  # ~25 s: two iterations in a subprocess, then a third on resume (CI's slow step runs it)
 def test_two_iteration_training_run_and_resume_in_a_subprocess(tmp_path: Path) -> None:
     out = _two_iterations(tmp_path)
     for name in ("run.yaml", "model.pt", "model.onnx", "metrics.csv", "metrics.json", "curves.png",
@@ -174,6 +175,7 @@ def test_two_iteration_training_run_and_resume_in_a_subprocess(tmp_path: Path) -
     assert float(after[2]["window"]) == 2  # w(2) = ⌊1 + 2/2⌋: the replay window reads iteration 1 back
 
 
+@pytest.mark.slow  # ~20 s (CI's slow step runs it)
 def test_a_run_resumes_from_its_checkpoint_without_the_episode_files(tmp_path: Path) -> None:
     """What a session carries of a long run (run.yaml, the checkpoints; not the episodes) is enough to go on."""
     import shutil

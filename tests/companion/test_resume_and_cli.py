@@ -50,6 +50,7 @@ def _wait(condition, operator: Operator, timeout_s: float) -> bool:
     return False
 
 
+@pytest.mark.slow  # ~25 s: a whole mission, killed and restarted (CI's slow step runs it)
 def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path) -> None:
     # The vehicle flies on while the companion is dead and restarting, and its planner worker starting (10 s and
     # more on a loaded 2-core machine, ×10 here): it holds at its last queued waypoint for up to 200 s, and the
