@@ -3,8 +3,9 @@
 A hog process (``while True: pass``) is pinned with ``os.sched_setaffinity`` to the last CPU for the whole run;
 pytest runs ``--runs`` times with the arguments given after ``--`` (default: the suite as README runs it). Each
 run's exit status, counts and wall time are printed as it ends and written to ``--json``; failures are listed
-with their test ids. The machine's load average before and after is printed too (a shared machine: say what
-else was running).
+with their test ids; ``--json`` is rewritten after every run (with the commit), so a record cut short keeps
+the runs it made. The machine's load average before and after is printed too (a shared machine: say what else
+was running).
 
 Run: ``python benchmarks/suite_under_load.py --runs 20 [--json FILE] [-- tests/sitl -x]``.
 """
@@ -42,7 +43,18 @@ def main() -> None:
     root = Path(__file__).resolve().parents[1]
     cpus = sorted(os.sched_getaffinity(0))
     hog = None if args.no_hog else _hog(cpus[-1])
-    results = []
+    results: list[dict[str, object]] = []
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                            text=True).stdout.strip()
+    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                capture_output=True, text=True).stdout.strip())
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+    def write() -> None:
+        if args.json:
+            args.json.write_text(json.dumps({"commit": commit, "dirty": dirty, "started": started,
+                                             "cpus": len(cpus), "hog": hog is not None, "pytest_args": extra,
+                                             "runs": results}, indent=1))
     print(f"load average before: {os.getloadavg()}; hog on CPU {None if hog is None else cpus[-1]}", flush=True)
     try:
         for k in range(args.runs):
@@ -55,6 +67,7 @@ def main() -> None:
             failed = [line.split(" ")[1] for line in p.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
             results.append({"run": k + 1, "rc": p.returncode, "wall_s": round(wall, 1), "counts": counts,
                             "failed": failed})
+            write()
             print(f"run {k + 1}/{args.runs}: rc {p.returncode}, {tail} ({wall:.0f} s)", flush=True)
             for f in failed:
                 print(f"    {f}", flush=True)
@@ -62,9 +75,11 @@ def main() -> None:
         if hog is not None:
             hog.kill()
     green = sum(1 for r in results if r["rc"] == 0)
-    print(f"{green} of {len(results)} runs green; load average after: {os.getloadavg()}")
-    if args.json:
-        args.json.write_text(json.dumps({"runs": results, "hog": hog is not None, "pytest_args": extra}, indent=1))
+    walls = sorted(float(r["wall_s"]) for r in results)  # type: ignore[arg-type]
+    median = walls[len(walls) // 2] if walls else float("nan")
+    print(f"{green} of {len(results)} runs green (commit {commit}{' + changes' if dirty else ''}); median wall "
+          f"{median:.0f} s; load average after: {os.getloadavg()}")
+    write()
 
 
 if __name__ == "__main__":
