@@ -7,7 +7,10 @@ with their test ids; ``--json`` is rewritten after every run (with the commit), 
 the runs it made. The machine's load average before and after is printed too (a shared machine: say what else
 was running).
 
-Run: ``python benchmarks/suite_under_load.py --runs 20 [--json FILE] [-- tests/sitl -x]``.
+``--resume`` carries on a record cut short (the ``--json`` of the same commit, no local changes): its runs
+count, and the next run is numbered after them, up to ``--runs`` in all.
+
+Run: ``python benchmarks/suite_under_load.py --runs 20 [--json FILE] [--resume] [-- tests/sitl -x]``.
 """
 
 from __future__ import annotations
@@ -39,7 +42,10 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-hog", action="store_true", help="the same runs without the hog (the baseline)")
+    ap.add_argument("--resume", action="store_true", help="carry on the --json record of this commit")
     args = ap.parse_args(argv)
+    if args.resume and not (args.json and args.json.is_file()):
+        ap.error(f"--resume needs --json naming an existing record, got {args.json}")
     root = Path(__file__).resolve().parents[1]
     cpus = sorted(os.sched_getaffinity(0))
     hog = None if args.no_hog else _hog(cpus[-1])
@@ -49,6 +55,16 @@ def main() -> None:
     dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
                                 capture_output=True, text=True).stdout.strip())
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    if args.resume:
+        old = json.loads(args.json.read_text())
+        if old.get("commit") != commit or old.get("dirty") or dirty or old.get("pytest_args") != extra \
+                or old.get("hog") != (hog is not None):
+            if hog is not None:
+                hog.kill()
+            ap.error(f"--resume: {args.json} is a record of commit {old.get('commit')} (changes: "
+                     f"{old.get('dirty')}, args {old.get('pytest_args')}, hog {old.get('hog')}); this is {commit} "
+                     f"(changes: {dirty}, args {extra}, hog {hog is not None}): start a new record")
+        results, started = list(old["runs"]), f"{old['started']} (resumed {started})"
 
     def write() -> None:
         if args.json:
@@ -57,7 +73,7 @@ def main() -> None:
                                              "runs": results}, indent=1))
     print(f"load average before: {os.getloadavg()}; hog on CPU {None if hog is None else cpus[-1]}", flush=True)
     try:
-        for k in range(args.runs):
+        for k in range(len(results), args.runs):
             t0 = time.monotonic()
             p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra], cwd=root,
                                capture_output=True, text=True)
