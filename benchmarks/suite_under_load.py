@@ -3,9 +3,10 @@
 A hog process (``while True: pass``) is pinned with ``os.sched_setaffinity`` to the last CPU for the whole run;
 pytest runs ``--runs`` times with the arguments given after ``--`` (default: the suite as README runs it). Each
 run's exit status, counts and wall time are printed as it ends and written to ``--json``; failures are listed
-with their test ids; ``--json`` is rewritten after every run (with the commit), so a record cut short keeps
-the runs it made. The machine's load average before and after is printed too (a shared machine: say what else
-was running).
+with their test ids and messages, and a failing run's whole pytest output is kept beside ``--json``
+(``FILE.runK.txt``: the tracebacks); ``--json`` is rewritten after every run (with the commit), so a record cut
+short keeps the runs it made. The machine's load average before and after is printed too (a shared machine: say
+what else was running).
 
 ``--resume`` carries on a record cut short (the ``--json`` of the same commit, no local changes): its runs
 count, and the next run is numbered after them, up to ``--runs`` in all.
@@ -80,13 +81,16 @@ def main() -> None:
             wall = time.monotonic() - t0
             tail = p.stdout.strip().splitlines()[-1] if p.stdout.strip() else ""
             counts = {kind: int(n) for n, kind in _SUMMARY.findall(tail)}
-            failed = [line.split(" ")[1] for line in p.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
+            lines = [line for line in p.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
+            failed = [line.split(" ")[1] for line in lines]
             results.append({"run": k + 1, "rc": p.returncode, "wall_s": round(wall, 1), "counts": counts,
-                            "failed": failed})
+                            "failed": failed, "failures": lines})
+            if p.returncode != 0 and args.json:
+                args.json.with_name(f"{args.json.name}.run{k + 1}.txt").write_text(p.stdout + p.stderr)
             write()
             print(f"run {k + 1}/{args.runs}: rc {p.returncode}, {tail} ({wall:.0f} s)", flush=True)
-            for f in failed:
-                print(f"    {f}", flush=True)
+            for line in lines:
+                print(f"    {line}", flush=True)
     finally:
         if hog is not None:
             hog.kill()
