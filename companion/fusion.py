@@ -5,8 +5,10 @@ A capture (CAMERA_FEEDBACK on ArduPilot, CAMERA_TRIGGER then CAMERA_IMAGE_CAPTUR
 
 1. given a moment for its measured pose when it was first announced without one (:data:`POSE_WAIT` of the
    heartbeat timeout);
-2. associated with the nearest of the next :data:`ASSOCIATE_AHEAD` committed waypoints not measured yet; farther
-   than ``mission.max_pose_error_m`` from all of them it is skipped (logged, announced);
+2. associated with the nearest of the next :data:`ASSOCIATE_AHEAD` committed waypoints not measured yet, from the
+   waypoint before the one the vehicle flies to at the earliest (MISSION_CURRENT: the waypoints it passed without
+   an image are missed); farther than ``mission.max_pose_error_m`` from all of them it is skipped (logged,
+   announced);
 3. measured by the sensing source at its pose (a frame may come later than the event: wait up to
    ``sensing.frame_timeout_s``);
 4. fused (:func:`mapping.update`) on the fusion thread — at 3,000 cells one update is O(N²k) on a 72 MB
@@ -141,7 +143,11 @@ class Fusion:
             event("capture_ignored", image_index=capture.image_index, state=svc.state)
             return True
         pose = svc.area.to_local(capture.lat_deg, capture.lon_deg, capture.relative_alt_m)
-        ahead = range(r.next_waypoint, min(len(r.waypoints), r.next_waypoint + ASSOCIATE_AHEAD))
+        # From the first waypoint not measured yet, but never from before the one the vehicle just reached: a
+        # run of lost camera events (or a late hand-over, the first images ignored while passive) would otherwise
+        # leave every later image beyond the window, skipped to the end of the mission.
+        start = max(r.next_waypoint, svc.mission.flying_to() - 1)
+        ahead = range(start, min(len(r.waypoints), start + ASSOCIATE_AHEAD))
         k = min(ahead, key=lambda j: math.dist(pose, r.waypoints[j]), default=None)
         distance = math.inf if k is None else math.dist(pose, r.waypoints[k])
         if k is None or distance > svc.config.mission.max_pose_error_m:

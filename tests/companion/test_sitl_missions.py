@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import socket
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -345,3 +346,30 @@ def test_problem_gp_fit_refits_the_prior_onboard_and_the_log_rebuilds_the_live_m
     again = replay(read_log(service.log_dir))
     assert np.array_equal(again.final.mean, service.record.belief.mean)
     assert np.array_equal(again.final.cov, service.record.belief.cov)
+
+
+def test_images_after_a_run_of_lost_camera_events_are_still_fused(tmp_path) -> None:
+    """Found by the suite-under-load record (a 20 %-loss mission made 1 image in 120 s): the hand-over came late,
+    the first waypoints' images were ignored while passive and two CAMERA_FEEDBACKs were lost, so every later
+    image lay beyond the association window, which started at the first waypoint not measured yet, and was
+    skipped to the end. The window now starts no earlier than the waypoint before the one the vehicle flies to."""
+    phase: dict[str, Any] = {"from": None, "released": None}
+
+    def during(service, sim, operator) -> None:
+        r = service.record
+        if phase["from"] is None and service.state == "active" and r.measurements >= 1:
+            sim.autopilot.silenced.add(180)  # CAMERA_FEEDBACK: the next images' events are lost
+            phase["from"] = r.next_waypoint
+        elif phase["from"] is not None and phase["released"] is None \
+                and service.mission.flying_to() >= phase["from"] + 5:
+            sim.autopilot.silenced.discard(180)
+            phase["released"] = r.measurements
+
+    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", budget_s=90.0, during=during,
+                               timeout_s=90.0)
+    assert summary["state"] == "done", summary
+    assert phase["released"] is not None, phase
+    fused_after = summary["measurements"] - phase["released"]
+    missed = {r["index"] for r in records(service, "waypoint_missed") if "reason" not in r}
+    assert len(missed) >= 5, missed  # the waypoints passed while the events were lost
+    assert fused_after >= 3, (fused_after, summary["skipped_captures"])
