@@ -117,6 +117,16 @@ class Client:
             self.next(min(remaining, 0.2))
         return self.log[start:]
 
+    def collect_until(self, done: Callable[[list[mavlink.MAVLink_message]], bool],
+                      timeout_s: float = 10.0) -> list[mavlink.MAVLink_message]:
+        """Messages from now on until ``done(them)`` holds or ``timeout_s`` passes (a condition with a generous
+        deadline, not a fixed window: on a loaded machine the stand-in's thread falls behind the wall clock)."""
+        start = len(self.log)
+        deadline = time.monotonic() + timeout_s
+        while not done(self.log[start:]) and (remaining := deadline - time.monotonic()) > 0:
+            self.next(min(remaining, 0.2))
+        return self.log[start:]
+
     def command(self, command: int, *params: float, timeout_s: float = 3.0, retries: int = 3) -> int | None:
         """COMMAND_LONG with up to seven params; the COMMAND_ACK result (``None`` if never acknowledged)."""
         p = [*params, *[0.0] * (7 - len(params))]

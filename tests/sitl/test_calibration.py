@@ -3,6 +3,8 @@ docs/real-autopilot.md), scenario by scenario; tests/conformance/ flies the same
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from tests.sitl.client import M, survey
@@ -54,11 +56,19 @@ def test_px4_tells_its_components_about_rtl_and_touchdown(make_sitl) -> None:
     assert client.upload(survey("px4", sim.config.home, [A])) == M.MAV_MISSION_ACCEPTED
     assert client.arm() == M.MAV_RESULT_ACCEPTED and client.start_mission("px4") == M.MAV_RESULT_ACCEPTED
     assert client.wait("STATUSTEXT", 30.0, lambda m: m.text == "Landing detected") is not None
+
+    def to_all() -> list[tuple[int, int]]:
+        return [(m.command, m.target_component) for m in client.of_type("COMMAND_LONG")]
+
+    # The touchdown command goes out 4 times, 0.5 s of simulated time apart: wait for them (a fixed 0.2 s wall
+    # missed three under a CPU hog, in the suite-under-load record), then a little longer for a fifth.
+    deadline = time.monotonic() + 10.0
+    while to_all().count((0, 0)) < 4 and time.monotonic() < deadline:
+        client.next(0.1)
     client.collect(0.2)
-    to_all = [(m.command, m.target_component) for m in client.of_type("COMMAND_LONG")]
-    assert to_all.count((M.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0)) == 4
-    assert to_all.count((M.MAV_CMD_DO_TRIGGER_CONTROL, 0)) == 4
-    assert to_all.count((0, 0)) == 4  # at touchdown
+    assert to_all().count((M.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0)) == 4
+    assert to_all().count((M.MAV_CMD_DO_TRIGGER_CONTROL, 0)) == 4
+    assert to_all().count((0, 0)) == 4  # at touchdown
     assert not client.of_type("MISSION_ITEM_REACHED") or all(
         m.seq != len(survey("px4", sim.config.home, [A])) - 1 for m in client.of_type("MISSION_ITEM_REACHED"))
 

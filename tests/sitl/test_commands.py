@@ -8,7 +8,7 @@ from tests.sitl.client import Item, M, survey
 
 
 def _climbed(sim, client, alt_m: float) -> bool:  # type: ignore[no-untyped-def]
-    for _ in range(40):
+    for _ in range(200):  # 10 s of wall time at most: a condition, not a window
         client.collect(0.05)
         if abs(sim.true_position_m()[2] - alt_m) < 1e-9 and sim.autopilot.segment.t_end_s <= sim.time_s:
             return True

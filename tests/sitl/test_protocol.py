@@ -29,7 +29,8 @@ def test_fresh_ardupilot_streams_only_what_the_real_one_does(make_sitl) -> None:
     """The real ArduCopter to a client that asked for nothing: HEARTBEAT, STATUSTEXT, HOME_POSITION once its home
     is set, and its own TIMESYNC requests (../shared/ardupilot/README.md)."""
     _, client = make_sitl(flavour="ardupilot", speedup=10.0)
-    got = client.collect(1.5)
+    got = client.collect_until(lambda got: any(m.get_type() == "HOME_POSITION" for m in got))
+    got += client.collect(0.5)
     kinds = {m.get_type() for m in got}
     assert kinds <= {"HEARTBEAT", "STATUSTEXT", "HOME_POSITION", "TIMESYNC"}
     assert [m.get_type() for m in got].count("HOME_POSITION") == 1
@@ -38,8 +39,9 @@ def test_fresh_ardupilot_streams_only_what_the_real_one_does(make_sitl) -> None:
 
 def test_fresh_px4_streams_its_defaults(make_sitl) -> None:
     _, client = make_sitl(flavour="px4")
-    kinds = {m.get_type() for m in client.collect(0.5)}
-    assert {"GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS", "EXTENDED_SYS_STATE"} <= kinds
+    wanted = {"GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS", "EXTENDED_SYS_STATE"}
+    kinds = {m.get_type() for m in client.collect_until(lambda got: wanted <= {m.get_type() for m in got})}
+    assert wanted <= kinds
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
@@ -59,7 +61,9 @@ def test_stream_rates_honoured(make_sitl, flavour: str, rate_hz: float) -> None:
 def test_request_data_stream_on_ardupilot(make_sitl) -> None:
     _, client = make_sitl(flavour="ardupilot")
     client.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_POSITION, 4, 1)
-    kinds = [m.get_type() for m in client.collect(0.5)]
+    wanted = {"GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"}
+    kinds = [m.get_type() for m in client.collect_until(lambda got: wanted <= {m.get_type() for m in got})]
+    kinds += [m.get_type() for m in client.collect(0.3)]
     assert "GLOBAL_POSITION_INT" in kinds and "LOCAL_POSITION_NED" in kinds and "ATTITUDE" not in kinds
 
 
@@ -209,8 +213,10 @@ def test_params_change_the_flight_model(make_sitl) -> None:
     echoed = client.wait("PARAM_VALUE", 2.0)
     assert echoed.param_value == pytest.approx(3.5) and sim.autopilot.settings.speed_m_s == pytest.approx(3.5)
     client.mav.param_request_list_send(1, 1)
-    names = {m.param_id for m in client.collect(0.3) if m.get_type() == "PARAM_VALUE"}
-    assert {"WP_SPD", "WP_ACC", "RTL_ALT_M", "DISARM_DELAY"} <= names
+    wanted = {"WP_SPD", "WP_ACC", "RTL_ALT_M", "DISARM_DELAY"}
+    got = client.collect_until(lambda got: wanted <= {m.param_id for m in got if m.get_type() == "PARAM_VALUE"})
+    names = {m.param_id for m in got if m.get_type() == "PARAM_VALUE"}
+    assert wanted <= names
 
 
 def test_garbage_bytes_do_not_stop_the_vehicle(make_sitl) -> None:
