@@ -50,7 +50,8 @@ class Fusion:
 
     def __init__(self, service: Service) -> None:
         self.svc = service
-        self.pending: list[tuple[Capture, float]] = []
+        self.pending: list[tuple[Capture, float, int]] = []
+        """Captures not fused yet: each with when it arrived and the waypoint the vehicle flew to then."""
         """Captures seen (with the local time they were first seen) and not fused or given up yet."""
         self._executor: ThreadPoolExecutor | None = None
         self._inflight: tuple[Future[tuple[Belief, float, Refit | None]], dict[str, Any]] | None = None
@@ -117,7 +118,9 @@ class Fusion:
             self._executor = None
 
     def add(self, capture: Capture, now: float) -> None:
-        self.pending.append((capture, now))
+        # The waypoint the vehicle flies to as the event arrives (MISSION_CURRENT comes in order with it): the
+        # earliest the image may belong to, however long it then waits for its pose, its frame or the fusion.
+        self.pending.append((capture, now, self.svc.mission.flying_to()))
 
     def clear(self) -> None:
         """Forget the captures not fused yet (the mission is over); one being fused is still logged."""
@@ -128,14 +131,14 @@ class Fusion:
         self.collect()
         keep = []
         pose_wait_s = POSE_WAIT * self.svc.config.link.heartbeat_timeout_s
-        for capture, seen in self.pending:
+        for capture, seen, flying_to in self.pending:
             best = self.svc.vehicle.best_capture(capture.image_index) or capture
             if self.busy or (not best.pose_measured and now - seen < pose_wait_s) or \
-                    not self._measure(best, now, seen):
-                keep.append((capture, seen))
+                    not self._measure(best, now, seen, flying_to):
+                keep.append((capture, seen, flying_to))
         self.pending = keep
 
-    def _measure(self, capture: Capture, now: float, seen: float) -> bool:
+    def _measure(self, capture: Capture, now: float, seen: float, flying_to: int) -> bool:
         """Fuse one image; ``False`` to try again later (its frame is not there yet)."""
         svc, r = self.svc, self.svc.record
         event = svc.event
@@ -146,7 +149,7 @@ class Fusion:
         # From the first waypoint not measured yet, but never from before the one the vehicle just reached: a
         # run of lost camera events (or a late hand-over, the first images ignored while passive) would otherwise
         # leave every later image beyond the window, skipped to the end of the mission.
-        start = max(r.next_waypoint, svc.mission.flying_to() - 1)
+        start = max(r.next_waypoint, flying_to - 1)
         ahead = range(start, min(len(r.waypoints), start + ASSOCIATE_AHEAD))
         k = min(ahead, key=lambda j: math.dist(pose, r.waypoints[j]), default=None)
         distance = math.inf if k is None else math.dist(pose, r.waypoints[k])
