@@ -6,9 +6,9 @@ A capture (CAMERA_FEEDBACK on ArduPilot, CAMERA_TRIGGER then CAMERA_IMAGE_CAPTUR
 1. given a moment for its measured pose when it was first announced without one (:data:`POSE_WAIT` of the
    heartbeat timeout);
 2. associated with the nearest of the next :data:`ASSOCIATE_AHEAD` committed waypoints not measured yet, from the
-   waypoint before the one the vehicle flies to at the earliest (MISSION_CURRENT: the waypoints it passed without
-   an image are missed); farther than ``mission.max_pose_error_m`` from all of them it is skipped (logged,
-   announced);
+   waypoint before the one the vehicle flew to (MISSION_CURRENT) as the event arrived at the earliest (the
+   waypoints it passed without an image are missed); farther than ``mission.max_pose_error_m`` from all of them
+   it is skipped (logged, announced);
 3. measured by the sensing source at its pose (a frame may come later than the event: wait up to
    ``sensing.frame_timeout_s``);
 4. fused (:func:`mapping.update`) on the fusion thread — at 3,000 cells one update is O(N²k) on a 72 MB
@@ -51,8 +51,8 @@ class Fusion:
     def __init__(self, service: Service) -> None:
         self.svc = service
         self.pending: list[tuple[Capture, float, int]] = []
-        """Captures not fused yet: each with when it arrived and the waypoint the vehicle flew to then."""
-        """Captures seen (with the local time they were first seen) and not fused or given up yet."""
+        """Captures seen and not fused or given up yet: each with the local time it was first seen and the waypoint
+        the vehicle flew to then."""
         self._executor: ThreadPoolExecutor | None = None
         self._inflight: tuple[Future[tuple[Belief, float, Refit | None]], dict[str, Any]] | None = None
         self.refit: PriorRefit | None = None
