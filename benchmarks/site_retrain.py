@@ -13,8 +13,13 @@ For a site given as a raster (``--site FILE``, e.g. one of ``benchmarks/real_ras
 5. the paired differences: final ROI uncertainty and RMSE at 67 % and 100 % of the budget, mean ± standard error
    of ``model − shipped``, the ratio of the means and the wins.
 
+With ``--config C`` (a companion config, e.g. one that sets ``problem.roi_beta`` for a site whose values lie
+mostly below the ROI threshold) the missions are flown with ``companion --sitl --config C`` (home at the map's
+centre) and every evaluation gets C's ``problem`` section; retraining reads the problem from the logs.
+
 Steps whose output exists are not redone (delete the folder to redo one). Run:
-``python benchmarks/site_retrain.py --site SITE --out OUT [--repetitions 10] [--control] [-- RETRAIN ARGS]``.
+``python benchmarks/site_retrain.py --site SITE --out OUT [--config C] [--repetitions 10] [--control]
+[-- RETRAIN ARGS]``.
 """
 
 from __future__ import annotations
@@ -52,13 +57,17 @@ def missions(runs_csv: Path, planner: str) -> dict[int, list[dict[str, float]]]:
     return out
 
 
-def evaluate(site: Path, out: Path, repetitions: int, seed: int, planners: str, model: Path | None) -> Path:
+def evaluate(site: Path, out: Path, repetitions: int, seed: int, planners: str, model: Path | None,
+             problem: dict | None = None) -> Path:
     if not (out / "runs.csv").exists():
         args = ["evaluate", "--field", str(site), "--planners", planners, "--repetitions", str(repetitions),
                 "--seed", str(seed), "--out", str(out), "--no-progress"]
+        sections: dict = {"problem": problem} if problem else {}
         if model is not None:
+            sections["planners"] = {"alphazero": {"model": str(model)}}
+        if sections:
             config = out.with_suffix(".yaml")
-            config.write_text(json.dumps({"planners": {"alphazero": {"model": str(model)}}}) + "\n")
+            config.write_text(json.dumps(sections) + "\n")
             args += ["--config", str(config)]
         companion(*args)
     return out / "runs.csv"
@@ -99,13 +108,23 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1, help="seed of the evaluation's repetitions")
     parser.add_argument("--missions", type=int, default=3)
     parser.add_argument("--control", action="store_true", help="also the control (--prior generic)")
+    parser.add_argument("--config", type=Path, help="companion config the missions fly (its problem section also "
+                                                      "goes to every evaluation)")
     args = parser.parse_args(argv)
+    problem = None
+    if args.config is not None:
+        import yaml
+        problem = {k: v for k, v in (yaml.safe_load(args.config.read_text())["problem"] or {}).items()
+                   if k not in ("gp", "grid", "start_m")}  # the calibrated prior and the preset's grid and start
     out: Path = args.out
     state = out / "state"
     if not (state / "missions").is_dir() or len(list((state / "missions").iterdir())) < args.missions:
         for seed in range(1, args.missions + 1):
-            companion("--sitl", "--field", str(args.site), "--seed", str(seed), "--log-dir", str(state), "--quiet")
-    figures: dict = {"site": str(args.site), "recipe": recipe, "retrain_wall_s": {}}
+            flags = ["--config", str(args.config)] if args.config is not None else []
+            companion("--sitl", *flags, "--field", str(args.site), "--seed", str(seed), "--log-dir", str(state),
+                      "--quiet")
+    figures: dict = {"site": str(args.site), "recipe": recipe, "config": str(args.config) if args.config else None,
+                     "problem": problem, "retrain_wall_s": {}}
     variants = [("retrained", [])] + ([("control", ["--prior", "generic"])] if args.control else [])
     for name, extra in variants:
         report = out / name / "report.json"
@@ -114,13 +133,14 @@ def main() -> None:
             companion("retrain", "--logs", str(state), "--out", str(out / name), "--force", *recipe, *extra)
             print(f"{name}: companion retrain took {time.perf_counter() - t0:.0f} s", flush=True)
         figures["retrain_wall_s"][name] = json.loads(report.read_text())["wall_s"]
-    shipped_runs = evaluate(args.site, out / "eval-shipped", args.repetitions, args.seed, "alphazero,greedy", None)
+    shipped_runs = evaluate(args.site, out / "eval-shipped", args.repetitions, args.seed, "alphazero,greedy", None,
+                            problem)
     budget_s = json.loads((out / "eval-shipped" / "summary.json").read_text())["settings"]["problem"]["budget_s"]
     shipped = missions(shipped_runs, "alphazero")
     greedy_runs = missions(shipped_runs, "greedy")
     for name, _ in variants:
         runs = evaluate(args.site, out / f"eval-{name}", args.repetitions, args.seed, "alphazero",
-                        out / name / "model.pt")
+                        out / name / "model.pt", problem)
         figures[name] = compare(name, runs, shipped, budget_s)
         figures[name]["wall_s"] = figures["retrain_wall_s"][name]
     reps = sorted(greedy_runs)

@@ -147,6 +147,19 @@ class Outcome:
     worlds: list[MissionWorlds] = field(default_factory=list)
 
 
+def empty_roi_hint(problem: ProblemConfig, mean: float, variance: float) -> str | None:
+    """A warning when the site's fitted prior puts no cell in the planning ROI ``μ + β σ² ≥ μ_th`` before the
+    first image: every action's reward is then 0 at the start of a mission and the search has nothing to rank
+    (docs/logs.md, "Site 2"); the smallest ``roi_beta`` that makes the unmeasured map count, else ``None``."""
+    threshold, beta = problem.roi_threshold, problem.roi_beta
+    if mean + beta * variance >= threshold or variance <= 0.0:
+        return None
+    need = (threshold - mean) / variance
+    return (f"the site's fitted mean {mean:.3g} + roi_beta {beta:g} × σ² {variance:.3g} lies below roi_threshold "
+            f"{threshold:g}: no cell is in the planning ROI when a mission starts; problem.roi_beta ≥ "
+            f"{math.ceil(need * 100) / 100:g} makes the unmeasured map count")
+
+
 def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | None, recipe: TrainConfig,
             finetune: FinetuneConfig, world_config: WorldConfig, eval_simulations: int | None, force: bool,
             log: Callable[[str], None] = print, backend: str = "local", address: str | None = None,
@@ -183,6 +196,9 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
     log(f"site (all {len(missions)} logs, {f.n_observations} values): ML-II fit σ² {f.variance:.3g}, "
         f"ℓ {f.lengthscale_m:.3g} m, noise {f.noise_variance:.3g} (the camera model's: {camera:.3g}), "
         f"mean {f.mean:.3g}")
+    if (hint := empty_roi_hint(base.problem, f.mean, f.variance)) is not None:
+        warnings.append(hint)
+        log(f"warning: {hint}")
     site_prior = _with_prior(base.problem, f.params)
     if finetune.prior == "logged":  # the missions' prior and each mission's own worlds
         train_problem = eval_problem = problem

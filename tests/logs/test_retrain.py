@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ import pytest
 
 from companion.cli import main
 from companion.missionlog import MissionLogWriter, read_log
-from companion.retrain import decide, read_missions
+from companion.retrain import decide, empty_roi_hint, read_missions
 from mapping import CameraModel, GPParams, Grid, fit_hyperparameters, load_raster, prior_covariance
 from planning.alphazero.logworlds import (
     FinetuneConfig,
@@ -364,3 +365,15 @@ def test_roots_with_an_empty_roi_play_the_network_policy_and_are_not_policy_targ
                                                               empty_roi=mode), np.random.default_rng(1), low)
         assert len(episode.actions) == 3 and episode.valid.any(axis=1).all()
         assert bool(episode.policy.sum(axis=1).all()) is targeted
+
+
+def test_a_site_whose_mean_lies_below_the_roi_threshold_is_warned_about_with_the_beta_that_fixes_it() -> None:
+    from planning.problem import PlanningProblem
+
+    # Jacksboro DEM's logs (docs/logs.md, "Site 2"): mean 0.377, σ² 0.0525 under μ_th 0.4
+    problem = PlanningProblem.from_preset("benchmark").config
+    hint = empty_roi_hint(problem, 0.377, 0.0525)
+    assert hint is not None and "0.377" in hint and "roi_threshold 0.4" in hint
+    assert "problem.roi_beta ≥ 0.44" in hint  # (0.4 − 0.377) / 0.0525 = 0.438, rounded up
+    assert empty_roi_hint(replace(problem, roi_beta=0.44), 0.377, 0.0525) is None
+    assert empty_roi_hint(problem, 0.507, 0.0369) is None  # topobathy: mean above the threshold
