@@ -55,6 +55,29 @@ class EndAction:
             svc.finish("the vehicle landed after its own end action")
         return True
 
+    def began_while_away(self) -> bool:
+        """After a link loss, once the vehicle's state is learnt again: is this mission over? It is when its
+        budget ran out while the link was down, or when the vehicle began the mission's end action by itself
+        (its hold ran out; in the end mode, or down already). Then the end is begun (and the mission finished
+        at once if the vehicle has landed) and ``True`` returned; ``False``: the companion goes on as after any
+        reconnect (passive, then the hand-over check)."""
+        svc = self.svc
+        v = svc.vehicle
+        svc.mission.note_end_item()
+        if svc.budget.left_s() <= 0:
+            why = "budget spent while the link was lost"
+            svc.mission.give_up_waypoints(why)
+            if not svc.record.planning_done:
+                svc.replanner.end_planning(0.0)
+            self.begin(why, at_last_image=False, mission_time_s=svc.config.problem.budget_s)
+        elif svc.mission.at_end_item and (not v.armed or v.mode == svc.config.mission.end_action):
+            self.begin("the vehicle began the end action by itself while the link was lost")
+        else:
+            return False
+        if not v.armed:
+            svc.finish("the vehicle landed while the link was lost")
+        return True
+
     def budget_spent(self) -> None:
         """Out of time (late uploads, a lossy link): the queued waypoints are dropped, the end action is now."""
         svc = self.svc

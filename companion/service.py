@@ -243,6 +243,9 @@ class Service:
                 self._sync()
         elif self.state == "syncing":
             if self.protocol.transfer is None and v.position is not None and self.uploads.vehicle_items is not None:
+                r = self.record
+                if r.budget_start_s is not None and not r.finished and self.ending.began_while_away():
+                    return  # the vehicle flew this mission's end action while the link was down: it is over
                 self.set_state("passive", "vehicle state learnt")
         elif self.state == "passive":
             self._passive()

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from companion.mav import MAV_CMD_NAV_WAYPOINT
+from companion.missionlog import read_log
 from tests.companion.sitl_helpers import check_complete_log, mission, records, uploaded_missions
 
 
@@ -83,6 +84,31 @@ def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
     measured_after = [r for r in records(service, "measurement")
                       if r["seq"] > records(service, "synced")[1]["seq"]]
     assert measured_after and summary["upload_failures"] == 0
+
+
+def test_a_mission_whose_budget_ran_out_during_a_link_loss_is_finished_after_the_reconnect(tmp_path) -> None:
+    """Seen in the suite-under-load record: a heartbeat gap on a starved machine lost the link near the end of a
+    mission; the budget ran out and the vehicle flew its end action (RTL, an item of the mission, in AUTO) while
+    the link was down. After the reconnect the companion learnt the vehicle's state and stayed passive: the
+    mission never finished, and ``--until-done`` would never have exited. Here the link drops for 45 simulated
+    seconds after the second image of a 40 s mission."""
+    dropped = {"done": False}
+
+    def drop_mid_flight(service, sim, operator) -> None:
+        if not dropped["done"] and service.state == "active" and service.record.measurements >= 2:
+            sim.faults.drop_link(45.0)
+            dropped["done"] = True
+
+    summary, service = mission(tmp_path, "ardupilot", budget_s=40.0, during=drop_mid_flight, timeout_s=60.0)
+    assert dropped["done"]
+    assert summary["state"] == "done", summary
+    assert summary["mission_time_s"] <= summary["budget_s"]
+    states = [(r["state"], r["reason"]) for r in records(service, "state")]
+    lost = next(i for i, (s, why) in enumerate(states) if s == "connecting" and "link lost" in why)
+    assert [s for s, _ in states[lost:]][:4] == ["connecting", "syncing", "ending", "done"], states[lost:]
+    assert states[lost + 2][1] == "budget spent while the link was lost"
+    log = read_log(service.log_dir)
+    assert log.finished and log.of_kind("end")[-1]["summary"]["state"] == "done"
 
 
 def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
