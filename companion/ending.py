@@ -45,7 +45,7 @@ class EndAction:
         (said so, and finished once the vehicle is down); ``False``: a real takeover."""
         svc = self.svc
         v = svc.vehicle
-        if not (svc.mission.at_end_item and (not v.armed or v.mode == svc.config.mission.end_action)):
+        if not self._at_own_end():
             return False
         # Not a takeover: the hold ran out before the next upload landed (a slow, lossy link) and the vehicle
         # flew its mission's end action by itself. The mission is over; say so and finish.
@@ -54,6 +54,12 @@ class EndAction:
         if not v.armed:
             svc.finish("the vehicle landed after its own end action")
         return True
+
+    def _at_own_end(self) -> bool:
+        """The vehicle is at its mission's end-action item, in the end mode or down already."""
+        svc = self.svc
+        v = svc.vehicle
+        return svc.mission.at_end_item and (not v.armed or v.mode == svc.config.mission.end_action)
 
     def began_while_away(self) -> bool:
         """After a link loss, once the vehicle's state is learnt again: is this mission over? It is when its
@@ -70,7 +76,7 @@ class EndAction:
             if not svc.record.planning_done:
                 svc.replanner.end_planning(0.0)
             self.begin(why, at_last_image=False, mission_time_s=svc.config.problem.budget_s)
-        elif svc.mission.at_end_item and (not v.armed or v.mode == svc.config.mission.end_action):
+        elif self._at_own_end():
             self.begin("the vehicle began the end action by itself while the link was lost")
         else:
             return False
