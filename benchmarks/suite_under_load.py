@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import re
+import statistics
 import subprocess
 import sys
 import time
@@ -95,8 +96,8 @@ def main() -> None:
         if hog is not None:
             hog.kill()
     green = sum(1 for r in results if r["rc"] == 0)
-    walls = sorted(float(r["wall_s"]) for r in results)  # type: ignore[arg-type]
-    median = walls[len(walls) // 2] if walls else float("nan")
+    walls = [float(r["wall_s"]) for r in results]  # type: ignore[arg-type]
+    median = statistics.median(walls) if walls else float("nan")
     print(f"{green} of {len(results)} runs green (commit {commit}{' + changes' if dirty else ''}); median wall "
           f"{median:.0f} s; load average after: {os.getloadavg()}")
     write()
