@@ -37,8 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--holdout", type=int, default=4, help="held-out worlds per mission (default 4)")
     parser.add_argument("--worlds", type=int, default=8,
                         help="training worlds per mission: its posterior mean and perturbations (default 8)")
-    parser.add_argument("--mix", type=float, default=0.75,
-                        help="share of self-play episodes on log worlds, the rest on random fields (default 0.75)")
+    parser.add_argument("--mix", type=float, default=1.0,
+                        help="share of self-play episodes on log worlds, the rest on random fields (default 1: all "
+                             "on log worlds)")
     parser.add_argument("--episodes", type=int, default=48, help="self-play episodes per iteration (default 48)")
     parser.add_argument("--perturbation-scale", type=float, default=1.0,
                         help="perturbations in posterior standard deviations (default 1)")
@@ -52,8 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission-start", type=float, default=0.5,
                         help="share of episodes starting where the missions started (default 0.5), the rest at "
                              "random lattice points")
-    parser.add_argument("--teacher", type=float, default=0.0,
-                        help="share of episodes that are greedy demonstrations instead of self-play (default 0)")
+    parser.add_argument("--teacher", type=float, default=0.25,
+                        help="share of episodes that are greedy demonstrations instead of self-play (default 0.25)")
     parser.add_argument("--eval-simulations", type=int,
                         help="search simulations per step in the comparison (default: the missions' setting)")
     parser.add_argument("--config", type=Path, help="YAML with TrainConfig keys")
