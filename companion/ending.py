@@ -71,11 +71,7 @@ class EndAction:
         v = svc.vehicle
         svc.mission.note_end_item()
         if svc.budget.left_s() <= 0:
-            why = "budget spent while the link was lost"
-            svc.mission.give_up_waypoints(why)
-            if not svc.record.planning_done:
-                svc.replanner.end_planning(0.0)
-            self.begin(why, at_last_image=False, mission_time_s=svc.config.problem.budget_s)
+            self._end_of_budget("budget spent while the link was lost", svc.config.problem.budget_s)
         elif self._at_own_end():
             self.begin("the vehicle began the end action by itself while the link was lost")
         else:
@@ -93,10 +89,15 @@ class EndAction:
         for _ in range(len(svc.fusion.pending)):
             svc.fusion.poll(svc.clock())
             svc.fusion.collect(wait=True)
-        svc.mission.give_up_waypoints("budget spent")
+        self._end_of_budget("budget spent", spent_at_s)
+
+    def _end_of_budget(self, why: str, mission_time_s: float) -> None:
+        """The budget is gone: drop the queued waypoints, stop planning, begin the end action now."""
+        svc = self.svc
+        svc.mission.give_up_waypoints(why)
         if not svc.record.planning_done:
             svc.replanner.end_planning(0.0)
-        self.begin("budget spent", at_last_image=False, mission_time_s=spent_at_s)
+        self.begin(why, at_last_image=False, mission_time_s=mission_time_s)
 
     def when_flown(self) -> None:
         """Planning is done and the vehicle holds the whole mission: end once every waypoint is measured, or once
