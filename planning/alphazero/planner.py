@@ -105,6 +105,8 @@ class AlphaZeroPlanner:
         """Actions the Gumbel root considers (``root: gumbel``)."""
         gumbel_c_scale: float = setting(0.1, gt=0.0)
         """``c_scale`` of the Gumbel root's ``σ(q̂)`` (``root: gumbel``)."""
+        greedy_prior: float = setting(0.0, ge=0.0, le=1.0)
+        """Share ``λ`` of the root prior put on the greedy planner's choice (:class:`SearchConfig`)."""
         window: int = setting(0, ge=0)
         """Cells a side of the map window the network sees around each node (``spatial`` models; see
         :class:`~planning.alphazero.features.FeatureEncoder`). 0: the map size the model was trained on
@@ -134,7 +136,7 @@ class AlphaZeroPlanner:
         self.search = TreeSearch(problem, encoder, evaluator, SearchConfig(
             simulations=config.simulations, batch_size=config.batch_size, c1=config.c1, c2=config.c2,
             max_depth=config.max_depth, training=False, root=config.root, gumbel_considered=config.gumbel_considered,
-            gumbel_c_scale=config.gumbel_c_scale), model.config.architecture.reward)
+            gumbel_c_scale=config.gumbel_c_scale, greedy_prior=config.greedy_prior), model.config.architecture.reward)
 
     def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:
         root = self.search.root(state)

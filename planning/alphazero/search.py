@@ -108,6 +108,9 @@ class SearchConfig:
     """``c_visit`` of ``σ(q̂) = (c_visit + max N) · c_scale · q̂``."""
     gumbel_c_scale: float = setting(0.1, gt=0.0)
     """``c_scale`` of ``σ(q̂)``."""
+    greedy_prior: float = setting(0.0, ge=0.0, le=1.0)
+    """``λ``: the root prior becomes ``(1 − λ) p + λ g``, ``g`` one-hot on the action of highest one-step
+    reward (the greedy planner's choice), so the search always weighs that action against the network's."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -358,6 +361,10 @@ class TreeSearch:
             raise ValueError("alphazero: the root has no valid action to search")
         if root.value is None:
             self._evaluate([root])
+            if cfg.greedy_prior > 0:
+                g = np.zeros(len(root.actions))
+                g[self._greedy_slot(root)] = 1.0
+                root.prior = (1.0 - cfg.greedy_prior) * root.prior + cfg.greedy_prior * g
         if cfg.root == "gumbel":
             return self._run_gumbel(root, rng)
         if cfg.training and cfg.dirichlet_epsilon > 0:
@@ -373,6 +380,11 @@ class TreeSearch:
             target = visits
         return SearchResult(root.actions, visits, target / target.sum(), root.q_values(), root.prior.copy(),
                             float(root.value), best_slot(root))  # type: ignore[arg-type]
+
+    def _greedy_slot(self, node: Node) -> int:
+        """The slot of the greedy planner's choice at ``node``: the highest one-step reward ``ΔTr / (c + c₀)``."""
+        gains = np.array([node.cov.gain(self.problem.action_model(int(a)), self._roi) for a in node.actions])
+        return int(np.argmax(self.problem.reward(gains, node.costs_s)))
 
     def _gumbel_scores(self, root: Node, noise: FloatArray, logits: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``(g + ℓ + σ(q̂), σ(q̂))`` at the root (:mod:`planning.alphazero.gumbel`)."""

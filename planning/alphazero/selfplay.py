@@ -131,6 +131,9 @@ class EpisodeConfig:
     action of highest one-step reward, :meth:`PlanningProblem.action_rewards`) instead of a search's, and that
     choice is the policy target; the value targets are that trajectory's returns. Cheap (no search), and it
     moves a network towards a regime (prior, noise) its own few-simulation search explores slowly."""
+    teacher_share: float = setting(0.0, ge=0.0, le=1.0)
+    """Share ``s`` of an iteration's episodes played as ``teacher: greedy`` demonstrations: episode ``k`` is one
+    when ``⌊(k + 1) s⌋ > ⌊k s⌋``, so they spread evenly over the episode indices (:func:`demonstration`)."""
     empty_roi: Literal["search", "policy"] = "search"
     """At a root whose planning ROI is empty (every reward 0: the prior mean is below the ROI threshold and no
     image has yet shown a value above it), ``search`` plays and targets the search as everywhere else;
@@ -164,6 +167,12 @@ class Episode:
     """``Tr`` over the ground-truth ROI of the prior."""
     final_roi_trace: float
     """``Tr`` over the ground-truth ROI at the end of the episode."""
+
+
+def demonstration(config: EpisodeConfig, index: int) -> bool:
+    """Whether episode ``index`` of an iteration is a greedy demonstration (``teacher`` or ``teacher_share``)."""
+    s = config.teacher_share
+    return config.teacher == "greedy" or math.floor((index + 1) * s + 1e-9) > math.floor(index * s + 1e-9)
 
 
 def perturbed_prior(params: GPParams, q: float, rng: np.random.Generator) -> GPParams:
@@ -310,8 +319,10 @@ def generate_episodes(payload: dict[str, Any]) -> list[dict[str, Any]]:
     mix = episode_config.mix
     out = []
     truths = payload.get("truths") or [None] * len(payload["indices"])
+    base_config = episode_config
     for index, truth in zip(payload["indices"], truths, strict=True):
         rng = np.random.default_rng([payload["seed"], payload["iteration"], index])
+        episode_config = replace(base_config, teacher="greedy") if demonstration(base_config, index) else base_config
         world = None if truth is None else np.asarray(truth, dtype=np.float64)
         if mix is None or world is not None:
             out.append(episode_dict(play_episode(problem, search, episode_config, rng, world)))

@@ -120,6 +120,29 @@ def test_mixed_episodes_share_one_input_shape_and_their_targets_sit_on_valid_out
         np.testing.assert_array_equal(a["actions"], b["actions"])
 
 
+def test_a_share_of_mixed_episodes_are_greedy_demonstrations_spread_over_the_indices() -> None:
+    from planning.alphazero.selfplay import demonstration
+
+    config = EpisodeConfig(teacher_share=0.25)
+    flags = [demonstration(config, k) for k in range(64)]
+    assert sum(flags) == 16 and all(flags[4 * j:4 * j + 4].count(True) == 1 for j in range(16))
+    assert not any(demonstration(EpisodeConfig(), k) for k in range(64))
+    base = PlanningProblem(preset("benchmark"))
+    net = new_model(base, SUMMARY_TINY, seed=2).net
+    search = SearchConfig(simulations=6, batch_size=2, training=True)
+
+    def played(share: float) -> list[dict]:  # type: ignore[type-arg]
+        task = EpisodeTask(base.config, SUMMARY_TINY, search, EpisodeConfig(max_steps=4, mix=MissionMix(),
+                           teacher_share=share), "torch", seed=5, iteration=0, indices=(0, 1))
+        return generate_episodes(task_payload(task, net.state_dict()))
+
+    searched, taught = played(0.5)  # index 1 is the demonstration: ⌊2 · 0.5⌋ > ⌊1 · 0.5⌋
+    assert np.all(taught["policy"].max(axis=1) == 1.0)  # one-hot: the greedy choice is the target
+    assert np.all((taught["policy"] > 0).sum(axis=1) == 1)
+    assert (searched["policy"] > 0).sum() > len(searched["policy"])  # a search's target spreads
+    np.testing.assert_array_equal(searched["actions"], played(0.0)[0]["actions"])  # episode 0 is unchanged
+
+
 def test_mix_needs_a_summary_network() -> None:
     with pytest.raises(ConfigError, match="episode.mix"):
         TrainConfig(episode=EpisodeConfig(mix=MissionMix()))

@@ -38,6 +38,25 @@ def test_same_seed_same_first_actions(ablation: PlanningProblem, tiny_model_file
     assert torch_plan.next_m == plans[0].next_m
 
 
+def test_a_greedy_share_of_the_root_prior_weighs_greedy_choice_against_the_network(
+        benchmark: PlanningProblem) -> None:
+    from planning.baselines.simple import greedy_path
+
+    state = benchmark.initial_state()
+    greedy_first = greedy_path(benchmark, state, 1, benchmark.config.radius_m)[0]
+    plain = make_planner("alphazero", benchmark, {})
+    assert plain.plan(state, np.random.default_rng(0)).next_m != tuple(greedy_first)  # the shipped model differs
+    follows = make_planner("alphazero", benchmark, {"greedy_prior": 1.0})
+    np.testing.assert_allclose(follows.plan(state, np.random.default_rng(0)).next_m, greedy_first)
+    half = make_planner("alphazero", benchmark, {"greedy_prior": 0.5})
+    root = half.search.root(state)  # type: ignore[attr-defined]
+    half.search.run(root, np.random.default_rng(0))  # type: ignore[attr-defined]
+    slot = int(np.flatnonzero(root.actions == benchmark.lattice.index_of(greedy_first))[0])
+    assert root.prior[slot] >= 0.5 and root.child_n[slot] >= 1  # searched, whatever the network thinks of it
+    with pytest.raises(ConfigError, match="greedy_prior"):
+        make_planner("alphazero", benchmark, {"greedy_prior": 1.5})
+
+
 def test_plan_follows_the_most_visited_chain(ablation: PlanningProblem, tiny_model_file: Path) -> None:
     planner = make_planner("alphazero", ablation, {"model": str(tiny_model_file), "simulations": 30,
                                                    "horizon": 3})
