@@ -14,10 +14,14 @@ reports:
 ``--ref REV`` runs the same measurements on git revision ``REV`` (the "before") in a temporary worktree,
 interleaved with this tree's, and prints both side by side.
 
+``--variant LABEL=JSON`` (repeatable) adds a row per map for the learned planner with those settings (e.g. a
+model being trained: ``mix='{"model": "runs/mix2/model.pt"}'``), measured in this tree only.
+
 ``--profile`` also prints, per run, the ``tracemalloc`` peak of one ``plan()`` on a mid-mission state and the
 ``cProfile`` top functions of 8 ``plan()`` calls (wall-clock based: on a shared machine, read the ratios).
 
-Run: ``python benchmarks/planner_scale.py [--ref REV] [--missions N] [--maps 15,40] [--json FILE] [--profile]``.
+Run: ``python benchmarks/planner_scale.py [--ref REV] [--missions N] [--maps 15,40] [--variant LABEL=JSON]
+[--json FILE] [--profile]``.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ from planning.problem import PlanningProblem, preset
 args = json.loads(sys.argv[1])
 problem = PlanningProblem(replace(preset("benchmark"), grid=Grid(args["cells"], args["cells"], 2.5),
                                   budget_s=args["budget_s"]))
-inner = make_planner(args["planner"], problem)
+inner = make_planner(args["planner"], problem, args.get("settings") or None)
 cpu = []
 
 class Timed:
@@ -102,11 +106,12 @@ print(json.dumps({"p50_ms": float(np.percentile(wall, 50)), "p90_ms": float(np.p
 """
 
 
-def measure(tree: Path, cells: int, planner: str, missions: int, profile: bool) -> dict[str, float]:
+def measure(tree: Path, cells: int, planner: str, missions: int, profile: bool,
+            settings: dict[str, object] | None = None) -> dict[str, float]:
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
            "MKL_NUM_THREADS": "1"}
     payload = json.dumps({"cells": cells, "budget_s": MAPS[cells], "planner": planner, "missions": missions,
-                          "profile": profile})
+                          "profile": profile, **({"settings": settings} if settings else {})})
     done = subprocess.run([sys.executable, "-c", CHILD, payload], env=env, cwd=tree, capture_output=True, text=True,
                           check=False)
     if done.returncode != 0:
@@ -129,6 +134,8 @@ def main() -> None:
     parser.add_argument("--ref", help="git revision to measure as 'before', side by side")
     parser.add_argument("--missions", type=int, default=2, help="missions per map and planner (default 2)")
     parser.add_argument("--maps", default="15,40", help="cells a side, comma-separated: 15 and/or 40")
+    parser.add_argument("--variant", action="append", default=[], metavar="LABEL=JSON",
+                        help="also the learned planner with these settings, in this tree (repeatable)")
     parser.add_argument("--json", help="also write the rows as JSON to this file")
     parser.add_argument("--profile", action="store_true",
                         help="also print each run's tracemalloc peak of one plan() and a cProfile of 8 plan() calls")
@@ -138,6 +145,16 @@ def main() -> None:
     if bad or args.missions < 1:
         raise SystemExit(f"planner_scale: --maps takes {', '.join(map(str, MAPS))} (got {args.maps}); "
                          f"--missions must be ≥ 1 (got {args.missions})")
+    variants: list[tuple[str, dict[str, object]]] = []
+    for text in args.variant:
+        label, sep, raw = text.partition("=")
+        try:
+            settings = json.loads(raw) if sep and label else None
+        except json.JSONDecodeError:
+            settings = None
+        if not isinstance(settings, dict):
+            raise SystemExit(f"planner_scale: --variant {text!r}: expected LABEL={{JSON settings}}")
+        variants.append((label, settings))
     with tempfile.TemporaryDirectory(prefix="planner-scale-") as tmp:
         trees = [("this", REPO)]
         if args.ref:
@@ -155,6 +172,11 @@ def main() -> None:
                         rows.append({"code": labels[label], "map": f"{cells}×{cells}/{MAPS[cells]:g}s",
                                      "planner": planner, **{k: round(v, 1) for k, v in r.items()}})
                         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+                for label, settings in variants:
+                    r = measure(REPO, cells, "alphazero", args.missions, args.profile, settings)
+                    rows.append({"code": labels["this"], "map": f"{cells}×{cells}/{MAPS[cells]:g}s",
+                                 "planner": label, **{k: round(v, 1) for k, v in r.items()}})
+                    print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
         finally:
             if args.ref:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(ref_tree)], check=False)
