@@ -12,9 +12,15 @@ Printed per cell: each planner's final ROI trace and ROI RMSE at 67 % and 100 % 
 the paired differences ``alphazero − other`` (mean ± standard error, wins out of repetitions: lower is better),
 as ``benchmarks/paired_differences.py`` computes them. ``--json FILE`` writes all of it.
 
+``--slow cmaes,mcts`` flies those planners in a separate run of ``--slow-repetitions`` (the first repetitions of
+the same seed: repetition ``r``'s field, noise and start depend only on ``(seed, r)``), for the sizes where they
+take hours; their rows say how many repetitions they have and their paired differences use those.
+``--alphazero JSON`` adds settings of the learned planner (e.g. ``{"greedy_prior": 0.3}``); the shipped row keeps
+the shipped settings.
+
 Run: ``python benchmarks/evaluation_grid.py --out DIR [--sizes 15,25,40] [--sources random,jacksboro_dem]
-[--rasters DIR] [--planners random,lawnmower,greedy] [--model FILE] [--shipped] [--repetitions 10] [--seed 1]
-[--workers 2]``.
+[--rasters DIR] [--planners random,lawnmower,greedy] [--slow cmaes,mcts --slow-repetitions 3] [--model FILE]
+[--alphazero JSON] [--shipped] [--repetitions 10] [--seed 1] [--workers 2]``.
 """
 
 from __future__ import annotations  # noqa: I001  (value_at before _common, which drops this folder)
@@ -41,16 +47,18 @@ METRICS = ("roi_trace", "roi_rmse")
 
 
 def _evaluate(out: Path, size: int, source: str, rasters: Path | None, planners: str, model: str,
-              repetitions: int, seed: int, workers: int) -> Path:
+              repetitions: int, seed: int, workers: int, alphazero: dict[str, Any] | None = None) -> Path:
     """Run one ``companion evaluate`` into ``out`` unless it is there already; returns its ``runs.csv``."""
     runs = out / "runs.csv"
     if runs.is_file():
         return runs
     out.mkdir(parents=True, exist_ok=True)
     config = out / "eval.yaml"
-    config.write_text(json.dumps({"problem": {"grid": {"rows": size, "cols": size, "resolution_m": 2.5},
-                                              "budget_s": BUDGETS[size]},
-                                  "planners": {"alphazero": {"model": model}}}) + "\n", encoding="utf-8")
+    settings: dict[str, Any] = {"problem": {"grid": {"rows": size, "cols": size, "resolution_m": 2.5},
+                                            "budget_s": BUDGETS[size]}}
+    if "alphazero" in planners.split(","):
+        settings["planners"] = {"alphazero": {"model": model, **(alphazero or {})}}
+    config.write_text(json.dumps(settings) + "\n", encoding="utf-8")
     cmd = [sys.executable, "-m", "companion.cli", "evaluate", "--preset", "benchmark", "--planners", planners,
            "--repetitions", str(repetitions), "--seed", str(seed), "--out", str(out), "--config", str(config),
            "--no-progress", "--workers", str(workers)]
@@ -76,28 +84,31 @@ def _missions(runs: Path, rename: dict[str, str]) -> dict[tuple[str, int], list[
 
 
 def _cell(missions: dict[tuple[str, int], list[dict[str, float]]], budget_s: float) -> dict[str, Any]:
+    """Each planner's read-outs over its own repetitions, and ``alphazero − other`` over the repetitions both
+    flew (a slow planner may have flown fewer: ``--slow``)."""
     planners = sorted({p for p, _ in missions})
-    reps = sorted({r for _, r in missions})
+    reps_of = {p: sorted(r for q, r in missions if q == p) for p in planners}
     table: dict[str, Any] = {}
     for p in planners:
-        table[p] = {}
+        table[p] = {"n": len(reps_of[p])}
         for metric in METRICS:
             for key, frac in READOUTS.items():
-                values = [value_at(missions[(p, r)], frac * budget_s, metric) for r in reps]
+                values = [value_at(missions[(p, r)], frac * budget_s, metric) for r in reps_of[p]]
                 table[p][f"{metric}_{key}"] = {"mean": statistics.fmean(values),
                                                "std": statistics.stdev(values) if len(values) > 1 else 0.0}
     diffs: dict[str, Any] = {}
     if "alphazero" in planners:
         for other in (p for p in planners if p != "alphazero"):
+            both = sorted(set(reps_of["alphazero"]) & set(reps_of[other]))
             diffs[other] = {}
             for metric in METRICS:
                 for key, frac in READOUTS.items():
                     d = [value_at(missions[("alphazero", r)], frac * budget_s, metric)
-                         - value_at(missions[(other, r)], frac * budget_s, metric) for r in reps]
+                         - value_at(missions[(other, r)], frac * budget_s, metric) for r in both]
                     se = statistics.stdev(d) / math.sqrt(len(d)) if len(d) > 1 else 0.0
                     diffs[other][f"{metric}_{key}"] = {"mean": statistics.fmean(d), "se": se,
                                                        "wins": sum(x < 0 for x in d), "n": len(d)}
-    return {"planners": table, "alphazero_minus": diffs, "repetitions": len(reps)}
+    return {"planners": table, "alphazero_minus": diffs, "repetitions": max(len(r) for r in reps_of.values())}
 
 
 def _print(name: str, cell: dict[str, Any]) -> None:
@@ -108,10 +119,11 @@ def _print(name: str, cell: dict[str, Any]) -> None:
     best = {c: min(cell["planners"], key=lambda p, c=c: cell["planners"][p][c]["mean"]) for c in cols}
     for p, row in cell["planners"].items():
         cells = []
+        label = p if row.get("n", cell["repetitions"]) == cell["repetitions"] else f"{p} ({row['n']} reps)"
         for c in cols:
             text = f"{row[c]['mean']:.4g} ± {row[c]['std']:.2g}"
             cells.append(f"**{text}**" if best[c] == p else text)
-        print(f"| {p} | " + " | ".join(cells) + " |")
+        print(f"| {label} | " + " | ".join(cells) + " |")
     if cell["alphazero_minus"]:
         print("\n| alphazero − | " + " | ".join(c.replace("roi_", "ROI ").replace("_", " ") + " %" for c in cols)
               + " |")
@@ -131,11 +143,21 @@ def main() -> None:
     parser.add_argument("--model", default="", help="the learned planner's model file (default: the shipped one)")
     parser.add_argument("--shipped", action="store_true", help="also fly the shipped model, as 'shipped'")
     parser.add_argument("--repetitions", type=int, default=10)
+    parser.add_argument("--slow", default="", help="planners flown in a separate run with --slow-repetitions "
+                                                     "(the first repetitions of the same seed), e.g. cmaes,mcts")
+    parser.add_argument("--slow-repetitions", type=int, default=3)
+    parser.add_argument("--alphazero", default="{}", help="JSON settings of the learned planner besides the model")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     model = str(Path(args.model).resolve()) if args.model else ""
+    try:
+        alphazero = json.loads(args.alphazero)
+    except json.JSONDecodeError:
+        alphazero = None
+    if not isinstance(alphazero, dict):
+        raise SystemExit(f"--alphazero: expected a JSON object of planner settings, got {args.alphazero!r}")
     result: dict[str, Any] = {"command": " ".join(sys.argv), "cells": {}}
     for size in (int(s) for s in args.sizes.split(",")):
         if size not in BUDGETS:
@@ -146,7 +168,10 @@ def main() -> None:
             base = args.out / f"{size}_{source}"
             missions = _missions(_evaluate(base / "main", size, source, args.rasters,
                                            f"{args.planners},alphazero", model, args.repetitions, args.seed,
-                                           args.workers), {})
+                                           args.workers, alphazero), {})
+            if args.slow:
+                missions.update(_missions(_evaluate(base / "slow", size, source, args.rasters, args.slow, model,
+                                                    args.slow_repetitions, args.seed, args.workers), {}))
             if args.shipped:
                 missions.update(_missions(_evaluate(base / "shipped", size, source, args.rasters, "alphazero", "",
                                                     args.repetitions, args.seed, args.workers),
@@ -156,6 +181,12 @@ def main() -> None:
                 summary = json.load(f)
             cell["prior"] = summary["settings"]["prior"]
             cell["replan_ms_p50"] = {p: s.get("replan_ms_p50") for p, s in summary["planners"].items()}
+            for part, rename in (("slow", {}), ("shipped", {"alphazero": "shipped"})):
+                if (base / part / "summary.json").is_file() and (args.slow if part == "slow" else args.shipped):
+                    with open(base / part / "summary.json", encoding="utf-8") as f:
+                        planners = json.load(f)["planners"]
+                    cell["replan_ms_p50"].update({rename.get(p, p): s.get("replan_ms_p50")
+                                                  for p, s in planners.items()})
             result["cells"][name] = cell
             _print(name, cell)
             prior = cell["prior"]
