@@ -2,9 +2,11 @@
 # The second stage of the `mix` recipe (issue 13), warm-started from iteration 5 of the first stage
 # (docs/alphazero/mix-run, itself warm-started from the shipped model). Same mission distribution; what changes
 # is what proved itself in site retraining (docs/logs.md, issue 16): the Gumbel root in self-play (improved-policy
-# targets instead of 16-simulation visit counts, which mostly echo the prior), a quarter of the episodes greedy
-# demonstrations (they pull the network towards the many-cheap-images regime of small calibrated priors, which
-# its own search explores slowly), and no policy target at roots with an empty planning ROI.
+# targets instead of 16-simulation visit counts, which mostly echo the prior), one episode in eight a greedy
+# demonstration (they pull the network towards the many-cheap-images regime of small calibrated priors, which
+# its own search explores slowly; a first attempt with a quarter of them, stopped after 6 iterations, had learnt
+# greedy's local traps on random fields too: docs/alphazero.md), and no policy target at roots with an empty
+# planning ROI.
 init_model: docs/alphazero/mix-run/checkpoints/iter_0005.pt
 episodes: 64
 root: gumbel
@@ -13,7 +15,7 @@ network:
   window: 15
   value_scale: 120.0
 episode:
-  teacher_share: 0.25
+  teacher_share: 0.125
   empty_roi: policy
   mix:
     cells: [10, 40]

@@ -110,7 +110,8 @@ class SearchConfig:
     """``c_scale`` of ``σ(q̂)``."""
     greedy_prior: float = setting(0.0, ge=0.0, le=1.0)
     """``λ``: the root prior becomes ``(1 − λ) p + λ g``, ``g`` one-hot on the action of highest one-step
-    reward (the greedy planner's choice), so the search always weighs that action against the network's."""
+    reward (the greedy planner's choice), so the search always weighs that action against the network's; not
+    applied while every reward is 0 (empty planning ROI)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -361,9 +362,10 @@ class TreeSearch:
             raise ValueError("alphazero: the root has no valid action to search")
         if root.value is None:
             self._evaluate([root])
-            if cfg.greedy_prior > 0:
+            slot = self._greedy_slot(root) if cfg.greedy_prior > 0 else None
+            if slot is not None:
                 g = np.zeros(len(root.actions))
-                g[self._greedy_slot(root)] = 1.0
+                g[slot] = 1.0
                 root.prior = (1.0 - cfg.greedy_prior) * root.prior + cfg.greedy_prior * g
         if cfg.root == "gumbel":
             return self._run_gumbel(root, rng)
@@ -381,10 +383,14 @@ class TreeSearch:
         return SearchResult(root.actions, visits, target / target.sum(), root.q_values(), root.prior.copy(),
                             float(root.value), best_slot(root))  # type: ignore[arg-type]
 
-    def _greedy_slot(self, node: Node) -> int:
-        """The slot of the greedy planner's choice at ``node``: the highest one-step reward ``ΔTr / (c + c₀)``."""
+    def _greedy_slot(self, node: Node) -> int | None:
+        """The slot of the greedy planner's choice at ``node``: the highest one-step reward ``ΔTr / (c + c₀)``;
+        ``None`` when every reward is 0 (an empty planning ROI: greedy's choice would be arbitrary)."""
+        if not self._roi.any():
+            return None
         gains = np.array([node.cov.gain(self.problem.action_model(int(a)), self._roi) for a in node.actions])
-        return int(np.argmax(self.problem.reward(gains, node.costs_s)))
+        rewards = self.problem.reward(gains, node.costs_s)
+        return int(np.argmax(rewards)) if float(rewards.max()) > 0 else None
 
     def _gumbel_scores(self, root: Node, noise: FloatArray, logits: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``(g + ℓ + σ(q̂), σ(q̂))`` at the root (:mod:`planning.alphazero.gumbel`)."""

@@ -130,7 +130,10 @@ class EpisodeConfig:
     """``greedy``: the episode is a demonstration: each step plays the greedy planner's choice (the valid
     action of highest one-step reward, :meth:`PlanningProblem.action_rewards`) instead of a search's, and that
     choice is the policy target; the value targets are that trajectory's returns. Cheap (no search), and it
-    moves a network towards a regime (prior, noise) its own few-simulation search explores slowly."""
+    moves a network towards a regime (prior, noise) its own few-simulation search explores slowly. At a root
+    whose planning ROI is empty every reward is 0 and greedy's choice is arbitrary (its first valid action), so
+    there the step is played as in any other episode (``empty_roi`` applies): imitating that choice taught a
+    network to fly to the map's corner whenever the calibrated prior's ROI starts empty."""
     teacher_share: float = setting(0.0, ge=0.0, le=1.0)
     """Share ``s`` of an iteration's episodes played as ``teacher: greedy`` demonstrations: episode ``k`` is one
     when ``⌊(k + 1) s⌋ > ⌊k s⌋``, so they spread evenly over the episode indices (:func:`demonstration`)."""
@@ -219,10 +222,11 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         policy = np.zeros(outputs, dtype=np.float32)
         valid = np.zeros(outputs, dtype=bool)
         valid[root.logit_index] = True
-        if config.teacher == "greedy":
+        empty = not problem.roi(state.belief).any()
+        if config.teacher == "greedy" and not empty:
             slot = int(np.argmax(problem.action_rewards(state, root.actions)))
             policy[root.logit_index[slot]] = 1.0
-        elif config.empty_roi == "policy" and not problem.roi(state.belief).any():
+        elif config.empty_roi == "policy" and empty:
             search.run(root, rng)  # evaluates the root: its prior is the network's policy
             slot = int(rng.choice(len(root.actions), p=root.prior / root.prior.sum()))
         else:

@@ -316,6 +316,25 @@ def test_a_demonstration_plays_greedy_and_targets_its_choice(tiny_model_file: Pa
     assert (self_play.policy > 0).sum() > len(self_play.policy)  # a search's target spreads over actions
 
 
+def test_a_demonstration_does_not_imitate_greedy_where_the_planning_roi_is_empty(tiny_model_file: Path) -> None:
+    from dataclasses import replace
+
+    from planning.alphazero.selfplay import EpisodeConfig, play_episode
+    from planning.problem import PlanningProblem, preset
+
+    # μ + β P_ii stays below the threshold everywhere: every reward is 0, greedy's choice would be action 0.
+    problem = PlanningProblem(replace(preset("ablation"), roi_threshold=50.0))
+    search = training_search(problem, tiny_model_file, simulations=2)
+    truth = gaussian_random_field_flat(problem)
+    for empty_roi, loss in (("policy", 0.0), ("search", 1.0)):
+        config = EpisodeConfig(max_steps=3, prior_perturbation=0.0, random_start=False, teacher="greedy",
+                               empty_roi=empty_roi)
+        episode = play_episode(problem, search, config, np.random.default_rng(0), truth)
+        assert len(episode.actions) == 3 and not np.any(episode.actions == 0)
+        np.testing.assert_allclose(episode.policy.sum(axis=1), loss)  # no target, or the search's
+        assert np.all(episode.policy[:, 0] == 0)  # never greedy's arbitrary first action
+
+
 def gaussian_random_field_flat(problem) -> np.ndarray:  # type: ignore[no-untyped-def]
     from mapping import gaussian_random_field
 
