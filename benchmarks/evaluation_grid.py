@@ -133,6 +133,16 @@ def _print(name: str, cell: dict[str, Any]) -> None:
                                                 f"{row[c]['n']})" for c in cols) + " |")
 
 
+def _per_size(text: str) -> dict[int, int]:
+    """``N`` → ``{0: N}`` (every size); ``15:10,25:3`` → ``{15: 10, 25: 3}``."""
+    try:
+        if ":" not in text:
+            return {0: int(text)}
+        return {int(k): int(v) for k, v in (part.split(":") for part in text.split(","))}
+    except ValueError:
+        raise SystemExit(f"--slow-repetitions: expected N or SIZE:N,... (e.g. 15:10,25:3,40:1), got {text!r}") from None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
@@ -145,13 +155,15 @@ def main() -> None:
     parser.add_argument("--repetitions", type=int, default=10)
     parser.add_argument("--slow", default="", help="planners flown in a separate run with --slow-repetitions "
                                                      "(the first repetitions of the same seed), e.g. cmaes,mcts")
-    parser.add_argument("--slow-repetitions", type=int, default=3)
+    parser.add_argument("--slow-repetitions", default="3",
+                        help="repetitions of the --slow planners: N, or per size as 15:10,25:3,40:1")
     parser.add_argument("--alphazero", default="{}", help="JSON settings of the learned planner besides the model")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     model = str(Path(args.model).resolve()) if args.model else ""
+    slow_reps = _per_size(args.slow_repetitions)
     try:
         alphazero = json.loads(args.alphazero)
     except json.JSONDecodeError:
@@ -171,7 +183,8 @@ def main() -> None:
                                            args.workers, alphazero), {})
             if args.slow:
                 missions.update(_missions(_evaluate(base / "slow", size, source, args.rasters, args.slow, model,
-                                                    args.slow_repetitions, args.seed, args.workers), {}))
+                                                    slow_reps.get(size, slow_reps.get(0, 3)), args.seed,
+                                                    args.workers), {}))
             if args.shipped:
                 missions.update(_missions(_evaluate(base / "shipped", size, source, args.rasters, "alphazero", "",
                                                     args.repetitions, args.seed, args.workers),
