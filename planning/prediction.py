@@ -19,6 +19,9 @@ allocated. The ROI trace reduction of a step is ``Σ_{i ∈ ROI} Σ_r W_ri²`` a
 
 from __future__ import annotations
 
+from collections import defaultdict
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -74,6 +77,31 @@ class PredictedCovariance:
         if mask is not None:
             w = w[:, mask]
         return float(np.einsum("ij,ij->", w, w))
+
+    def gains(self, models: Sequence[MeasurementModel], mask: NDArray[np.bool_] | None = None) -> FloatArray:
+        """``[len(models)]`` :meth:`gain` of each model, computed together: the models are grouped by footprint
+        shape ``(m, k)`` and each group is one batch of matrix products, Cholesky factorisations and solves
+        (per image, the work is tiny and the per-call overhead of :meth:`gain` dominates). Equal to
+        :meth:`gain` up to rounding."""
+        out = np.zeros(len(models))
+        groups: dict[tuple[int, int], list[int]] = defaultdict(list)
+        for i, model in enumerate(models):
+            if model.n_measurements:
+                groups[model.h.shape].append(i)
+        f = self.factor
+        for index in groups.values():
+            cells = np.stack([models[i].cells for i in index])                   # [A, k]
+            h = np.stack([models[i].h for i in index])                           # [A, m, k]
+            noise = np.array([models[i].noise_variance for i in index])          # [A]
+            ut = h @ self.base[cells]                                            # [A, m, N] = (P₀[:, c] hᵀ)ᵀ
+            if f.shape[0]:
+                ut -= (h @ f[:, cells].transpose(1, 2, 0)) @ f                   # − (F[:, c] hᵀ)ᵀ F
+            s = np.take_along_axis(ut, cells[:, None, :], axis=2) @ h.transpose(0, 2, 1)  # [A, m, m] = h U[c]
+            s += noise[:, None, None] * np.eye(s.shape[1])
+            um = ut if mask is None else ut[:, :, mask]
+            # Σ_{i ∈ mask} Σ_r W_ri² with W = L⁻¹ Uᵀ is tr(S⁻¹ Uᵀ_mask U_mask): only m × m systems are solved.
+            out[index] = np.trace(np.linalg.solve(s, um @ um.transpose(0, 2, 1)), axis1=1, axis2=2)
+        return out
 
     def after(self, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> tuple[
         PredictedCovariance, float

@@ -388,7 +388,7 @@ class TreeSearch:
         ``None`` when every reward is 0 (an empty planning ROI: greedy's choice would be arbitrary)."""
         if not self._roi.any():
             return None
-        gains = np.array([node.cov.gain(self.problem.action_model(int(a)), self._roi) for a in node.actions])
+        gains = node.cov.gains([self.problem.action_model(int(a)) for a in node.actions], self._roi)
         rewards = self.problem.reward(gains, node.costs_s)
         return int(np.argmax(rewards)) if float(rewards.max()) > 0 else None
 

@@ -39,3 +39,19 @@ def test_base_covariance_is_never_written() -> None:
     for a in range(0, 200, 37):
         p, _ = p.after(problem.action_model(a))
     np.testing.assert_array_equal(cov, before)
+
+
+def test_batched_gains_equal_one_at_a_time_on_every_footprint_shape() -> None:
+    problem = PlanningProblem.from_preset("benchmark")
+    rng = np.random.default_rng(4)
+    predicted = PredictedCovariance(problem.prior_belief().cov)
+    models = [problem.action_model(a) for a in range(problem.lattice.size)]  # edges and corners clip footprints
+    assert len({m.h.shape for m in models}) > 2
+    roi = rng.random(225) > 0.5
+    for _ in range(3):  # the prior, then with predicted images (the F term)
+        for mask in (None, roi):
+            one = np.array([predicted.gain(m, mask) for m in models])
+            np.testing.assert_allclose(predicted.gains(models, mask), one, rtol=1e-9, atol=1e-12)
+        predicted, _ = predicted.after(models[int(rng.integers(len(models)))], roi)
+    assert predicted.n_predicted > 0
+    assert predicted.gains([], roi).shape == (0,)
