@@ -10,7 +10,8 @@ a cell already there is read, not flown again, so an interrupted grid continues 
 
 Printed per cell: each planner's final ROI trace and ROI RMSE at 67 % and 100 % of the budget (mean ± std), then
 the paired differences ``alphazero − other`` (mean ± standard error, wins out of repetitions: lower is better),
-as ``benchmarks/paired_differences.py`` computes them. ``--json FILE`` writes all of it.
+as ``benchmarks/paired_differences.py`` computes them; at the end, per cell and read-out, whether each learned row
+is lower than every baseline (✓), else the lowest baseline (✗). ``--json FILE`` writes all of it.
 
 ``--slow cmaes,mcts`` flies those planners in a separate run of ``--slow-repetitions`` (the first repetitions of
 the same seed: repetition ``r``'s field, noise and start depend only on ``(seed, r)``), for the sizes where they
@@ -205,8 +206,31 @@ def main() -> None:
             prior = cell["prior"]
             print(f"\nprior: σ² {prior.get('variance'):.3g}, ℓ {prior.get('lengthscale_m'):.3g} m; replan p50 ms: "
                   + ", ".join(f"{p} {v:.3g}" for p, v in cell["replan_ms_p50"].items() if v is not None), flush=True)
+    _print_lowest(result["cells"])
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+
+
+def _print_lowest(cells: dict[str, Any]) -> None:
+    """Per cell and read-out: is each learned planner (``alphazero``, ``shipped``) the lowest against the
+    baselines (the other learned row left out), and who is."""
+    cols = [f"{m}_{k}" for m in METRICS for k in READOUTS]
+    learned = ("alphazero", "shipped")
+    print("\n### Lowest of the learned planner and the baselines, per read-out\n")
+    print("| cell | " + " | ".join(c.replace("roi_", "ROI ").replace("_", " ") + " %" for c in cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    for name, cell in cells.items():
+        table = cell["planners"]
+        baselines = [p for p in table if p not in learned]
+        parts = []
+        for c in cols:
+            marks = []
+            for who in (p for p in learned if p in table):
+                if all(table[who][c]["mean"] < table[b][c]["mean"] for b in baselines):
+                    marks.append(f"{who} ✓")
+            best = min(baselines, key=lambda b, c=c: table[b][c]["mean"])
+            parts.append(", ".join(marks) if marks else f"{best} ✗")
+        print(f"| {name} | " + " | ".join(parts) + " |")
 
 
 if __name__ == "__main__":
