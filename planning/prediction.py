@@ -80,9 +80,9 @@ class PredictedCovariance:
 
     def gains(self, models: Sequence[MeasurementModel], mask: NDArray[np.bool_] | None = None) -> FloatArray:
         """``[len(models)]`` :meth:`gain` of each model, computed together: the models are grouped by footprint
-        shape ``(m, k)`` and each group is one batch of matrix products, Cholesky factorisations and solves
-        (per image, the work is tiny and the per-call overhead of :meth:`gain` dominates). Equal to
-        :meth:`gain` up to rounding."""
+        shape ``(m, k)`` and each group is one batch of matrix products and ``m × m`` solves (per image the work
+        is tiny and the per-call overhead of :meth:`gain` dominates at 15 × 15). Equal to :meth:`gain` up to
+        rounding."""
         out = np.zeros(len(models))
         groups: dict[tuple[int, int], list[int]] = defaultdict(list)
         for i, model in enumerate(models):

@@ -132,8 +132,8 @@ class EpisodeConfig:
     choice is the policy target; the value targets are that trajectory's returns. Cheap (no search), and it
     moves a network towards a regime (prior, noise) its own few-simulation search explores slowly. At a root
     whose planning ROI is empty every reward is 0 and greedy's choice is arbitrary (its first valid action), so
-    there the step is played as in any other episode (``empty_roi`` applies): imitating that choice taught a
-    network to fly to the map's corner whenever the calibrated prior's ROI starts empty."""
+    there the step is played as in any other episode (``empty_roi`` applies) instead of teaching the network an
+    arbitrary move."""
     teacher_share: float = setting(0.0, ge=0.0, le=1.0)
     """Share ``s`` of an iteration's episodes played as ``teacher: greedy`` demonstrations: episode ``k`` is one
     when ``⌊(k + 1) s⌋ > ⌊k s⌋``, so they spread evenly over the episode indices (:func:`demonstration`)."""
