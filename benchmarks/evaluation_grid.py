@@ -120,7 +120,8 @@ def _print(name: str, cell: dict[str, Any]) -> None:
     best = {c: min(cell["planners"], key=lambda p, c=c: cell["planners"][p][c]["mean"]) for c in cols}
     for p, row in cell["planners"].items():
         cells = []
-        label = p if row.get("n", cell["repetitions"]) == cell["repetitions"] else f"{p} ({row['n']} reps)"
+        n, total = row.get("n", cell["repetitions"]), cell["repetitions"]
+        label = p if n == total else f"{p} ({n} of {total} reps)"
         for c in cols:
             text = f"{row[c]['mean']:.4g} ± {row[c]['std']:.2g}"
             cells.append(f"**{text}**" if best[c] == p else text)
