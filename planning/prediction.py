@@ -89,7 +89,10 @@ class PredictedCovariance:
             if model.n_measurements:
                 groups[model.h.shape].append(i)
         f = self.factor
-        for index in groups.values():
+        # At most 16 images per batch: a batch gathers 16 × k rows of P₀ (10 MB at 40 × 40 cells and k = 49),
+        # where all of a 40 × 40 map's candidates at once would add ≈ 70 MB to the process's peak.
+        batches = [index[i:i + 16] for index in groups.values() for i in range(0, len(index), 16)]
+        for index in batches:
             cells = np.stack([models[i].cells for i in index])                   # [A, k]
             h = np.stack([models[i].h for i in index])                           # [A, m, k]
             noise = np.array([models[i].noise_variance for i in index])          # [A]
