@@ -33,3 +33,18 @@ def median_ms(fn: Callable[[], object], min_time_s: float = 0.4, min_repeats: in
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times) * 1e3
+
+
+def variant_arg(text: str) -> tuple[str, dict[str, object]]:
+    """``argparse`` type of a ``--variant LABEL=JSON`` option: ``(label, settings)``."""
+    import argparse
+    import json
+
+    label, sep, settings = text.partition("=")
+    try:
+        value = json.loads(settings) if sep else None
+    except json.JSONDecodeError:
+        value = None
+    if not label or not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"--variant takes LABEL=JSON-object, got {text!r}")
+    return label, value

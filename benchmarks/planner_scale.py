@@ -34,7 +34,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-import _common  # noqa: F401  (first: pins BLAS threads, un-shadows the packages)
+import _common  # first: pins BLAS threads, un-shadows the packages
 
 REPO = Path(__file__).resolve().parents[1]
 MAPS = {15: 150.0, 40: 600.0}
@@ -134,7 +134,7 @@ def main() -> None:
     parser.add_argument("--ref", help="git revision to measure as 'before', side by side")
     parser.add_argument("--missions", type=int, default=2, help="missions per map and planner (default 2)")
     parser.add_argument("--maps", default="15,40", help="cells a side, comma-separated: 15 and/or 40")
-    parser.add_argument("--variant", action="append", default=[], metavar="LABEL=JSON",
+    parser.add_argument("--variant", action="append", default=[], metavar="LABEL=JSON", type=_common.variant_arg,
                         help="also the learned planner with these settings, in this tree (repeatable)")
     parser.add_argument("--json", help="also write the rows as JSON to this file")
     parser.add_argument("--profile", action="store_true",
@@ -145,16 +145,7 @@ def main() -> None:
     if bad or args.missions < 1:
         raise SystemExit(f"planner_scale: --maps takes {', '.join(map(str, MAPS))} (got {args.maps}); "
                          f"--missions must be ≥ 1 (got {args.missions})")
-    variants: list[tuple[str, dict[str, object]]] = []
-    for text in args.variant:
-        label, sep, raw = text.partition("=")
-        try:
-            settings = json.loads(raw) if sep and label else None
-        except json.JSONDecodeError:
-            settings = None
-        if not isinstance(settings, dict):
-            raise SystemExit(f"planner_scale: --variant {text!r}: expected LABEL={{JSON settings}}")
-        variants.append((label, settings))
+    variants: list[tuple[str, dict[str, object]]] = args.variant
     with tempfile.TemporaryDirectory(prefix="planner-scale-") as tmp:
         trees = [("this", REPO)]
         if args.ref:

@@ -27,7 +27,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import _common  # noqa: F401  (first: pins BLAS threads, un-shadows the packages)
+import _common  # first: pins BLAS threads, un-shadows the packages
 import numpy as np
 
 from mapping import Grid
@@ -38,22 +38,11 @@ from planning.problem import PlanningProblem, preset
 DEFAULT_VARIANTS = {"puct": {}, "gumbel": {"root": "gumbel"}}
 
 
-def _variant(text: str) -> tuple[str, dict[str, object]]:
-    label, sep, settings = text.partition("=")
-    try:
-        value = json.loads(settings) if sep else None
-    except json.JSONDecodeError:
-        value = None
-    if not label or not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"--variant takes LABEL=JSON-object, got {text!r}")
-    return label, value
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repetitions", type=int, default=10, help="paired repetitions (default 10)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the repetitions (default 1)")
-    parser.add_argument("--variant", type=_variant, action="append", default=[],
+    parser.add_argument("--variant", type=_common.variant_arg, action="append", default=[],
                         help="LABEL=JSON alphazero settings (repeatable); the first variant is the reference")
     parser.add_argument("--only", action="store_true", help="only the --variant ones, not puct and gumbel")
     parser.add_argument("--cells", type=int, help="a square map of this many 2.5 m cells a side (default: 15)")

@@ -31,7 +31,6 @@ ROI uncertainty (``Tr_ROI`` at 100 % of the budget) world by world.
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar, Literal
@@ -51,7 +50,7 @@ from mapping import (
 )
 from mapping.grid import FloatArray
 from planning.alphazero.model import Model
-from planning.alphazero.selfplay import EpisodeTask, generate_episodes, task_payload, weights_payload
+from planning.alphazero.selfplay import EpisodeTask, generate_episodes, in_share, task_payload, weights_payload
 from planning.alphazero.train import Samples, TrainConfig, fit, search_config, window_at
 from planning.backends import Executor
 from planning.config import check_fields, setting
@@ -233,8 +232,7 @@ def episode_truths(worlds: FloatArray, config: FinetuneConfig, iteration: int) -
 def teacher_flags(config: FinetuneConfig) -> list[bool]:
     """Which of an iteration's episodes are greedy demonstrations: ``⌊(k + 1) s⌋ > ⌊k s⌋`` for share ``s``, so
     they spread evenly over the episode indices (log worlds first, then the others)."""
-    s = config.teacher_share
-    return [math.floor((k + 1) * s + 1e-9) > math.floor(k * s + 1e-9) for k in range(config.episodes)]
+    return [in_share(config.teacher_share, k) for k in range(config.episodes)]
 
 
 def episode_groups(config: FinetuneConfig, chunk: int) -> list[tuple[bool, list[int]]]:

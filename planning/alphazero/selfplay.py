@@ -172,10 +172,14 @@ class Episode:
     """``Tr`` over the ground-truth ROI at the end of the episode."""
 
 
+def in_share(share: float, index: int) -> bool:
+    """Whether item ``index`` is one of a share ``s`` spread evenly over the indices: ``⌊(k + 1) s⌋ > ⌊k s⌋``."""
+    return math.floor((index + 1) * share + 1e-9) > math.floor(index * share + 1e-9)
+
+
 def demonstration(config: EpisodeConfig, index: int) -> bool:
     """Whether episode ``index`` of an iteration is a greedy demonstration (``teacher`` or ``teacher_share``)."""
-    s = config.teacher_share
-    return config.teacher == "greedy" or math.floor((index + 1) * s + 1e-9) > math.floor(index * s + 1e-9)
+    return config.teacher == "greedy" or in_share(config.teacher_share, index)
 
 
 def perturbed_prior(params: GPParams, q: float, rng: np.random.Generator) -> GPParams:
@@ -222,7 +226,8 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         policy = np.zeros(outputs, dtype=np.float32)
         valid = np.zeros(outputs, dtype=bool)
         valid[root.logit_index] = True
-        empty = not problem.roi(state.belief).any()
+        roi = problem.roi(state.belief)
+        empty = not roi.any()
         if config.teacher == "greedy" and not empty:
             slot = int(np.argmax(problem.action_rewards(state, root.actions)))
             policy[root.logit_index[slot]] = 1.0
@@ -243,7 +248,6 @@ def play_episode(problem: PlanningProblem, search: TreeSearch, config: EpisodeCo
         policies.append(policy)
         actions.append(a)
         model = problem.action_model(a)
-        roi = problem.roi(state.belief)
         gain = problem.gain(state.belief.cov, model, roi)
         cost = float(root.costs_s[slot])
         rewards.append(step_reward(problem, search.reward, gain, cost))
