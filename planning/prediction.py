@@ -79,31 +79,44 @@ class PredictedCovariance:
         return float(np.einsum("ij,ij->", w, w))
 
     def gains(self, models: Sequence[MeasurementModel], mask: NDArray[np.bool_] | None = None) -> FloatArray:
-        """``[len(models)]`` :meth:`gain` of each model, computed together: the models are grouped by footprint
-        shape ``(m, k)`` and each group is one batch of matrix products and ``m × m`` solves (per image the work
-        is tiny and the per-call overhead of :meth:`gain` dominates at 15 × 15). Equal to :meth:`gain` up to
-        rounding."""
+        """``[len(models)]`` :meth:`gain` of each model, computed together. Equal to :meth:`gain` up to rounding.
+
+        With ``U = P[:, c] hᵀ`` and ``S = h P[c, c] hᵀ + σ² I`` an image's gain over the mask ``I`` is
+        ``tr(S⁻¹ U_Iᵀ U_I)``, and ``U_Iᵀ U_I = h G[c, c] hᵀ`` with ``G = P[C, I] P[I, C]`` over the union ``C`` of
+        the images' cells. Candidates near the vehicle share most of their cells, so ``C`` is small (≈ 200 cells
+        for the lattice within an 11 m radius, whatever the map size) and the whole batch costs one
+        ``|C| × |I| × |C|`` product plus ``m × m`` systems; no ``[images, m, N]`` block of ``P`` is gathered (what
+        made this cost one greedy step at 40 × 40 cells). The systems are solved in batches by footprint shape
+        ``(m, k)``."""
         out = np.zeros(len(models))
         groups: dict[tuple[int, int], list[int]] = defaultdict(list)
         for i, model in enumerate(models):
             if model.n_measurements:
                 groups[model.h.shape].append(i)
+        if not groups:
+            return out
+        union = np.unique(np.concatenate([models[i].cells for index in groups.values() for i in index]))
+        local = np.full(self.base.shape[0], -1, dtype=np.intp)
+        local[union] = np.arange(len(union))
         f = self.factor
-        # At most 16 images per batch: a batch gathers 16 × k rows of P₀ (10 MB at 40 × 40 cells and k = 49),
-        # where all of a 40 × 40 map's candidates at once would add ≈ 70 MB to the process's peak.
-        batches = [index[i:i + 16] for index in groups.values() for i in range(0, len(index), 16)]
-        for index in batches:
-            cells = np.stack([models[i].cells for i in index])                   # [A, k]
+        cols = np.arange(self.base.shape[0]) if mask is None else np.flatnonzero(mask)
+        p_ci = self.base[np.ix_(union, cols)]                                    # P[C, I]
+        p_cc = self.base[np.ix_(union, union)]                                   # P[C, C]
+        if f.shape[0]:
+            fc = f[:, union]
+            p_ci = p_ci - fc.T @ f[:, cols]
+            p_cc = p_cc - fc.T @ fc
+        g = p_ci @ p_ci.T                                                        # G = P[C, I] P[I, C]
+        for index in groups.values():
+            cells = local[np.stack([models[i].cells for i in index])]            # [A, k] positions in C
             h = np.stack([models[i].h for i in index])                           # [A, m, k]
             noise = np.array([models[i].noise_variance for i in index])          # [A]
-            ut = h @ self.base[cells]                                            # [A, m, N] = (P₀[:, c] hᵀ)ᵀ
-            if f.shape[0]:
-                ut -= (h @ f[:, cells].transpose(1, 2, 0)) @ f                   # − (F[:, c] hᵀ)ᵀ F
-            s = np.take_along_axis(ut, cells[:, None, :], axis=2) @ h.transpose(0, 2, 1)  # [A, m, m] = h U[c]
+            ht = h.transpose(0, 2, 1)
+            pairs = cells[:, :, None] * len(union) + cells[:, None, :]           # [A, k, k] flat (c_i, c_j) in C × C
+            s = h @ p_cc.take(pairs) @ ht                                        # [A, m, m] = h P[c, c] hᵀ
             s += noise[:, None, None] * np.eye(s.shape[1])
-            um = ut if mask is None else ut[:, :, mask]
-            # Σ_{i ∈ mask} Σ_r W_ri² with W = L⁻¹ Uᵀ is tr(S⁻¹ Uᵀ_mask U_mask): only m × m systems are solved.
-            out[index] = np.trace(np.linalg.solve(s, um @ um.transpose(0, 2, 1)), axis1=1, axis2=2)
+            num = h @ g.take(pairs) @ ht                                         # [A, m, m] = U_Iᵀ U_I
+            out[index] = np.trace(np.linalg.solve(s, num), axis1=1, axis2=2)
         return out
 
     def after(self, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> tuple[
