@@ -105,8 +105,11 @@ class AlphaZeroPlanner:
         """Actions the Gumbel root considers (``root: gumbel``)."""
         gumbel_c_scale: float = setting(0.1, gt=0.0)
         """``c_scale`` of the Gumbel root's ``σ(q̂)`` (``root: gumbel``)."""
-        greedy_prior: float = setting(0.0, ge=0.0, le=1.0)
-        """Share ``λ`` of the root prior put on the greedy planner's choice (:class:`SearchConfig`)."""
+        greedy_prior: float = setting(0.25, ge=0.0, le=1.0)
+        """Share ``λ`` of the root prior put on the greedy planner's choice (:class:`SearchConfig`). 0.25 by
+        default: on the evaluation grid of docs/evaluation.md it ends every cell with a lower ROI uncertainty than
+        0 (the network's prior alone), without following greedy into its local traps as 0.5 did; 0 for the
+        network alone."""
         window: int = setting(0, ge=0)
         """Cells a side of the map window the network sees around each node (``spatial`` models; see
         :class:`~planning.alphazero.features.FeatureEncoder`). 0: the map size the model was trained on

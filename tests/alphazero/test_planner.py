@@ -44,8 +44,8 @@ def test_a_greedy_share_of_the_root_prior_weighs_greedy_choice_against_the_netwo
 
     state = benchmark.initial_state()
     greedy_first = greedy_path(benchmark, state, 1, benchmark.config.radius_m)[0]
-    plain = make_planner("alphazero", benchmark, {})
-    assert plain.plan(state, np.random.default_rng(0)).next_m != tuple(greedy_first)  # the shipped model differs
+    plain = make_planner("alphazero", benchmark, {"greedy_prior": 0.0})
+    assert plain.plan(state, np.random.default_rng(0)).next_m != tuple(greedy_first)  # the network alone differs
     follows = make_planner("alphazero", benchmark, {"greedy_prior": 1.0})
     np.testing.assert_allclose(follows.plan(state, np.random.default_rng(0)).next_m, greedy_first)
     half = make_planner("alphazero", benchmark, {"greedy_prior": 0.5})
