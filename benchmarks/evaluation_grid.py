@@ -17,11 +17,11 @@ is lower than every baseline (✓), else the lowest baseline (✗). ``--json FIL
 the same seed: repetition ``r``'s field, noise and start depend only on ``(seed, r)``), for the sizes where they
 take hours; their rows say how many repetitions they have and their paired differences use those.
 ``--alphazero JSON`` adds settings of the learned planner (e.g. ``{"greedy_prior": 0.3}``); the shipped row keeps
-the shipped settings.
+the shipped settings, or takes ``--shipped-alphazero JSON`` (e.g. ``{"greedy_prior": 0}``: the network alone).
 
 Run: ``python benchmarks/evaluation_grid.py --out DIR [--sizes 15,25,40] [--sources random,jacksboro_dem]
 [--rasters DIR] [--planners random,lawnmower,greedy] [--slow cmaes,mcts --slow-repetitions 3] [--model FILE]
-[--alphazero JSON] [--shipped] [--repetitions 10] [--seed 1] [--workers 2]``.
+[--alphazero JSON] [--shipped [--shipped-alphazero JSON]] [--repetitions 10] [--seed 1] [--workers 2]``.
 """
 
 from __future__ import annotations  # noqa: I001  (value_at before _common, which drops this folder)
@@ -160,18 +160,15 @@ def main() -> None:
     parser.add_argument("--slow-repetitions", default="3",
                         help="repetitions of the --slow planners: N, or per size as 15:10,25:3,40:1")
     parser.add_argument("--alphazero", default="{}", help="JSON settings of the learned planner besides the model")
+    parser.add_argument("--shipped-alphazero", default="{}", help="JSON settings of the shipped row (--shipped)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     model = str(Path(args.model).resolve()) if args.model else ""
     slow_reps = _per_size(args.slow_repetitions)
-    try:
-        alphazero = json.loads(args.alphazero)
-    except json.JSONDecodeError:
-        alphazero = None
-    if not isinstance(alphazero, dict):
-        raise SystemExit(f"--alphazero: expected a JSON object of planner settings, got {args.alphazero!r}")
+    alphazero = _settings("--alphazero", args.alphazero)
+    shipped = _settings("--shipped-alphazero", args.shipped_alphazero)
     result: dict[str, Any] = {"command": " ".join(sys.argv), "cells": {}}
     for size in (int(s) for s in args.sizes.split(",")):
         if size not in BUDGETS:
@@ -189,7 +186,7 @@ def main() -> None:
                                                     args.workers), {}))
             if args.shipped:
                 missions.update(_missions(_evaluate(base / "shipped", size, source, args.rasters, "alphazero", "",
-                                                    args.repetitions, args.seed, args.workers),
+                                                    args.repetitions, args.seed, args.workers, shipped),
                                           {"alphazero": "shipped"}))
             cell = _cell(missions, BUDGETS[size])
             with open(base / "main" / "summary.json", encoding="utf-8") as f:
@@ -210,6 +207,16 @@ def main() -> None:
     _print_lowest(result["cells"])
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+
+
+def _settings(option: str, text: str) -> dict[str, Any]:
+    try:
+        settings = json.loads(text)
+    except json.JSONDecodeError:
+        settings = None
+    if not isinstance(settings, dict):
+        raise SystemExit(f"{option}: expected a JSON object of planner settings, got {text!r}")
+    return settings
 
 
 def _print_lowest(cells: dict[str, Any]) -> None:
