@@ -4,7 +4,9 @@
 cost). This reads one or more of them and prints, per file and planner, the images at each altitude (all
 repetitions together, the start position excluded), the share taken at full resolution (at or below the camera's
 ``coarse_altitude_m``, 10 m by default; above it an image averages 2 × 2 blocks of cells) and the mean cost (s)
-of the flight to each image. Continuous altitudes (CMA-ES) are counted in those two bins only. Run: ``python benchmarks/image_altitudes.py DIR/runs.csv [...]``.
+of the flight to each image. Continuous altitudes (CMA-ES) are counted in those two bins only.
+
+Run: ``python benchmarks/image_altitudes.py DIR/runs.csv [...]``.
 """
 
 from __future__ import annotations

@@ -67,10 +67,10 @@ def main() -> None:
                         this, _ = this.after(model, roi)
                         if ref is not None:
                             ref, _ = ref.after(model, roi)
-                versions["this"] = lambda p=this: p.gains(models, roi)
-                versions["one"] = lambda p=this: np.array([p.gain(m, roi) for m in models])
+                versions["this"] = lambda p=this, ms=models, r=roi: p.gains(ms, r)
+                versions["one"] = lambda p=this, ms=models, r=roi: np.array([p.gain(m, r) for m in ms])
                 if ref is not None:
-                    versions["ref"] = lambda p=ref: p.gains(models, roi)
+                    versions["ref"] = lambda p=ref, ms=models, r=roi: p.gains(ms, r)
                 expected = versions["one"]()
                 for name, fn in versions.items():
                     np.testing.assert_allclose(fn(), expected, rtol=1e-9, err_msg=name)
