@@ -48,7 +48,7 @@ def gflops() -> float:
 def network_rows(problem: PlanningProblem, arch: Architecture, name: str, batch: int, peak: float,
                  net: torch.nn.Module | None = None) -> list[dict[str, object]]:
     model_net = net if net is not None else new_model(problem, arch, seed=0).net
-    encoder = FeatureEncoder(problem, arch.encoding)
+    encoder = FeatureEncoder(problem, arch.encoding, prior=arch.prior_planes)
     x1 = encoder.encode_state(problem.initial_state())[None]
     macs = count_macs(model_net, torch.from_numpy(x1))
     rows = []

@@ -40,6 +40,15 @@ planes                content
 1                     remaining budget ``b / 600 s`` (seconds, not the mission's fraction)
 ====================  ==============================================================================
 
+``prior`` (:attr:`Architecture.prior_planes`) appends ``L + 1`` constant planes, after the summary planes if any:
+
+====================  ==============================================================================
+planes                content
+====================  ==============================================================================
+L                     noise share of a single-cell image at each level, ``σ_n²(h_l) / (σ_n²(h_l) + σ²)``
+1                     length scale, ``log₂(ℓ / cell) / 4``
+====================  ==============================================================================
+
 The reach-weighted plane is beyond the paper's inputs: it is the product of two planes the network already has, given
 because a small CNN approximates products poorly and this one is what the value needs most, "how much
 uncertainty is how far from me" (without it the trained planner hopped in place once its surroundings were
@@ -95,11 +104,12 @@ class Snapshot:
     """Remaining budget, s."""
 
 
-def in_channels(encoding: Encoding, levels: int, summary: bool = False) -> int:
+def in_channels(encoding: Encoding, levels: int, summary: bool = False, prior: bool = False) -> int:
     """Number of input planes of an encoding for ``levels`` altitude levels (``summary``: with the coarse
-    whole-map planes)."""
+    whole-map planes; ``prior``: with the ``L + 1`` prior planes)."""
     if encoding == "spatial":
-        return 7 + 2 * levels + 4 * HISTORY_DEPTH + (SUMMARY_PLANES if summary else 0)
+        return (7 + 2 * levels + 4 * HISTORY_DEPTH + (SUMMARY_PLANES if summary else 0)
+                + (levels + 1 if prior else 0))
     return 5 + levels + 5 * HISTORY_DEPTH
 
 
@@ -108,7 +118,7 @@ def budget_channel(encoding: Encoding, levels: int, summary: bool = False) -> in
     current budget ``b / B``, or with ``summary`` planes ``b / 600 s`` (so that one network's values scale
     with the seconds left whatever the mission's budget)."""
     if summary:
-        return in_channels(encoding, levels, summary) - 1
+        return in_channels(encoding, levels, summary) - 1  # the prior planes, if any, come after it
     return 5 + 2 * levels if encoding == "spatial" else 1
 
 
@@ -156,7 +166,17 @@ def encoder_for(problem: PlanningProblem, architecture: Architecture, window: in
     """The encoder a network of ``architecture`` is trained and run with on ``problem``: its own window
     (``architecture.window``; ``window`` > 0 overrides it), or the whole map."""
     side = window or architecture.window
-    return FeatureEncoder(problem, architecture.encoding, (side, side) if side else None, architecture.summary)
+    return FeatureEncoder(problem, architecture.encoding, (side, side) if side else None, architecture.summary,
+                          architecture.prior_planes)
+
+
+def prior_planes(problem: PlanningProblem) -> FloatArray:
+    """``[L + 1]``: the noise share ``σ_n²(h_l) / (σ_n²(h_l) + σ²)`` of a single-cell image at each lattice
+    level, then ``log₂(ℓ / cell) / 4`` (the constant ``prior`` planes: module docstring)."""
+    c = problem.config
+    noise = np.array([c.camera.noise_variance(h) for h in c.altitudes_m])
+    share = noise / (noise + c.gp.variance)
+    return np.append(share, math.log2(c.gp.lengthscale_m / c.grid.resolution_m) / 4.0)
 
 
 class FeatureEncoder:
@@ -168,12 +188,17 @@ class FeatureEncoder:
     """
 
     def __init__(self, problem: PlanningProblem, encoding: Encoding, window: tuple[int, int] | None = None,
-                 summary: bool = False) -> None:
+                 summary: bool = False, prior: bool = False) -> None:
         self.problem = problem
         self.encoding: Encoding = encoding
         self.levels = len(problem.config.altitudes_m)
         self.summary = summary
-        self.channels = in_channels(encoding, self.levels, summary)
+        self.prior = prior
+        self.channels = in_channels(encoding, self.levels, summary, prior)
+        if prior and encoding != "spatial":
+            raise ValueError(f"features: prior planes need the 'spatial' encoding, not {encoding!r}")
+        self.prior_values = prior_planes(problem)
+        """``[L + 1]`` the values of the constant prior planes (module docstring)."""
         grid = problem.grid
         n = grid.n_cells
         if window is not None and encoding != "spatial":
@@ -318,7 +343,9 @@ class FeatureEncoder:
         if on_map is not None:
             flat[3:reach + 1] *= on_map
         if self.summary:
-            self._summary(roi, now, flat[reach + 1:], on_map)
+            self._summary(roi, now, flat[reach + 1:reach + 1 + SUMMARY_PLANES], on_map)
+        if self.prior:
+            flat[self.channels - L - 1:] = self.prior_values[:, None]
 
     def _summary(self, roi: BoolArray, now: Snapshot, flat: NDArray[np.float32], on_map: BoolArray | None) -> None:
         """The five ``summary`` planes (module docstring) into ``flat [5, h · w]``."""

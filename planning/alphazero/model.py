@@ -50,9 +50,9 @@ class Model:
 def network_config(problem: PlanningProblem, architecture: Architecture) -> NetworkConfig:
     """``architecture`` bound to ``problem``'s input planes and actions."""
     levels = len(problem.config.altitudes_m)
-    return NetworkConfig(architecture, in_channels(architecture.encoding, levels, architecture.summary), levels,
-                         problem.lattice.size,
-                         budget_channel(architecture.encoding, levels, architecture.summary))
+    a = architecture
+    return NetworkConfig(a, in_channels(a.encoding, levels, a.summary, a.prior_planes), levels,
+                         problem.lattice.size, budget_channel(a.encoding, levels, a.summary))
 
 
 def new_model(problem: PlanningProblem, architecture: Architecture, seed: int) -> Model:

@@ -62,15 +62,16 @@ def _encoder(problem: PlanningProblem, model: Model | ModelInfo, window: int) ->
     arch = model.config.architecture
     if arch.window:  # trained on a fixed window (``summary`` models: any map size)
         try:
-            return FeatureEncoder(problem, encoding, (window or arch.window,) * 2, arch.summary)
+            return FeatureEncoder(problem, encoding, (window or arch.window,) * 2, arch.summary, arch.prior_planes)
         except ValueError as exc:
             raise ConfigError("planner.alphazero.window", f"is {window or arch.window} cells: "
                                                           f"{str(exc).split('; ', 1)[-1]}") from None
     if window == 0:  # the map the model was trained on, at least what one move can reach
         side = 2 * reach_cells(problem) + 1
-        return FeatureEncoder(problem, encoding, (max(model.geometry.rows, side), max(model.geometry.cols, side)))
+        return FeatureEncoder(problem, encoding, (max(model.geometry.rows, side), max(model.geometry.cols, side)),
+                              prior=arch.prior_planes)
     try:
-        return FeatureEncoder(problem, encoding, (window, window))
+        return FeatureEncoder(problem, encoding, (window, window), prior=arch.prior_planes)
     except ValueError as exc:
         raise ConfigError("planner.alphazero.window", f"is {window} cells: {str(exc).split('; ', 1)[1]}") from None
 

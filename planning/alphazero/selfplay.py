@@ -50,6 +50,7 @@ class MissionMix:
     ``lengthscale_fraction`` times the map's mean side (the calibrated ℓ of random fields grows with the map),
     μ₀ uniform in ``mean``; the ground truth's spectral exponent uniform in ``field_alpha``; the start on the
     map's edge with probability ``edge_start`` (a lattice point over a border cell), else any lattice point.
+    ``cells: [n, n]`` draws one map size only, which a whole-map network (no ``summary`` planes) can train on.
     """
 
     cells: tuple[int, int] = setting((10, 40), ge=1, min_len=2)

@@ -58,12 +58,20 @@ class Architecture:
     cells are on the map, the whole map's ROI variance pooled onto the window's grid, the window's footprint
     on that coarse grid, the coarse grid's scale, and the remaining budget in seconds. With them one network
     sees a fixed ``window`` around the vehicle on any map size and still knows where the uncertainty is."""
+    prior_planes: bool = False
+    """``spatial`` only: ``L + 1`` constant planes at the end that say what the prior is against the camera
+    (:mod:`planning.alphazero.features`): the noise share ``σ_n²(h_l) / (σ_n²(h_l) + σ²)`` of a single-cell
+    image at each level, and ``log₂(ℓ / cell) / 4``. Without them the network sees the variance only as
+    ``P_ii / σ²``, the same planes for a prior far above the camera's noise (each image nearly exact) and one
+    below it (a cell known only after several images), where different missions are best."""
     window: int = setting(0, ge=0)
     """Cells a side of the map window the network is trained and run on (``summary`` models: required, and a
     map smaller than the window is padded into it); 0: the whole map (trained on one map size)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.prior_planes and self.encoding != "spatial":
+            raise ConfigError("network.prior_planes", f"needs the 'spatial' encoding, got {self.encoding!r}")
         if self.summary and (self.encoding != "spatial" or self.window == 0):
             raise ConfigError("network.summary", f"needs the 'spatial' encoding and a window > 0, got "
                                                  f"encoding {self.encoding!r}, window {self.window}")
@@ -126,7 +134,7 @@ def check_fits(config: NetworkConfig, geometry: ModelGeometry, problem: Planning
                             f"{list(g.altitudes_m)} m; this problem has {levels}: "
                             f"{list(problem.config.altitudes_m)} m")
     encoding = arch.encoding
-    planes = in_channels(encoding, levels, arch.summary)
+    planes = in_channels(encoding, levels, arch.summary, arch.prior_planes)
     if cfg.in_channels != planes:
         raise ModelMismatch(f"alphazero: {source} expects {cfg.in_channels} input planes, but the "
                             f"'{encoding}' encoding gives {planes}")

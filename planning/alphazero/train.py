@@ -101,9 +101,11 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_fields(self)
-        if self.episode.mix is not None and not self.network.summary:
-            raise ConfigError("episode.mix", "draws maps of many sizes; it needs a network with 'summary: true' "
-                                             "and a 'window' (e.g. 15)")
+        mix = self.episode.mix
+        if mix is not None and not self.network.summary and mix.cells[0] != mix.cells[1]:
+            raise ConfigError("episode.mix", f"draws maps of {mix.cells[0]}-{mix.cells[1]} cells a side; that "
+                                             "needs a network with 'summary: true' and a 'window' (e.g. 15), or "
+                                             "one map size (cells: [n, n])")
 
 
 def c1_at(config: TrainConfig, iteration: int) -> float:
