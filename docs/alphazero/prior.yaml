@@ -7,11 +7,11 @@
 # each level and the length scale in cells (docs/alphazero.md, "The prior planes"); warm-started from the
 # shipped model with their weights at zero, so iteration 0 plays as it does. One map size keeps the whole-map
 # network (no summary planes), which the grid found as good as any at 25 x 25 and 40 x 40; 15 x 15 episodes
-# are 5-10x cheaper than the mix's. Gumbel root (improved-policy targets); no greedy demonstrations (they
-# taught greedy's traps: docs/alphazero.md, "A second stage of the mix").
+# are 5-10x cheaper than the mix's. The PUCT root of the shipped run, no greedy demonstrations: a first run
+# of this recipe with the Gumbel root (improved-policy targets), stopped after 5 iterations, fell into greedy's
+# traps on 15 x 15 random fields from iteration 0 on, as mix2 had (docs/alphazero.md, "The prior planes").
 init_model: planning/alphazero/models/default.pt
 episodes: 144
-root: gumbel
 network:
   prior_planes: true
 episode:
