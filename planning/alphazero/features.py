@@ -197,8 +197,8 @@ class FeatureEncoder:
         self.channels = in_channels(encoding, self.levels, summary, prior)
         if prior and encoding != "spatial":
             raise ValueError(f"features: prior planes need the 'spatial' encoding, not {encoding!r}")
-        self.prior_values = prior_planes(problem)
-        """``[L + 1]`` the values of the constant prior planes (module docstring)."""
+        self.prior_values = prior_planes(problem) if prior else np.zeros(0)
+        """``[L + 1]`` the values of the constant prior planes (module docstring); empty without them."""
         grid = problem.grid
         n = grid.n_cells
         if window is not None and encoding != "spatial":

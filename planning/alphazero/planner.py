@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from planning.alphazero.features import FeatureEncoder, reach_cells
+from planning.alphazero.features import FeatureEncoder, encoder_for, reach_cells
 from planning.alphazero.inference import Engine, Evaluator, make_evaluator, resolve_engine
 from planning.alphazero.onnxmodel import ModelInfo, read_sidecar, sidecar_path
 from planning.alphazero.search import RootRule, SearchConfig, TreeSearch, principal_variation
@@ -62,7 +62,7 @@ def _encoder(problem: PlanningProblem, model: Model | ModelInfo, window: int) ->
     arch = model.config.architecture
     if arch.window:  # trained on a fixed window (``summary`` models: any map size)
         try:
-            return FeatureEncoder(problem, encoding, (window or arch.window,) * 2, arch.summary, arch.prior_planes)
+            return encoder_for(problem, arch, window)
         except ValueError as exc:
             raise ConfigError("planner.alphazero.window", f"is {window or arch.window} cells: "
                                                           f"{str(exc).split('; ', 1)[-1]}") from None
