@@ -16,8 +16,9 @@ is lower than every baseline (✓), else the lowest baseline (✗). ``--json FIL
 ``--slow cmaes,mcts`` flies those planners in a separate run of ``--slow-repetitions`` (the first repetitions of
 the same seed: repetition ``r``'s field, noise and start depend only on ``(seed, r)``), for the sizes where they
 take hours; their rows say how many repetitions they have and their paired differences use those.
-``--alphazero JSON`` adds settings of the learned planner (e.g. ``{"greedy_prior": 0.3}``); the shipped row keeps
-the shipped settings, or takes ``--shipped-alphazero JSON`` (e.g. ``{"greedy_prior": 0}``: the network alone).
+``--alphazero JSON`` adds settings of the learned planner (e.g. ``{"greedy_prior": 0.3, "greedy_prior_rule":
+"fixed"}``); the shipped row keeps the shipped settings, or takes ``--shipped-alphazero JSON`` (e.g.
+``{"greedy_prior": 0, "greedy_prior_rule": "fixed"}``: the network alone).
 
 Run: ``python benchmarks/evaluation_grid.py --out DIR [--sizes 15,25,40] [--sources random,jacksboro_dem]
 [--rasters DIR] [--planners random,lawnmower,greedy] [--slow cmaes,mcts --slow-repetitions 3] [--model FILE]

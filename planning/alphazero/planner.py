@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -45,6 +45,25 @@ def _cached_graph(path: str, mtime_ns: int, graph_mtime_ns: int) -> tuple[ModelI
     """The exported graph beside the model file, when it matches it (:mod:`planning.alphazero.onnxmodel`)."""
     del mtime_ns, graph_mtime_ns  # cache key only
     return read_sidecar(path)
+
+
+GreedyPriorRule = Literal["fixed", "noise_share"]
+
+
+def noise_share(problem: PlanningProblem) -> float:
+    """``σ_n²(h₁) / (σ_n²(h₁) + σ²)``: the share of noise in a single-cell image at the lattice's lowest
+    altitude ``h₁`` under the problem's prior variance ``σ²`` (0.02 on the paper's prior, 0.2 on the calibrated
+    random fields, 0.5–0.7 on the grid's short-length-scale DEMs)."""
+    c = problem.config
+    noise = c.camera.noise_variance(min(c.altitudes_m))
+    return float(noise / (noise + c.gp.variance))
+
+
+def greedy_share(problem: PlanningProblem, config: AlphaZeroPlanner.Config) -> float:
+    """The root prior's greedy share ``λ`` the planner flies with (``Config.greedy_prior_rule``)."""
+    if config.greedy_prior_rule == "fixed":
+        return config.greedy_prior
+    return max(config.greedy_prior, noise_share(problem))
 
 
 def _mtime_ns(path: Path) -> int:
@@ -107,10 +126,19 @@ class AlphaZeroPlanner:
         gumbel_c_scale: float = setting(0.1, gt=0.0)
         """``c_scale`` of the Gumbel root's ``σ(q̂)`` (``root: gumbel``)."""
         greedy_prior: float = setting(0.25, ge=0.0, le=1.0)
-        """Share ``λ`` of the root prior put on the greedy planner's choice (:class:`SearchConfig`). 0.25 by
-        default: on the evaluation grid of docs/evaluation.md it ends every cell with a lower ROI uncertainty than
-        0 (the network's prior alone), without following greedy into its local traps as 0.5 did; 0 for the
+        """Share ``λ`` of the root prior put on the greedy planner's choice (:class:`SearchConfig`); with
+        ``greedy_prior_rule: noise_share`` (the default) the least share. 0.25 by default: on the evaluation grid
+        of docs/evaluation.md it ends every cell with a lower ROI uncertainty than 0 (the network's prior alone),
+        without following greedy into its local traps as 0.5 did; 0 (with ``greedy_prior_rule: fixed``) for the
         network alone."""
+        greedy_prior_rule: GreedyPriorRule = "noise_share"
+        """How ``λ`` is set: ``fixed`` = ``greedy_prior``; ``noise_share`` = ``max(greedy_prior, s)`` with ``s``
+        the noise share of an image at the lowest altitude under the problem's prior, ``σ_n²(h₁) / (σ_n²(h₁) +
+        σ²)`` (:func:`greedy_share`). The shipped model was trained on the paper's prior (``s`` ≈ 0.02); where
+        the camera's noise is comparable to the prior's variance (short-length-scale terrain, ``s`` ≈ 0.5–0.7)
+        its prior keeps low, full-resolution images where higher ones remove more variance per second, and
+        greedy's exact one-step scores deserve the larger share (docs/alphazero.md, "The greedy share of the
+        root prior")."""
         window: int = setting(0, ge=0)
         """Cells a side of the map window the network sees around each node (``spatial`` models; see
         :class:`~planning.alphazero.features.FeatureEncoder`). 0: the map size the model was trained on
@@ -140,7 +168,8 @@ class AlphaZeroPlanner:
         self.search = TreeSearch(problem, encoder, evaluator, SearchConfig(
             simulations=config.simulations, batch_size=config.batch_size, c1=config.c1, c2=config.c2,
             max_depth=config.max_depth, training=False, root=config.root, gumbel_considered=config.gumbel_considered,
-            gumbel_c_scale=config.gumbel_c_scale, greedy_prior=config.greedy_prior), model.config.architecture.reward)
+            gumbel_c_scale=config.gumbel_c_scale, greedy_prior=greedy_share(problem, config)),
+            model.config.architecture.reward)
 
     def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:
         root = self.search.root(state)

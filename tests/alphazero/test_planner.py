@@ -44,7 +44,7 @@ def test_a_greedy_share_of_the_root_prior_weighs_greedy_choice_against_the_netwo
 
     state = benchmark.initial_state()
     greedy_first = greedy_path(benchmark, state, 1, benchmark.config.radius_m)[0]
-    plain = make_planner("alphazero", benchmark, {"greedy_prior": 0.0})
+    plain = make_planner("alphazero", benchmark, {"greedy_prior": 0.0, "greedy_prior_rule": "fixed"})
     assert plain.plan(state, np.random.default_rng(0)).next_m != tuple(greedy_first)  # the network alone differs
     follows = make_planner("alphazero", benchmark, {"greedy_prior": 1.0})
     np.testing.assert_allclose(follows.plan(state, np.random.default_rng(0)).next_m, greedy_first)
@@ -55,6 +55,26 @@ def test_a_greedy_share_of_the_root_prior_weighs_greedy_choice_against_the_netwo
     assert root.prior[slot] >= 0.5 and root.child_n[slot] >= 1  # searched, whatever the network thinks of it
     with pytest.raises(ConfigError, match="greedy_prior"):
         make_planner("alphazero", benchmark, {"greedy_prior": 1.5})
+
+
+def test_the_greedy_share_grows_with_the_noise_share_of_an_image(benchmark: PlanningProblem) -> None:
+    from planning.alphazero.planner import noise_share
+
+    noise = benchmark.config.camera.noise_variance(min(benchmark.config.altitudes_m))
+    assert noise_share(benchmark) == pytest.approx(noise / (noise + 1.82))  # the paper's prior: ≈ 0.02
+    rough = benchmark.variant(replace(benchmark.config, gp=replace(benchmark.config.gp, variance=noise / 2)))
+    assert noise_share(rough) == pytest.approx(2 / 3)
+
+    def share(problem: PlanningProblem, settings: dict[str, object]) -> float:
+        return make_planner("alphazero", problem, settings).search.config.greedy_prior  # type: ignore[attr-defined]
+
+    assert share(benchmark, {}) == 0.25                       # the floor where images are nearly exact
+    assert share(rough, {}) == pytest.approx(2 / 3)           # the noise share where the camera's noise dominates
+    assert share(rough, {"greedy_prior": 0.8}) == 0.8
+    assert share(rough, {"greedy_prior_rule": "fixed"}) == 0.25
+    assert share(rough, {"greedy_prior": 0.0, "greedy_prior_rule": "fixed"}) == 0.0  # the network alone
+    with pytest.raises(ConfigError, match="greedy_prior_rule.*'fixed', 'noise_share'"):
+        make_planner("alphazero", benchmark, {"greedy_prior_rule": "noise"})
 
 
 def test_plan_follows_the_most_visited_chain(ablation: PlanningProblem, tiny_model_file: Path) -> None:

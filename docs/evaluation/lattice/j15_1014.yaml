@@ -10,4 +10,5 @@ problem:
 planners:
   alphazero:
     greedy_prior: 0.25
+    greedy_prior_rule: fixed  # the rule of 23 December (docs/alphazero.md)
 
