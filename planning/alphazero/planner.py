@@ -139,6 +139,10 @@ class AlphaZeroPlanner:
         its prior keeps low, full-resolution images where higher ones remove more variance per second, and
         greedy's exact one-step scores deserve the larger share (docs/alphazero.md, "The greedy share of the
         root prior")."""
+        unmeasured_in_roi: bool = True
+        """Where the prior mean is below the ROI threshold, plan for an ROI that keeps unmeasured cells in it
+        until they are measured low (:func:`~planning.alphazero.search.planning_roi`); ``false``: the problem's
+        ROI (eq. 4) as it is."""
         window: int = setting(0, ge=0)
         """Cells a side of the map window the network sees around each node (``spatial`` models; see
         :class:`~planning.alphazero.features.FeatureEncoder`). 0: the map size the model was trained on
@@ -168,7 +172,8 @@ class AlphaZeroPlanner:
         self.search = TreeSearch(problem, encoder, evaluator, SearchConfig(
             simulations=config.simulations, batch_size=config.batch_size, c1=config.c1, c2=config.c2,
             max_depth=config.max_depth, training=False, root=config.root, gumbel_considered=config.gumbel_considered,
-            gumbel_c_scale=config.gumbel_c_scale, greedy_prior=greedy_share(problem, config)),
+            gumbel_c_scale=config.gumbel_c_scale, greedy_prior=greedy_share(problem, config),
+            unmeasured_in_roi=config.unmeasured_in_roi),
             model.config.architecture.reward)
 
     def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:

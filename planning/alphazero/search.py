@@ -57,6 +57,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.grid import FloatArray
+from mapping.kalman import Belief
+from mapping.metrics import roi_mask
 from planning.alphazero import gumbel
 from planning.alphazero.features import FeatureEncoder, Snapshot, state_snapshots
 from planning.alphazero.inference import Evaluator
@@ -112,9 +114,33 @@ class SearchConfig:
     """``λ``: the root prior becomes ``(1 − λ) p + λ g``, ``g`` one-hot on the action of highest one-step
     reward (the greedy planner's choice), so the search always weighs that action against the network's; not
     applied while every reward is 0 (empty planning ROI)."""
+    unmeasured_in_roi: bool = False
+    """Where the prior mean ``μ₀`` is below the ROI threshold ``μ_th``, plan for the ROI of
+    ``β = max(β, 2 (μ_th − μ₀) / σ²)``, which keeps a cell in it until it is measured (:func:`planning_roi`)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+def planning_roi(problem: PlanningProblem, belief: Belief, unmeasured_in_roi: bool) -> BoolArray:
+    """``[N]`` the ROI a search plans for: the problem's (eq. 4), or with ``unmeasured_in_roi`` and a prior mean
+    ``μ₀`` below the threshold ``μ_th``, the confidence-based level set ``μ_i + β P_ii ≥ μ_th`` with
+    ``β = 2 (μ_th − μ₀) / σ²``: a cell at the prior mean stays in it until its variance has halved, i.e. until
+    it is measured (a far image's correlation tail does not remove it, as it would at exactly
+    ``μ₀ + β σ² = μ_th``), and a cell measured high stays in it.
+
+    With ``β = 0`` and ``μ₀ < μ_th`` (a calibrated prior on a field mostly below the threshold, e.g. the
+    Jacksboro DEM, ``μ₀`` 0.34–0.39 against 0.4) no unmeasured cell is in the ROI: at the start of a mission the
+    ROI is empty, every reward is 0, and the network, trained where ``μ₀ = 0.5`` puts every unmeasured cell in
+    it, sees empty ROI planes. Nothing then draws the vehicle to an unvisited part of the map, and the missions
+    that start far from the high ground end with most of it unseen. With this ``β`` an unmeasured cell counts
+    until it is measured, as in training; on a prior whose mean is at or above the threshold (the paper's, the
+    random fields') nothing changes."""
+    c = problem.config
+    beta = c.roi_beta
+    if unmeasured_in_roi and c.gp.mean < c.roi_threshold:
+        beta = max(beta, 2.0 * (c.roi_threshold - c.gp.mean) / c.gp.variance)
+    return roi_mask(belief.mean, belief.variance, c.roi_threshold, beta)
 
 
 class Node:
@@ -270,7 +296,7 @@ class TreeSearch:
     def root(self, state: PlanningState) -> Node:
         """A fresh root for ``state``; fixes the planning ROI from its belief for this search."""
         self._mean = state.belief.mean
-        self._roi = self.problem.roi(state.belief)
+        self._roi = planning_roi(self.problem, state.belief, self.config.unmeasured_in_roi)
         snapshots = state_snapshots(self.problem, state)
         now = snapshots[0]
         return self._node(now.cov, now.position_m, now.budget_s, 0, tuple(snapshots[1:HISTORY_DEPTH + 1]))

@@ -136,3 +136,30 @@ def test_on_a_larger_map_the_network_sees_the_window_it_was_trained_on(tiny_mode
 def test_the_gumbel_root_passes_the_planner_contract(tiny_model_file: Path) -> None:
     check_planner_contract("alphazero", {"model": str(tiny_model_file), "simulations": 6, "root": "gumbel",
                                          "gumbel_considered": 4})
+
+
+def test_below_the_threshold_the_planning_roi_keeps_unmeasured_cells(benchmark: PlanningProblem) -> None:
+    from mapping import update
+    from planning.alphazero.search import planning_roi
+
+    low = benchmark.variant(replace(benchmark.config, gp=replace(benchmark.config.gp, mean=0.34, variance=0.03,
+                                                                   lengthscale_m=5.0)))
+    start = low.initial_state()
+    assert not low.roi(start.belief).any()                       # eq. 4 with β = 0: nothing to plan for
+    assert planning_roi(low, start.belief, True).all()           # every unmeasured cell counts
+    assert not planning_roi(low, start.belief, False).any()
+    model = low.action_model(int(low.lattice.index_of((18.75, 18.75, 8.0))))  # type: ignore[arg-type]
+    belief = start.belief
+    for _ in range(4):                                           # measured well below the threshold
+        belief = update(belief, model, np.full(model.n_measurements, 0.1))
+    roi = planning_roi(low, belief, True)
+    assert not roi[model.cells].any()                           # measured low: out
+    assert roi[[0, 14, 210, 224]].all()                         # the corners, 15+ m away: still in
+    planner = make_planner("alphazero", low)
+    planner.search.root(start)  # type: ignore[attr-defined]
+    assert planner.search._roi.all()  # type: ignore[attr-defined]
+    off = make_planner("alphazero", low, {"unmeasured_in_roi": False})
+    off.search.root(start)  # type: ignore[attr-defined]
+    assert not off.search._roi.any()  # type: ignore[attr-defined]
+    state = benchmark.initial_state()                            # μ₀ 0.5 ≥ 0.4: the problem's ROI as it is
+    np.testing.assert_array_equal(planning_roi(benchmark, state.belief, True), benchmark.roi(state.belief))
