@@ -473,9 +473,10 @@ class PlanningProblem:
         """``[N]`` planning ROI ``μ_i + β P_ii ≥ μ_th`` of a belief (eq. 4)."""
         return self.roi_of(belief.mean, belief.variance)
 
-    def roi_of(self, mean: FloatArray, variance: FloatArray) -> BoolArray:
-        """``[N]`` planning ROI from a mean ``[N]`` and a variance ``[N]`` (e.g. one predicted in a search)."""
-        return roi_mask(mean, variance, self.config.roi_threshold, self.config.roi_beta)
+    def roi_of(self, mean: FloatArray, variance: FloatArray, beta: float | None = None) -> BoolArray:
+        """``[N]`` planning ROI from a mean ``[N]`` and a variance ``[N]`` (e.g. one predicted in a search);
+        ``beta`` instead of the configured ``β`` when given."""
+        return roi_mask(mean, variance, self.config.roi_threshold, self.config.roi_beta if beta is None else beta)
 
     def reward(self, gain: float | FloatArray, cost_s: float | FloatArray) -> FloatArray:
         """``gain / (cost_s + c₀)``; see the module docstring for why ``c₀``."""

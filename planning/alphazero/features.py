@@ -170,13 +170,19 @@ def encoder_for(problem: PlanningProblem, architecture: Architecture, window: in
                           architecture.prior_planes)
 
 
-def prior_planes(problem: PlanningProblem) -> FloatArray:
-    """``[L + 1]``: the noise share ``σ_n²(h_l) / (σ_n²(h_l) + σ²)`` of a single-cell image at each lattice
-    level, then ``log₂(ℓ / cell) / 4`` (the constant ``prior`` planes: module docstring)."""
+def noise_shares(problem: PlanningProblem) -> FloatArray:
+    """``[L]``: the noise share ``σ_n²(h_l) / (σ_n²(h_l) + σ²)`` of a single-cell image at each lattice level
+    under the problem's prior variance ``σ²``."""
     c = problem.config
     noise = np.array([c.camera.noise_variance(h) for h in c.altitudes_m])
-    share = noise / (noise + c.gp.variance)
-    return np.append(share, math.log2(c.gp.lengthscale_m / c.grid.resolution_m) / 4.0)
+    return noise / (noise + c.gp.variance)
+
+
+def prior_planes(problem: PlanningProblem) -> FloatArray:
+    """``[L + 1]``: :func:`noise_shares`, then ``log₂(ℓ / cell) / 4`` (the constant ``prior`` planes: module
+    docstring)."""
+    c = problem.config
+    return np.append(noise_shares(problem), math.log2(c.gp.lengthscale_m / c.grid.resolution_m) / 4.0)
 
 
 class FeatureEncoder:

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from planning.alphazero.features import FeatureEncoder, encoder_for, reach_cells
+from planning.alphazero.features import FeatureEncoder, encoder_for, noise_shares, reach_cells
 from planning.alphazero.inference import Engine, Evaluator, make_evaluator, resolve_engine
 from planning.alphazero.onnxmodel import ModelInfo, read_sidecar, sidecar_path
 from planning.alphazero.search import RootRule, SearchConfig, TreeSearch, principal_variation
@@ -54,9 +54,7 @@ def noise_share(problem: PlanningProblem) -> float:
     """``σ_n²(h₁) / (σ_n²(h₁) + σ²)``: the share of noise in a single-cell image at the lattice's lowest
     altitude ``h₁`` under the problem's prior variance ``σ²`` (0.02 on the paper's prior, 0.2 on the calibrated
     random fields, 0.5–0.7 on the grid's short-length-scale DEMs)."""
-    c = problem.config
-    noise = c.camera.noise_variance(min(c.altitudes_m))
-    return float(noise / (noise + c.gp.variance))
+    return float(noise_shares(problem)[int(np.argmin(problem.config.altitudes_m))])
 
 
 def greedy_share(problem: PlanningProblem, config: AlphaZeroPlanner.Config) -> float:

@@ -58,7 +58,6 @@ from numpy.typing import NDArray
 
 from mapping.grid import FloatArray
 from mapping.kalman import Belief
-from mapping.metrics import roi_mask
 from planning.alphazero import gumbel
 from planning.alphazero.features import FeatureEncoder, Snapshot, state_snapshots
 from planning.alphazero.inference import Evaluator
@@ -140,7 +139,7 @@ def planning_roi(problem: PlanningProblem, belief: Belief, unmeasured_in_roi: bo
     beta = c.roi_beta
     if unmeasured_in_roi and c.gp.mean < c.roi_threshold:
         beta = max(beta, 2.0 * (c.roi_threshold - c.gp.mean) / c.gp.variance)
-    return roi_mask(belief.mean, belief.variance, c.roi_threshold, beta)
+    return problem.roi_of(belief.mean, belief.variance, beta)
 
 
 class Node:
