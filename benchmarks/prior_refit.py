@@ -16,8 +16,8 @@ RMSE with the prior fixed and refitted (mean ± standard error over the repetiti
 ``refit − fixed`` (mean ± standard error, median, and repetitions where the refit is lower), the length scale
 and variance the missions ended with, and the median fit time; the JSON has every repetition's values.
 
-Run: ``.venv/bin/python benchmarks/prior_refit.py [--planners greedy] [--repetitions 10] [--seed 11]
-[--scales 0.5,field,2] [--budget-s 150] [--json OUT]``.
+Run: ``.venv/bin/python benchmarks/prior_refit.py [--planners greedy] [--settings JSON] [--repetitions 10]
+[--seed 11] [--scales 0.5,field,2] [--budget-s 150] [--json OUT]``.
 """
 
 from __future__ import annotations
@@ -68,6 +68,8 @@ def mean_se(values: list[float]) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--planners", default="greedy")
+    parser.add_argument("--settings", default="{}",
+                        help='JSON: planner name → its settings, e.g. \'{"alphazero": {"follow_refit": true}}\'')
     parser.add_argument("--repetitions", type=int, default=10)
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--scales", default="0.5,field,2",
@@ -78,6 +80,7 @@ def main() -> None:
     args = parser.parse_args()
     scales = [s.strip() for s in args.scales.split(",") if s.strip()]
     names = [n.strip() for n in args.planners.split(",") if n.strip()]
+    settings_of = json.loads(args.settings)
     settings = EvaluationSettings(charge_planning_time=False)
     base = dataclasses.replace(preset("benchmark"), budget_s=args.budget_s)
     t0 = time.perf_counter()
@@ -100,8 +103,8 @@ def main() -> None:
             truth = dataclasses.replace(configured, lengthscale_m=float(scale) * configured.lengthscale_m)
             fields = gp_fields(problems["fixed"], truth, args.repetitions, args.seed * 1000 + k)
             label = f"true ℓ = {scale} × configured = {truth.lengthscale_m:.3g} m"
-        runs = {mode: compare(p, [make_planner(n, p, None) for n in names], args.seed, args.repetitions, settings,
-                              lambda: 0.0, fields) for mode, p in problems.items()}
+        runs = {mode: compare(p, [make_planner(n, p, settings_of.get(n)) for n in names], args.seed,
+                              args.repetitions, settings, lambda: 0.0, fields) for mode, p in problems.items()}
         for name in names:
             row: dict[str, Any] = {"scale": scale, "planner": name,
                                    "field_variance": float(np.mean([f.var() for f in fields]))}
@@ -137,7 +140,8 @@ def main() -> None:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump({"configured": dataclasses.asdict(configured), "refit": dataclasses.asdict(refit_config),
                        "seed": args.seed, "repetitions": args.repetitions, "budget_s": args.budget_s,
-                       "draws": args.draws, "rows": rows, "wall_s": round(wall, 1)}, f, indent=2)
+                       "draws": args.draws, "settings": settings_of, "rows": rows, "wall_s": round(wall, 1)},
+                      f, indent=2)
 
 
 if __name__ == "__main__":

@@ -77,6 +77,12 @@ class Fusion:
         self.refit = PriorRefit(svc.problem.grid, gp.fit, prior, images)
 
     @property
+    def prior(self) -> GPParams | None:
+        """The map's prior after the last successful refit (the configured one before the first), ``None``
+        without ``problem.gp.fit``: what the planner plans with, read only while no image is being fused."""
+        return None if self.refit is None else self.refit.prior
+
+    @property
     def busy(self) -> bool:
         """An image is being fused."""
         return self._inflight is not None

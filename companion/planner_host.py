@@ -12,10 +12,13 @@ The worker builds the planner itself (``auto`` is resolved there, see :func:`com
 the service process never imports what only the planner needs (torch for the learned planner).
 
 Protocol on the pipe: the worker sends ``("ready", planner name)`` or ``("error", message)`` once, then answers each
-``(state, rng_seed, flight)`` with ``("plan", (plan, planning_ms))`` or ``("error", message)``. ``planning_ms`` is
-the wall-clock time of ``planner.plan`` inside the worker. ``flight`` is the flight model to cost legs with
-(``None``: the problem's own): when it changes, the worker builds its planner again on the problem with that
-model (a fraction of a millisecond: the measurement models are shared, the learned planner's network is cached).
+``(state, rng_seed, flight, prior)`` with ``("plan", (plan, planning_ms))`` or ``("error", message)``.
+``planning_ms`` is the wall-clock time of ``planner.plan`` inside the worker. ``flight`` is the flight model to
+cost legs with and ``prior`` the map's prior (``None``: the problem's own; ``prior`` is an onboard refit's,
+``problem.gp.fit``). When the flight model changes, the worker builds its planner again on the problem with that
+model (a few milliseconds: the measurement models are shared, the learned planner's network is cached); when the
+prior changes, it hands the planner the new prior (:func:`planning.planner.for_prior`, as the evaluation harness
+does: the learned planner with ``follow_refit`` rebuilds itself on it, the others plan on as they were).
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
-from planning.planner import make_planner
+from mapping import GPParams
+from planning.planner import for_prior, make_planner
 from planning.problem import FlightModel, Plan, PlanningProblem, PlanningState, ProblemConfig
 
 Isolation = Literal["process", "thread"]
@@ -49,8 +53,8 @@ def _serve(conn: multiprocessing.connection.Connection, name: str, problem: Prob
 
             name = resolve_auto(problem, settings)
         base = PlanningProblem(problem)
-        planner = make_planner(name, base, settings)
-        costed_with = problem.flight
+        bare = planner = make_planner(name, base, settings)
+        costed_with, built_for = problem.flight, (problem.flight, None)
     except Exception as exc:  # noqa: BLE001 - reported to the service, which stops with the message
         conn.send(("error", str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"))
         return
@@ -62,12 +66,15 @@ def _serve(conn: multiprocessing.connection.Connection, name: str, problem: Prob
             return
         if request is None:
             return
-        state, seed, flight = request
+        state, seed, flight, prior = request
         try:
             wanted = problem.flight if flight is None else flight
-            if wanted != costed_with:
-                planner = make_planner(name, base.variant(replace(problem, flight=wanted)), settings)
-                costed_with = wanted
+            if (wanted, prior) != built_for:
+                if wanted != costed_with:
+                    bare = make_planner(name, base.variant(replace(problem, flight=wanted)), settings)
+                    costed_with = wanted
+                planner = bare if prior is None else for_prior(bare, prior)
+                built_for = (wanted, prior)
             t0 = time.perf_counter()
             plan = planner.plan(state, np.random.default_rng(seed))
             conn.send(("plan", (plan, (time.perf_counter() - t0) * 1e3)))
@@ -104,7 +111,7 @@ class PlannerHost:
         self.ready = False
         self.busy = False
         self.submitted_s = 0.0
-        self._outbox: queue.Queue[tuple[Any, list[int], FlightModel | None] | None] = queue.Queue()
+        self._outbox: queue.Queue[tuple[Any, list[int], FlightModel | None, GPParams | None] | None] = queue.Queue()
         self._sender: threading.Thread | None = None
         self._send_error: str | None = None
         self._sent: PlanningState | None = None
@@ -134,8 +141,9 @@ class PlannerHost:
         return self.ready
 
     def submit(self, state: PlanningState | Callable[[], PlanningState], seed: Sequence[int],
-               flight: FlightModel | None = None) -> None:
-        """Ask for a plan (with legs costed by ``flight``, else the problem's flight model); returns at once.
+               flight: FlightModel | None = None, prior: GPParams | None = None) -> None:
+        """Ask for a plan (with legs costed by ``flight``, else the problem's flight model, on a map whose prior is
+        ``prior``, else the problem's); returns at once.
         ``state`` may be a function that makes it: it is called, and the
         state pickled and written to the worker, on a sender thread, so the loop never waits for that (at
         3,000 cells a state holds three 72 MB covariances, and a pipe write blocks until the worker reads)."""
@@ -145,18 +153,18 @@ class PlannerHost:
         if self._sender is None:
             self._sender = threading.Thread(target=self._send_loop, name=f"planner-{self.name}-send", daemon=True)
             self._sender.start()
-        self._outbox.put((state, list(seed), flight))
+        self._outbox.put((state, list(seed), flight, prior))
 
     def _send_loop(self) -> None:
         while True:
             item = self._outbox.get()
             if item is None:
                 return
-            make, seed, flight = item
+            make, seed, flight, prior = item
             try:
                 state = make() if callable(make) else make
                 self._sent = state
-                self._conn.send((state, seed, flight))
+                self._conn.send((state, seed, flight, prior))
             except Exception as exc:  # noqa: BLE001 - reported by the next poll, as a worker error would be
                 self._send_error = f"{type(exc).__name__}: {exc}"
 

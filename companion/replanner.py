@@ -87,7 +87,7 @@ class Replanner:
             return PlanningState(self._predicted(belief, ahead), origin, remaining, spent, history)
 
         self._plan_for = len(r.waypoints)
-        svc.planner.submit(make, (svc.config.planner.seed, len(r.waypoints)), svc.flight.planning)
+        svc.planner.submit(make, (svc.config.planner.seed, len(r.waypoints)), svc.flight.planning, svc.fusion.prior)
 
     def _failed(self, why: str) -> None:
         svc, r = self.svc, self.svc.record

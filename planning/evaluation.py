@@ -20,7 +20,9 @@ the same start with the same seeds, and a run is reproducible up to the wall-clo
 
 **Refit** (``problem.gp.fit`` set): after each image the mission's :class:`mapping.PriorRefit` is given it; when
 a refit is due and succeeds, the belief becomes the refitted prior with every image so far fused again (as the
-service does), before the metrics are recorded. The fit's wall-clock is not charged to the budget (the service
+service does), before the metrics are recorded, and the planner plans on from the refitted prior
+(:func:`planning.planner.for_prior`; the learned planner is rebuilt for it, the baselines read only the map). The
+fit's wall-clock is not charged to the budget (the service
 fuses images while the vehicle flies); it is kept in :attr:`Mission.refits`.
 
 **Calibrated prior** (:func:`calibrated_prior`): ML-II of ``σ², ℓ, μ₀`` on ``draws`` fields of the evaluation's
@@ -44,7 +46,7 @@ from mapping import FitResult, MapMetrics, PriorRefit, Refit, evaluate_map, fit_
 from mapping.grid import FloatArray
 from planning.backends import Executor
 from planning.config import check_fields, setting
-from planning.planner import Planner
+from planning.planner import Planner, for_prior
 from planning.problem import PlanningProblem, Position
 
 Clock = Callable[[], float]
@@ -195,6 +197,7 @@ def run_mission(problem: PlanningProblem, planner: Planner, repetition: Repetiti
     budget = problem.config.budget_s
     steps = [Step(0, 0.0, 0.0, 0.0, state.position_m, evaluate_map(state.belief.mean, state.belief.cov, truth))]
     planning: list[float] = []
+    name = planner.name
     end = "limit"
     while len(steps) <= settings.max_measurements:
         t0 = clock()
@@ -219,10 +222,11 @@ def run_mission(problem: PlanningProblem, planner: Planner, repetition: Repetiti
             refits.append(outcome)
             if outcome.error is None:
                 belief = refit.belief()
+                planner = for_prior(planner, outcome.prior)  # it plans on the refitted map's prior
         state = state.advanced(belief, target, cost)
         steps.append(Step(len(steps), min(state.elapsed_s, budget), charged, cost, target,
                           evaluate_map(belief.mean, belief.cov, truth)))
-    return Mission(planner.name, repetition.index, tuple(steps), tuple(planning), end, tuple(refits))
+    return Mission(name, repetition.index, tuple(steps), tuple(planning), end, tuple(refits))
 
 
 def _check_target(problem: PlanningProblem, planner: Planner, target: Position) -> None:

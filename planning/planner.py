@@ -8,7 +8,10 @@ Every planner (baselines, the learned planner, anything registered later) is a c
 - ``__init__(problem, config)``;
 - ``plan(state, rng) -> Plan``: the next measurement position first, then the rest of its horizon. A pure
   function of ``(state, rng)`` and the planner's settings: same inputs, same plan. It never returns a first
-  waypoint that costs more than ``state.budget_s``, and an empty plan when nothing is reachable.
+  waypoint that costs more than ``state.budget_s``, and an empty plan when nothing is reachable;
+- optionally ``with_prior(prior) -> Planner``: the planner for a map whose prior is now ``prior`` (after an
+  onboard refit, ``problem.gp.fit``), for planners whose decisions read the configured prior and not only the
+  map (:func:`for_prior`).
 
 Evaluation, the companion service and training all call planners only through :func:`make_planner` and
 :meth:`Planner.plan`. The registry maps names to ``"module:Class"`` and imports a module only when its planner
@@ -25,6 +28,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
+from mapping import GPParams
 from planning.config import ConfigError, from_mapping
 from planning.problem import Plan, PlanningProblem, PlanningState
 
@@ -90,3 +94,13 @@ def make_planner(name: str, problem: PlanningProblem, settings: Mapping[str, Any
     config = settings if isinstance(settings, cls.Config) else planner_config(name, settings)
     planner: Planner = cls(problem, config)
     return planner
+
+
+def for_prior(planner: Planner, prior: GPParams) -> Planner:
+    """``planner`` for a map whose prior is now ``prior``: after an onboard refit (``problem.gp.fit``) the map is
+    rebuilt under the refitted ``σ², ℓ``, and a planner that reads the prior (the learned planner scales its input
+    planes and rewards by ``σ²`` and takes its greedy share and planning ROI from it) is rebuilt for it by its
+    ``with_prior`` (the learned planner only with ``follow_refit``). The baselines decide from the map alone and
+    come back as they are."""
+    rebuild = getattr(planner, "with_prior", None)
+    return planner if rebuild is None else rebuild(prior)

@@ -394,6 +394,15 @@ class PlanningProblem:
             other._models, other._footprints = self._models, self._footprints
         return other
 
+    def with_prior(self, prior: GPParams) -> PlanningProblem:
+        """This problem with the map's prior ``σ², ℓ, μ₀`` replaced by ``prior`` (an onboard refit's,
+        ``problem.gp.fit``), its refit settings kept; ``self`` when it is already the prior."""
+        gp = self.config.gp
+        if (gp.variance, gp.lengthscale_m, gp.mean) == (prior.variance, prior.lengthscale_m, prior.mean):
+            return self
+        return self.variant(replace(self.config, gp=replace(gp, variance=prior.variance,
+                                                               lengthscale_m=prior.lengthscale_m, mean=prior.mean)))
+
     # --- states ---------------------------------------------------------------------------------------------
     def prior_belief(self) -> Belief:
         """The prior map, built once (its arrays are read-only, so every caller shares it: at 3,000 cells the

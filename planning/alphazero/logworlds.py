@@ -55,7 +55,7 @@ from planning.alphazero.train import Samples, TrainConfig, fit, search_config, w
 from planning.backends import Executor
 from planning.config import check_fields, setting
 from planning.evaluation import Clock, Comparison, EvaluationSettings, Repetition, fly_all
-from planning.planner import Planner
+from planning.planner import Planner, for_prior
 from planning.problem import Plan, PlanningProblem, PlanningState
 
 observations = image_observations
@@ -320,6 +320,11 @@ class Renamed:
 
     def plan(self, state: PlanningState, rng: np.random.Generator) -> Plan:
         return self.planner.plan(state, rng)
+
+    def with_prior(self, prior: GPParams) -> Renamed:
+        """The wrapped planner for the refitted ``prior`` (:func:`planning.planner.for_prior`), same name."""
+        inner = for_prior(self.planner, prior)
+        return self if inner is self.planner else Renamed(inner, self.name)
 
 
 def compare_on_worlds(problem: PlanningProblem, planners: Sequence[Planner], worlds: FloatArray, seed: int,

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from mapping import GPParams
 from planning.alphazero.features import FeatureEncoder, encoder_for, noise_shares, reach_cells
 from planning.alphazero.inference import Engine, Evaluator, make_evaluator, resolve_engine
 from planning.alphazero.onnxmodel import ModelInfo, read_sidecar, sidecar_path
@@ -141,6 +142,11 @@ class AlphaZeroPlanner:
         """Where the prior mean is below the ROI threshold, plan for an ROI that keeps unmeasured cells in it
         until they are measured low (:func:`~planning.alphazero.search.planning_roi`); ``false``: the problem's
         ROI (eq. 4) as it is."""
+        follow_refit: bool = False
+        """With ``problem.gp.fit``: after each refit, plan with the refitted ``σ², ℓ`` (variance planes and rewards
+        scaled by the new ``σ²``, ``λ`` and the planning ROI's ``β`` from it; :meth:`AlphaZeroPlanner.with_prior`).
+        Off by default: the shipped model, trained on one prior, planned worse with it in the refit benchmark
+        (docs/alphazero.md, "Planning with the refitted prior"), and keeps the configured prior's scales."""
         window: int = setting(0, ge=0)
         """Cells a side of the map window the network sees around each node (``spatial`` models; see
         :class:`~planning.alphazero.features.FeatureEncoder`). 0: the map size the model was trained on
@@ -181,3 +187,11 @@ class AlphaZeroPlanner:
         result = self.search.run(root, rng)
         actions = principal_variation(root, result.action_slot, self.config.horizon)
         return Plan.of(self.problem.lattice.positions[actions])
+
+    def with_prior(self, prior: GPParams) -> AlphaZeroPlanner:
+        """With ``follow_refit``, this planner for a map whose prior is now ``prior`` (an onboard refit): its
+        variance planes and rewards are scaled by the refitted ``σ²``, and ``λ`` and the planning ROI's ``β``
+        follow it; the model and the settings stay. ``self`` without ``follow_refit`` or when the prior is
+        unchanged."""
+        problem = self.problem.with_prior(prior) if self.config.follow_refit else self.problem
+        return self if problem is self.problem else AlphaZeroPlanner(problem, self.config)

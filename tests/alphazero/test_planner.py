@@ -77,6 +77,35 @@ def test_the_greedy_share_grows_with_the_noise_share_of_an_image(benchmark: Plan
         make_planner("alphazero", benchmark, {"greedy_prior_rule": "noise"})
 
 
+def test_with_follow_refit_the_planner_scales_and_shares_by_the_refitted_prior(benchmark: PlanningProblem) -> None:
+    """After an onboard refit the map is rebuilt under the new σ², ℓ; with ``follow_refit`` the learned planner
+    is rebuilt with it: its variance planes and rewards are scaled by the refitted σ², and λ and the planning ROI
+    follow it."""
+    from mapping import GPParams
+    from planning.planner import for_prior
+
+    noise = benchmark.config.camera.noise_variance(min(benchmark.config.altitudes_m))
+    shipped = make_planner("alphazero", benchmark)
+    assert for_prior(shipped, GPParams(noise / 2, 4.0, 0.34)) is shipped  # the default keeps the configured scales
+    planner = make_planner("alphazero", benchmark, {"follow_refit": True})
+    gp = benchmark.config.gp
+    assert for_prior(planner, GPParams(gp.variance, gp.lengthscale_m, gp.mean)) is planner  # unchanged: no rebuild
+    refitted = for_prior(planner, GPParams(noise / 2, 4.0, 0.34))
+    new = refitted.problem.config  # type: ignore[attr-defined]
+    assert (new.gp.variance, new.gp.lengthscale_m, new.gp.mean, new.gp.fit) == (noise / 2, 4.0, 0.34, gp.fit)
+    assert new.grid == benchmark.config.grid and new.budget_s == benchmark.config.budget_s
+    assert refitted.search.config.greedy_prior == pytest.approx(2 / 3)  # type: ignore[attr-defined]
+    assert planner.search.config.greedy_prior == 0.25  # type: ignore[attr-defined]
+    assert refitted.search.encoder._variance_scale == noise / 2  # type: ignore[attr-defined]
+    start = refitted.problem.initial_state()  # type: ignore[attr-defined]  # the map at the refitted μ₀ 0.34
+    planner.search.root(start)  # type: ignore[attr-defined]
+    assert not planner.search._roi.any()  # type: ignore[attr-defined]  # configured μ₀ 0.5: β 0, nothing left
+    refitted.search.root(start)  # type: ignore[attr-defined]
+    assert refitted.search._roi.all()  # type: ignore[attr-defined]  # below the threshold: unmeasured cells stay
+    greedy = make_planner("greedy", benchmark)
+    assert for_prior(greedy, GPParams(noise / 2, 4.0, 0.34)) is greedy  # the baselines read only the map
+
+
 def test_plan_follows_the_most_visited_chain(ablation: PlanningProblem, tiny_model_file: Path) -> None:
     planner = make_planner("alphazero", ablation, {"model": str(tiny_model_file), "simulations": 30,
                                                    "horizon": 3})

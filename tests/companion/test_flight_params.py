@@ -22,7 +22,8 @@ from companion.link import Link
 from companion.missionlog import read_log
 from companion.planner_host import PlannerHost
 from companion.state import restore
-from planning.problem import FlightModel, PlanningProblem, preset
+from mapping import GPParams
+from planning.problem import FlightModel, Plan, PlanningProblem, preset
 from sitl import Sitl, SitlConfig
 from tests.companion.sitl_helpers import records
 
@@ -162,6 +163,59 @@ def test_the_planning_model_is_the_profile_plus_the_learnt_correction() -> None:
     assert model.overhead_s == pytest.approx(0.2 + c0) and model.overhead_s_per_m == pytest.approx(c1)
     d = np.array([2.0, 6.0])
     np.testing.assert_allclose(model.flight_time_s(d), profile.profile_s(d) + 0.2 + c0 + c1 * d)
+
+
+class PriorProbe:
+    """A planner whose one waypoint says which prior it was built on (``σ², ℓ, μ₀``)."""
+
+    name = "prior-probe"
+    action_space = "continuous"
+
+    class Config:
+        pass
+
+    def __init__(self, problem: PlanningProblem, config: object = None) -> None:
+        self.problem = problem
+        gp = problem.config.gp
+        self.waypoint = (gp.variance, gp.lengthscale_m, gp.mean)
+
+    def plan(self, state: object, rng: object) -> Plan:
+        return Plan((self.waypoint,))
+
+    def with_prior(self, prior: GPParams) -> PriorProbe:
+        return PriorProbe(self.problem.with_prior(prior))
+
+
+def test_the_planner_worker_plans_with_the_prior_it_is_sent(monkeypatch: pytest.MonkeyPatch) -> None:
+    """After an onboard refit the service sends the refitted prior with each request; the worker hands it to
+    the planner (``with_prior``), and ``None`` is the configured prior again, also after a new flight model."""
+    import planning.planner
+
+    monkeypatch.setitem(planning.planner._REGISTRY, "prior-probe", f"{__name__}:PriorProbe")  # this test only
+    problem = preset("benchmark")
+    host = PlannerHost("prior-probe", problem, PriorProbe.Config(), "thread")
+    try:
+        import time
+
+        deadline = time.monotonic() + 30.0
+        while not host.poll_ready():
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        state = PlanningProblem(problem).initial_state()
+        refitted = GPParams(0.03, 5.0, 0.45)
+        answers = []
+        slow = FlightModel(max_speed_m_s=1.0)
+        for flight, prior in ((None, None), (None, refitted), (None, refitted), (slow, refitted),
+                              (slow, problem.gp.params), (None, None)):
+            host.submit(state, [0], flight, prior)
+            while (answer := host.poll()) is None:
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            answers.append(answer.plan.waypoints_m[0])
+        configured, new = (problem.gp.variance, problem.gp.lengthscale_m, problem.gp.mean), (0.03, 5.0, 0.45)
+        assert answers == [configured, new, new, new, configured, configured]
+    finally:
+        host.close()
 
 
 def test_the_planner_worker_plans_with_the_flight_model_it_is_sent() -> None:

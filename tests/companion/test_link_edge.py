@@ -220,6 +220,7 @@ class _Intruder:
         self.sock.close()
 
 
+@pytest.mark.slow  # ~13 s: two vehicles' traffic for a whole mission; CI runs it in its slow step
 def test_a_second_vehicle_and_its_junk_do_not_change_the_named_vehicles_mission(tmp_path) -> None:
     baseline, _ = mission(tmp_path / "baseline", "ardupilot", sensing="simulated")
     intruder = _Intruder(junk=True)

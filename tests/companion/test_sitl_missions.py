@@ -111,6 +111,7 @@ def test_a_mission_whose_budget_ran_out_during_a_link_loss_is_finished_after_the
     assert log.finished and log.of_kind("end")[-1]["summary"]["state"] == "done"
 
 
+@pytest.mark.slow  # ~15 s: a whole mission at 20 % loss; CI runs it in its slow step
 def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
     # 120 s, not 40: at 20 % loss each way an upload takes 5-40 simulated seconds, so hover eats 20-65 % of the
     # budget and a 40 s mission made 1-6 images (measured over 30 seeds); 80 s made 3-11 (docs/companion.md) on a

@@ -237,6 +237,7 @@ def test_wrong_geometry_and_version_are_one_line_errors_naming_the_log(
     assert not (tmp_path / "out" / "model.pt").exists()
 
 
+@pytest.mark.slow  # ~12 s: a whole `companion retrain` process; CI runs it in its slow step
 def test_retrain_smoke_run_in_a_subprocess(missions: list[Flown], tiny_model_file: Path, tmp_path: Path) -> None:
     config = tmp_path / "tiny.yaml"
     config.write_text("simulations: 3\nbatch_size: 16\nepisode: {max_steps: 5}\n")

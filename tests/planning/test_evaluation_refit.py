@@ -42,6 +42,38 @@ def test_refits_follow_the_schedule_and_each_map_is_the_refitted_prior_with_ever
     assert b.steps[last.images].metrics == evaluate_map(belief.mean, belief.cov, rep.truth.ravel())
 
 
+class PriorProbe:
+    """The lawnmower, rebuilt (and counted) each time the harness hands it a refitted prior."""
+
+    name = "probe"
+    action_space = "continuous"
+
+    def __init__(self, problem: PlanningProblem, seen: list[GPParams]) -> None:
+        self.problem, self.seen = problem, seen
+        self.inner = make_planner("lawnmower", problem, None)
+
+    def plan(self, state, rng):  # type: ignore[no-untyped-def]
+        return self.inner.plan(state, rng)
+
+    def with_prior(self, prior: GPParams) -> PriorProbe:
+        self.seen.append(prior)
+        return PriorProbe(self.problem.with_prior(prior), self.seen)
+
+
+def test_after_each_refit_the_planner_plans_with_the_refitted_prior() -> None:
+    fit = RefitConfig(after_images=4, every_images=3, restarts=0)
+    problem = problem_with(fit)
+    seen: list[GPParams] = []
+    rep = next(repetitions(problem, 5, 1, SETTINGS))
+    mission = run_mission(problem, PriorProbe(problem, seen), rep, SETTINGS, lambda: 0.0)
+    assert len(mission.refits) >= 3 and mission.planner == "probe"
+    assert seen == [r.prior for r in mission.refits if r.error is None]
+    assert seen[-1] != problem.config.gp.params  # the refit moved σ², ℓ
+    refitted = problem.with_prior(seen[-1])
+    assert refitted.config.gp.params == seen[-1] and refitted.config.gp.fit == fit
+    assert problem.with_prior(problem.config.gp.params) is problem
+
+
 def test_given_fields_one_per_repetition() -> None:
     problem = problem_with(None)
     fields = np.random.default_rng(0).random((3, 10, 10))
