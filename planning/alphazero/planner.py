@@ -106,8 +106,12 @@ class AlphaZeroPlanner:
 
         model: str = ""
         """Model file; empty = the shipped default (``planning/alphazero/models/default.pt``)."""
-        simulations: int = setting(16, ge=1)
-        """Tree-search simulations per replanning step."""
+        simulations: int = setting(8, ge=1)
+        """Tree-search simulations per replanning step. 8: on the evaluation grid of docs/evaluation.md the
+        missions with 8 ended level with 16 (lowest on 33 of the 48 read-outs against 32, the paired differences
+        within 1.5 standard errors on 9 of the 12 cells) at a median 57 % of the replanning time; the sharp
+        trained policy sends nearly every simulation below one root action either way (docs/evaluation.md,
+        "Eight simulations")."""
         batch_size: int = setting(4, ge=1)
         """Leaves per network call (virtual loss); 1 = sequential search."""
         c1: float = setting(4.0, gt=0.0)
