@@ -187,8 +187,17 @@ class Service:
         msgs = self.link.poll(timeout_s)
         now = self.clock()
         self.housekeeping.ready()
-        for msg in msgs:
+        # Heartbeats first: a pilot's takeover anywhere in this batch ends every transfer before a request read
+        # with it is answered (not one more item after the takeover's HEARTBEAT was read, whatever the order in
+        # which the datagrams came; the .tlog logs them as read).
+        beats = [msg for msg in msgs if msg.get_type() == "HEARTBEAT"]
+        for msg in beats:
             self.inbox.handle(msg, now)
+        if beats and self.state == "active":
+            self._let_go_if_taken_over()
+        for msg in msgs:
+            if msg.get_type() != "HEARTBEAT":
+                self.inbox.handle(msg, now)
         self.housekeeping.poll(now)
         self.flight.poll(now)
         if not self.planner.ready:
@@ -307,10 +316,7 @@ class Service:
     # --- active ------------------------------------------------------------------------------------------------
     def _active(self) -> None:
         r = self.record
-        why = self.safety.takeover_reason()
-        if why is not None:
-            if not self.ending.began_by_itself():
-                self._go_passive(why)
+        if self._let_go_if_taken_over():
             return
         self.mission.note_end_item()
         self.budget.start_when_due()
@@ -326,6 +332,16 @@ class Service:
             self.ending.budget_spent()
         elif r.planning_done and self.protocol.transfer is None and not self.uploads.wanted:
             self.ending.when_flown()
+
+    def _let_go_if_taken_over(self) -> bool:
+        """Whether the companion has lost the vehicle (a takeover, a disarm, a failsafe); it goes passive at once
+        unless the vehicle began the end action by itself."""
+        why = self.safety.takeover_reason()
+        if why is None:
+            return False
+        if not self.ending.began_by_itself():
+            self._go_passive(why)
+        return True
 
     def _go_passive(self, reason: str) -> None:
         # Not one more item or command after a takeover: the vehicle keeps the mission as far as it got (the next

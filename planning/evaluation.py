@@ -20,10 +20,10 @@ the same start with the same seeds, and a run is reproducible up to the wall-clo
 
 **Refit** (``problem.gp.fit`` set): after each image the mission's :class:`mapping.PriorRefit` is given it; when
 a refit is due and succeeds, the belief becomes the refitted prior with every image so far fused again (as the
-service does), before the metrics are recorded, and the planner plans on from the refitted prior
-(:func:`planning.planner.for_prior`; the learned planner is rebuilt for it, the baselines read only the map). The
-fit's wall-clock is not charged to the budget (the service
-fuses images while the vehicle flies); it is kept in :attr:`Mission.refits`.
+service does), before the metrics are recorded, and the planner is handed the refitted prior
+(:func:`planning.planner.for_prior`: the learned planner rebuilds itself on it with ``follow_refit``, the
+baselines read only the map). The fit's wall-clock is not charged to the budget (the service fuses images while
+the vehicle flies); it is kept in :attr:`Mission.refits`.
 
 **Calibrated prior** (:func:`calibrated_prior`): ML-II of ``σ², ℓ, μ₀`` on ``draws`` fields of the evaluation's
 field source (random fields from their own seed stream, independent of the repetitions' fields, or the one
