@@ -54,7 +54,7 @@ def _serve(conn: multiprocessing.connection.Connection, name: str, problem: Prob
             name = resolve_auto(problem, settings)
         base = PlanningProblem(problem)
         bare = planner = make_planner(name, base, settings)
-        costed_with, built_for = problem.flight, (problem.flight, None)
+        built_for = (problem.flight, None)
     except Exception as exc:  # noqa: BLE001 - reported to the service, which stops with the message
         conn.send(("error", str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"))
         return
@@ -70,9 +70,8 @@ def _serve(conn: multiprocessing.connection.Connection, name: str, problem: Prob
         try:
             wanted = problem.flight if flight is None else flight
             if (wanted, prior) != built_for:
-                if wanted != costed_with:
+                if wanted != built_for[0]:
                     bare = make_planner(name, base.variant(replace(problem, flight=wanted)), settings)
-                    costed_with = wanted
                 planner = bare if prior is None else for_prior(bare, prior)
                 built_for = (wanted, prior)
             t0 = time.perf_counter()
