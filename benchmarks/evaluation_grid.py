@@ -11,7 +11,9 @@ a cell already there is read, not flown again, so an interrupted grid continues 
 Printed per cell: each planner's final ROI trace and ROI RMSE at 67 % and 100 % of the budget (mean ± std), then
 the paired differences ``alphazero − other`` (mean ± standard error, wins out of repetitions: lower is better),
 as ``benchmarks/paired_differences.py`` computes them; at the end, per cell and read-out, whether each learned row
-is lower than every baseline (✓), else the lowest baseline (✗). ``--json FILE`` writes all of it.
+is lower than every baseline (✓), else which baseline is lowest (✗): once by the planners' means, once by the
+paired differences over the repetitions both flew (with the largest positive one). The two differ only where a
+slow planner flew fewer repetitions. ``--json FILE`` writes all of it.
 
 ``--slow cmaes,mcts`` flies those planners in a separate run of ``--slow-repetitions`` (the first repetitions of
 the same seed: repetition ``r``'s field, noise and start depend only on ``(seed, r)``), for the sizes where they
@@ -46,6 +48,7 @@ REPO = Path(__file__).resolve().parents[1]
 BUDGETS = {10: 150.0, 15: 150.0, 20: 225.0, 25: 300.0, 30: 400.0, 40: 600.0}
 READOUTS = {"67": 2.0 / 3.0, "100": 1.0}
 METRICS = ("roi_trace", "roi_rmse")
+LEARNED = ("alphazero", "shipped")
 
 
 def _evaluate(out: Path, size: int, source: str, rasters: Path | None, planners: str, model: str,
@@ -86,8 +89,8 @@ def _missions(runs: Path, rename: dict[str, str]) -> dict[tuple[str, int], list[
 
 
 def _cell(missions: dict[tuple[str, int], list[dict[str, float]]], budget_s: float) -> dict[str, Any]:
-    """Each planner's read-outs over its own repetitions, and ``alphazero − other`` over the repetitions both
-    flew (a slow planner may have flown fewer: ``--slow``)."""
+    """Each planner's read-outs over its own repetitions, and for each learned row (``alphazero``, ``shipped``)
+    ``learned − other`` over the repetitions both flew (a slow planner may have flown fewer: ``--slow``)."""
     planners = sorted({p for p, _ in missions})
     reps_of = {p: sorted(r for q, r in missions if q == p) for p in planners}
     table: dict[str, Any] = {}
@@ -98,19 +101,25 @@ def _cell(missions: dict[tuple[str, int], list[dict[str, float]]], budget_s: flo
                 values = [value_at(missions[(p, r)], frac * budget_s, metric) for r in reps_of[p]]
                 table[p][f"{metric}_{key}"] = {"mean": statistics.fmean(values),
                                                "std": statistics.stdev(values) if len(values) > 1 else 0.0}
-    diffs: dict[str, Any] = {}
-    if "alphazero" in planners:
-        for other in (p for p in planners if p != "alphazero"):
-            both = sorted(set(reps_of["alphazero"]) & set(reps_of[other]))
-            diffs[other] = {}
-            for metric in METRICS:
-                for key, frac in READOUTS.items():
-                    d = [value_at(missions[("alphazero", r)], frac * budget_s, metric)
-                         - value_at(missions[(other, r)], frac * budget_s, metric) for r in both]
-                    se = statistics.stdev(d) / math.sqrt(len(d)) if len(d) > 1 else 0.0
-                    diffs[other][f"{metric}_{key}"] = {"mean": statistics.fmean(d), "se": se,
-                                                       "wins": sum(x < 0 for x in d), "n": len(d)}
-    return {"planners": table, "alphazero_minus": diffs, "repetitions": max(len(r) for r in reps_of.values())}
+    paired = {who: {other: _paired(missions, reps_of, who, other, budget_s) for other in planners if other != who}
+              for who in LEARNED if who in planners}
+    return {"planners": table, "alphazero_minus": paired.get("alphazero", {}),
+            "shipped_minus": paired.get("shipped", {}), "repetitions": max(len(r) for r in reps_of.values())}
+
+
+def _paired(missions: dict[tuple[str, int], list[dict[str, float]]], reps_of: dict[str, list[int]], who: str,
+            other: str, budget_s: float) -> dict[str, Any]:
+    """``who − other`` per read-out over the repetitions both flew: mean ± standard error, wins, n."""
+    both = sorted(set(reps_of[who]) & set(reps_of[other]))
+    out: dict[str, Any] = {}
+    for metric in METRICS:
+        for key, frac in READOUTS.items():
+            d = [value_at(missions[(who, r)], frac * budget_s, metric)
+                 - value_at(missions[(other, r)], frac * budget_s, metric) for r in both]
+            se = statistics.stdev(d) / math.sqrt(len(d)) if len(d) > 1 else 0.0
+            out[f"{metric}_{key}"] = {"mean": statistics.fmean(d), "se": se, "wins": sum(x < 0 for x in d),
+                                      "n": len(d)}
+    return out
 
 
 def _print(name: str, cell: dict[str, Any]) -> None:
@@ -222,24 +231,41 @@ def _settings(option: str, text: str) -> dict[str, Any]:
 
 def _print_lowest(cells: dict[str, Any]) -> None:
     """Per cell and read-out: is each learned planner (``alphazero``, ``shipped``) the lowest against the
-    baselines (the other learned row left out), and who is."""
+    baselines (the other learned row left out), and who is. Two judgements: by the planners' means over their
+    own repetitions, and by the paired differences (``learned − baseline`` below 0 over the repetitions both
+    flew), which differ only where a slow planner flew fewer repetitions (``--slow``)."""
     cols = [f"{m}_{k}" for m in METRICS for k in READOUTS]
-    learned = ("alphazero", "shipped")
-    print("\n### Lowest of the learned planner and the baselines, per read-out\n")
-    print("| cell | " + " | ".join(c.replace("roi_", "ROI ").replace("_", " ") + " %" for c in cols) + " |")
-    print("|---|" + "---|" * len(cols))
-    for name, cell in cells.items():
-        table = cell["planners"]
-        baselines = [p for p in table if p not in learned]
-        parts = []
-        for c in cols:
-            marks = []
-            for who in (p for p in learned if p in table):
-                if all(table[who][c]["mean"] < table[b][c]["mean"] for b in baselines):
-                    marks.append(f"{who} ✓")
-            best = min(baselines, key=lambda b, c=c: table[b][c]["mean"])
-            parts.append(", ".join(marks) if marks else f"{best} ✗")
-        print(f"| {name} | " + " | ".join(parts) + " |")
+    header = "| cell | " + " | ".join(c.replace("roi_", "ROI ").replace("_", " ") + " %" for c in cols) + " |"
+    for paired in (False, True):
+        print("\n### Lowest of the learned planner and the baselines, per read-out"
+              + (", by the paired differences\n" if paired else ", by the means\n"))
+        print(header)
+        print("|---|" + "---|" * len(cols))
+        for name, cell in cells.items():
+            table = cell["planners"]
+            baselines = [p for p in table if p not in LEARNED]
+            parts = []
+            for c in cols:
+                marks, losers = [], []
+                for who in (p for p in LEARNED if p in table):
+                    if paired and f"{who}_minus" in cell:
+                        beaten = [b for b in baselines if cell[f"{who}_minus"][b][c]["mean"] >= 0]
+                    else:
+                        beaten = [b for b in baselines if table[who][c]["mean"] >= table[b][c]["mean"]]
+                    if beaten:
+                        losers.append(beaten)
+                    else:
+                        marks.append(f"{who} ✓")
+                if marks:
+                    parts.append(", ".join(marks))
+                elif paired and losers:
+                    row = cell["alphazero_minus"] if "alphazero" in table else cell["shipped_minus"]
+                    worst = max(losers[0], key=lambda b, c=c, row=row: row[b][c]["mean"])
+                    parts.append(f"{worst} ✗ ({row[worst][c]['mean']:+.3g} ± {row[worst][c]['se']:.2g}, "
+                                 f"n {row[worst][c]['n']})")
+                else:
+                    parts.append(f"{min(baselines, key=lambda b, c=c: table[b][c]['mean'])} ✗")
+            print(f"| {name} | " + " | ".join(parts) + " |")
 
 
 if __name__ == "__main__":
