@@ -180,7 +180,12 @@ def main() -> None:
     alphazero = _settings("--alphazero", args.alphazero)
     shipped = _settings("--shipped-alphazero", args.shipped_alphazero)
     result: dict[str, Any] = {"command": " ".join(sys.argv), "cells": {}}
-    for size in (int(s) for s in args.sizes.split(",")):
+    sizes = [int(s) for s in args.sizes.split(",")]
+    missing = [s for s in sizes if s not in slow_reps] if args.slow and 0 not in slow_reps else []
+    if missing:
+        raise SystemExit(f"--slow-repetitions: no entry for size {missing[0]} in {args.slow_repetitions!r} "
+                         f"(add {missing[0]}:N, or give one N for every size)")
+    for size in sizes:
         if size not in BUDGETS:
             raise SystemExit(f"--sizes: {size} is not one of {sorted(BUDGETS)}")
         for source in args.sources.split(","):
@@ -192,7 +197,7 @@ def main() -> None:
                                            args.workers, alphazero), {})
             if args.slow:
                 missions.update(_missions(_evaluate(base / "slow", size, source, args.rasters, args.slow, model,
-                                                    slow_reps.get(size, slow_reps.get(0, 3)), args.seed,
+                                                    slow_reps.get(size, slow_reps.get(0)), args.seed,
                                                     args.workers), {}))
             if args.shipped:
                 missions.update(_missions(_evaluate(base / "shipped", size, source, args.rasters, "alphazero", "",
