@@ -249,23 +249,19 @@ def _print_lowest(cells: dict[str, Any]) -> None:
         for name, cell in cells.items():
             table = cell["planners"]
             baselines = [p for p in table if p not in LEARNED]
+            learned = [p for p in LEARNED if p in table]
             parts = []
             for c in cols:
-                marks, losers = [], []
-                for who in (p for p in LEARNED if p in table):
-                    if paired and f"{who}_minus" in cell:
-                        beaten = [b for b in baselines if cell[f"{who}_minus"][b][c]["mean"] >= 0]
-                    else:
-                        beaten = [b for b in baselines if table[who][c]["mean"] >= table[b][c]["mean"]]
-                    if beaten:
-                        losers.append(beaten)
-                    else:
-                        marks.append(f"{who} ✓")
+                beaten = {who: [b for b in baselines
+                                if (cell[f"{who}_minus"][b][c]["mean"] if paired
+                                    else table[who][c]["mean"] - table[b][c]["mean"]) >= 0]
+                          for who in learned}
+                marks = [f"{who} ✓" for who in learned if not beaten[who]]
                 if marks:
                     parts.append(", ".join(marks))
-                elif paired and losers:
-                    row = cell["alphazero_minus"] if "alphazero" in table else cell["shipped_minus"]
-                    worst = max(losers[0], key=lambda b, c=c, row=row: row[b][c]["mean"])
+                elif paired and learned:
+                    row = cell[f"{learned[0]}_minus"]
+                    worst = max(beaten[learned[0]], key=lambda b, c=c, row=row: row[b][c]["mean"])
                     parts.append(f"{worst} ✗ ({row[worst][c]['mean']:+.3g} ± {row[worst][c]['se']:.2g}, "
                                  f"n {row[worst][c]['n']})")
                 else:
