@@ -20,10 +20,11 @@ allocated. The ROI trace reduction of a step is ``Σ_{i ∈ ROI} Σ_r W_ri²`` a
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.sparse import csr_matrix
 
 from mapping import MeasurementModel
 from mapping.grid import FloatArray
@@ -119,6 +120,47 @@ class PredictedCovariance:
             out[index] = np.trace(np.linalg.solve(s, num), axis1=1, axis2=2)
         return out
 
+    def action_gains(self, images: ImageRows, actions: NDArray[np.integer], mask: NDArray[np.bool_] | None = None
+                     ) -> FloatArray:
+        """``[len(actions)]`` :meth:`gain` of the images of ``actions`` (indices into ``images``); equal to
+        :meth:`gains` of their models up to rounding, and cheaper when they are many.
+
+        Every image is a set of rows over shared *supports* (:class:`ImageRows`): the ≈ 100 candidate images
+        around the vehicle are ≈ 1 600 rows, but only ≈ 200 distinct supports (a cell, or a coarse block clipped
+        by the footprint). So ``Ŝ = Hs P[C, C] Hsᵀ`` and ``N̂ = Hs G Hsᵀ`` over the supports ``Hs`` in use, with
+        ``G = P[C, I] P[I, C]`` as in :meth:`gains`, are formed once, and each image's ``S = Ŝ[r, r] + σ² I``,
+        ``U_Iᵀ U_I = N̂[r, r]`` are gathered from them at its rows ``r``: no per-image ``h X hᵀ`` products and no
+        ``[images, k, k]`` gathers. Images with fewer rows than the longest are padded with rows decoupled from
+        the rest (``σ²`` on the diagonal of ``S``, zero in ``U_Iᵀ U_I``), so one batch of ``m × m`` systems
+        serves all; ``tr(S⁻¹ U_Iᵀ U_I)`` is ``Σ S⁻¹ ∘ U_Iᵀ U_I`` (both symmetric)."""
+        out = np.zeros(len(actions))
+        rows, live, noise = images.rows(actions)                                  # [A, m], [A, m], [A]
+        if not live.any():
+            return out
+        used, where = np.unique(rows[live], return_inverse=True)                  # supports in use
+        local_rows = np.zeros(rows.shape, dtype=np.intp)
+        local_rows[live] = where
+        support_cells, support_weights = images.supports(used)                   # [U, q], [U, q]
+        union, cell_local = np.unique(support_cells, return_inverse=True)         # C, and each entry's index in it
+        cell_local = cell_local.reshape(support_cells.shape)
+        f = self.factor
+        cols = np.arange(self.base.shape[0]) if mask is None else np.flatnonzero(mask)
+        p_ci = self.base[np.ix_(union, cols)]                                    # P[C, I]
+        p_cc = self.base[np.ix_(union, union)]                                   # P[C, C]
+        if f.shape[0]:
+            fc = f[:, union]
+            p_ci = p_ci - fc.T @ f[:, cols]
+            p_cc = p_cc - fc.T @ fc
+        g = p_ci @ p_ci.T                                                        # G = P[C, I] P[I, C]
+        s_hat, n_hat = _supports_sandwich(cell_local, support_weights, len(union), p_cc, g)     # [U, U] each
+        pairs = local_rows[:, :, None] * len(used) + local_rows[:, None, :]     # [A, m, m] flat (r_i, r_j)
+        both = live[:, :, None] & live[:, None, :]
+        m = rows.shape[1]
+        s = np.where(both, s_hat.take(pairs), 0.0) + noise[:, None, None] * np.eye(m)
+        num = np.where(both, n_hat.take(pairs), 0.0)
+        out[:] = np.einsum("aij,aij->a", np.linalg.inv(s), num)
+        return out
+
     def after(self, model: MeasurementModel, mask: NDArray[np.bool_] | None = None) -> tuple[
         PredictedCovariance, float
     ]:
@@ -128,3 +170,77 @@ class PredictedCovariance:
         w = self.gain_factor(model)
         wm = w if mask is None else w[:, mask]
         return PredictedCovariance(self.base, np.vstack([self.factor, w])), float(np.einsum("ij,ij->", wm, wm))
+
+
+def _supports_sandwich(cells: NDArray[np.intp], weights: FloatArray, n: int, *xs: FloatArray) -> list[FloatArray]:
+    """``[U, U]`` ``Hs X Hsᵀ`` of each symmetric ``X [n, n]`` in ``xs``, for supports ``u`` with entries at
+    positions ``cells[u]`` and weights ``weights[u]`` (padding has weight 0); ``Hs`` as a sparse matrix, whose
+    products cost ``O(U q n)`` where the dense ones would cost ``O(U n²)``."""
+    u, q = cells.shape
+    hs = csr_matrix((weights.ravel(), cells.ravel(), np.arange(0, u * q + 1, q)), shape=(u, n))
+    left = hs @ np.hstack(xs)                                                    # [U, n · len(xs)]: Hs X
+    return [np.asarray(hs @ left[:, i * n:(i + 1) * n].T) for i in range(len(xs))]  # Hs (Hs X)ᵀ = Hs X Hsᵀ
+
+
+class ImageRows:
+    """The images of a fixed action set (a planning lattice) as rows over shared *supports*.
+
+    Row ``r`` of an image's ``h`` is a weighted set of cells, its support; images side by side share most of
+    them (every cell at full resolution; a coarse block, whole or clipped the same way by the footprint, above
+    it). This table gives each support an index the first time an action that uses it is asked for, and holds
+    the supports' cells and weights as ``[S, q]`` arrays (``q`` the largest support, padding weight 0), for
+    :meth:`PredictedCovariance.action_gains`. Filled lazily, so a 40 × 40 lattice costs nothing up front.
+    """
+
+    def __init__(self, model_of: Callable[[int], MeasurementModel], size: int) -> None:
+        self._model_of = model_of
+        self._rows: list[NDArray[np.intp] | None] = [None] * size
+        self._noise = np.zeros(size)
+        self._index: dict[tuple[bytes, bytes], int] = {}
+        self._cells: list[NDArray[np.intp]] = []
+        self._weights: list[FloatArray] = []
+        self._packed: tuple[NDArray[np.intp], FloatArray] | None = None
+
+    def _register(self, action: int) -> NDArray[np.intp]:
+        model = self._model_of(action)
+        ids = np.empty(model.n_measurements, dtype=np.intp)
+        for r, row in enumerate(model.h):
+            nonzero = np.flatnonzero(row)
+            cells, weights = model.cells[nonzero], row[nonzero]
+            key = (cells.tobytes(), weights.tobytes())
+            index = self._index.get(key)
+            if index is None:
+                index = self._index[key] = len(self._cells)
+                self._cells.append(cells)
+                self._weights.append(weights)
+                self._packed = None
+            ids[r] = index
+        self._rows[action] = ids
+        self._noise[action] = model.noise_variance
+        return ids
+
+    def rows(self, actions: NDArray[np.integer]) -> tuple[NDArray[np.intp], NDArray[np.bool_], FloatArray]:
+        """``(rows [A, m], live [A, m], noise [A])``: each action's support indices, zero-padded to the longest
+        image (``live`` marks the real ones), and its measurement noise variance."""
+        ids = [self._rows[a] if self._rows[a] is not None else self._register(int(a)) for a in actions]
+        lengths = np.array([len(i) for i in ids], dtype=np.intp)
+        m = int(lengths.max(initial=0))
+        live = np.arange(m)[None, :] < lengths[:, None]
+        rows = np.zeros((len(ids), m), dtype=np.intp)
+        if m:
+            rows[live] = np.concatenate(ids)
+        return rows, live, self._noise[np.asarray(actions, dtype=np.intp)]
+
+    def supports(self, indices: NDArray[np.intp]) -> tuple[NDArray[np.intp], FloatArray]:
+        """``(cells [U, q], weights [U, q])`` of the supports ``indices`` (padding: the support's first cell,
+        weight 0)."""
+        if self._packed is None:
+            q = max(len(c) for c in self._cells)
+            cells = np.empty((len(self._cells), q), dtype=np.intp)
+            weights = np.zeros((len(self._cells), q))
+            for i, (c, w) in enumerate(zip(self._cells, self._weights, strict=True)):
+                cells[i, :len(c)], cells[i, len(c):] = c, c[0]
+                weights[i, :len(w)] = w
+            self._packed = cells, weights
+        cells, weights = self._packed
+        return cells[indices], weights[indices]

@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from mapping import Belief, CameraModel, GPParams, Grid, MeasurementModel, RefitConfig, roi_mask, trace_reduction
 from mapping.grid import FloatArray
 from planning.config import ConfigError, check_fields, setting
+from planning.prediction import ImageRows
 
 Position = tuple[float, float, float]
 """``(x_m, y_m, z_m)`` in the map's local frame."""
@@ -53,6 +54,8 @@ HISTORY_DEPTH = 2
 """How many previous ``(belief, position)`` steps a :class:`PlanningState` keeps (the paper's input history)."""
 
 _ZERO_MOVE_M = 1e-6
+_MOVES_CACHE = 128
+"""Positions whose move costs :meth:`PlanningProblem.moves` keeps."""
 
 
 @dataclass(frozen=True)
@@ -380,6 +383,12 @@ class PlanningProblem:
         self._models: list[MeasurementModel | None] = [None] * self.lattice.size
         self._footprints: dict[tuple[int, int, int, int, int], MeasurementModel] = {}
         self._prior: Belief | None = None
+        self._images: ImageRows | None = None
+        self._moves_slot: dict[bytes, int] = {}  # see moves(); np.empty: pages are touched only when used
+        self._moves_keys: list[bytes] = [b""] * _MOVES_CACHE
+        self._moves_next = 0
+        self._moves_cost: FloatArray = np.empty((_MOVES_CACHE, self.lattice.size))
+        self._moves_near: BoolArray = np.empty((_MOVES_CACHE, self.lattice.size), dtype=bool)
 
     @classmethod
     def from_preset(cls, name: str) -> PlanningProblem:
@@ -392,6 +401,7 @@ class PlanningProblem:
         if (config.grid, config.camera, tuple(config.altitudes_m)) == (self.grid, self.camera,
                                                                        tuple(self.config.altitudes_m)):
             other._models, other._footprints = self._models, self._footprints
+            other._images = self.images
         return other
 
     def with_prior(self, prior: GPParams) -> PlanningProblem:
@@ -447,6 +457,25 @@ class PlanningProblem:
         d = distances_m(position_m, self.lattice.positions)
         return (d > _ZERO_MOVE_M) & (d <= r + 1e-9) & (self.flight.cost_s(d) <= budget_s)
 
+    def moves(self, position_m: Position | NDArray[np.floating], budget_s: float) -> tuple[BoolArray, FloatArray]:
+        """``(valid [A], cost_s [A])``: :meth:`valid_mask` and the cost of every lattice action from
+        ``position_m``, from one set of distances. Both are kept for the last ``_MOVES_CACHE`` positions, in one
+        preallocated block (a search meets the same lattice points again and again; ≈ 4 MB at 40 × 40 cells and
+        two levels); the arrays returned are the caller's."""
+        key = np.asarray(position_m, dtype=np.float64).tobytes()
+        slot = self._moves_slot.get(key)
+        if slot is None:
+            slot = self._moves_next
+            self._moves_next = (slot + 1) % _MOVES_CACHE
+            self._moves_slot.pop(self._moves_keys[slot], None)
+            d = distances_m(position_m, self.lattice.positions)
+            self._moves_cost[slot] = self.flight.cost_s(d)
+            self._moves_near[slot] = (d > _ZERO_MOVE_M) & (d <= self.config.radius_m + 1e-9)
+            self._moves_keys[slot] = key
+            self._moves_slot[key] = slot
+        cost = self._moves_cost[slot].copy()
+        return self._moves_near[slot] & (cost <= budget_s), cost
+
     def valid_actions(self, state: PlanningState, radius_m: float | None = None) -> IntArray:
         """Indices of the valid next actions from ``state`` (ascending)."""
         return np.flatnonzero(self.valid_mask(state.position_m, state.budget_s, radius_m))
@@ -460,6 +489,14 @@ class PlanningProblem:
             model = self.camera.measurement_model(self.grid, x, y, z)
             self._models[index] = model
         return model
+
+    @property
+    def images(self) -> ImageRows:
+        """Every lattice action's image as rows over shared supports (filled as actions are asked for), for
+        :meth:`PredictedCovariance.action_gains`."""
+        if self._images is None:
+            self._images = ImageRows(self.action_model, self.lattice.size)
+        return self._images
 
     def measurement_model(self, position_m: Position | NDArray[np.floating]) -> MeasurementModel:
         """``H``, ``R`` of an image at any position, e.g. a continuous one of CMA-ES.

@@ -86,6 +86,8 @@ from planning.prediction import PredictedCovariance
 from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
 
 _COST_CLIP = 4.0
+_SPLAT_CACHE = 1024
+"""Position planes an encoder keeps (≈ 2 MB at 15 × 15 planes); cleared when full."""
 SUMMARY_PLANES = 5
 """Planes a ``summary`` encoder adds (see the module docstring)."""
 BUDGET_REFERENCE_S = 600.0
@@ -243,6 +245,7 @@ class FeatureEncoder:
         self._centres = grid.centres_m
         self._splat_scale = 1.0 / (2.0 * grid.resolution_m ** 2)
         self._cells: dict[tuple[int, int], IntArray] = {}
+        self._splats: dict[tuple[bytes, tuple[int, int]], FloatArray] = {}
 
     def window_origin(self, position_m: FloatArray) -> tuple[int, int]:
         """``(row, col)`` of the window's first cell: centred on the cell under ``position_m``, moved inside
@@ -314,9 +317,17 @@ class FeatureEncoder:
     def _altitude(self, s: Snapshot) -> float:
         return float((s.position_m[2] - self._lo[2]) / self._span[2])
 
-    def _splat(self, s: Snapshot, cells: IntArray | slice) -> FloatArray:
-        d2 = ((self._centres[cells] - s.position_m[:2]) ** 2).sum(axis=1)
-        return np.exp(-d2 * self._splat_scale)
+    def _splat(self, s: Snapshot, cells: IntArray | slice, origin: tuple[int, int]) -> FloatArray:
+        """The position plane of ``s`` over ``cells`` (the window at ``origin``), computed once per position and
+        window: a search encodes the same few positions (the path's) over and over."""
+        key = (s.position_m[:2].tobytes(), origin)
+        plane = self._splats.get(key)
+        if plane is None:
+            if len(self._splats) >= _SPLAT_CACHE:
+                self._splats.clear()
+            d2 = ((self._centres[cells] - s.position_m[:2]) ** 2).sum(axis=1)
+            plane = self._splats[key] = np.exp(-d2 * self._splat_scale)
+        return plane
 
     def _cost(self, now: Snapshot, cost_s: FloatArray | None) -> FloatArray:
         return self.problem.cost_s(now.position_m, self.problem.lattice.positions) if cost_s is None else cost_s
@@ -324,6 +335,7 @@ class FeatureEncoder:
     def _spatial(self, mean: FloatArray, roi: BoolArray, now: Snapshot, history: list[Snapshot],
                  valid: BoolArray, out: NDArray[np.float32], cost_s: FloatArray | None) -> None:
         L = self.levels
+        origin = (0, 0) if self.whole_map else self.window_origin(now.position_m)
         cells: IntArray | slice = slice(None) if self.whole_map else self.window_cells(now.position_m)
         on_map = self.on_map if self.padded else None
         flat = out.reshape(self.channels, -1)
@@ -342,7 +354,7 @@ class FeatureEncoder:
             if step > 0:
                 flat[c] = np.where(roi_here, s.cov.variance[cells], 0.0) / self._variance_scale
                 c += 1
-            flat[c] = self._splat(s, cells)
+            flat[c] = self._splat(s, cells, origin)
             flat[c + 1] = self._altitude(s)
             flat[c + 2] = s.budget_s / self._budget
             c += 3

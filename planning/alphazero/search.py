@@ -233,9 +233,22 @@ def exploration_factor(total_visits: float, c1: float, c2: float) -> float:
 
 
 def puct_scores(node: Node, c1: float, c2: float) -> FloatArray:
-    """``PUCT(s, a) [K]`` of eq. 7."""
-    factor = exploration_factor(node.visits, c1, c2)
-    return normalised_q(node) + node.prior * factor / (1.0 + node.child_n)
+    """``PUCT(s, a) [K]`` of eq. 7: :func:`normalised_q` plus the exploration term, in one pass over the
+    node's statistics (this runs at every step of every simulation)."""
+    n = node.child_n
+    total = float(n.sum())
+    explore = node.prior * exploration_factor(total, c1, c2) / (1.0 + n)
+    seen = n > 0
+    seen_q = node.child_w[seen] / n[seen]
+    if seen_q.size < 2:
+        return 0.5 + explore
+    lo, hi = float(seen_q.min()), float(seen_q.max())
+    if hi - lo <= 1e-12:
+        return 0.5 + explore
+    v = node.value if node.value is not None else 0.0
+    q = np.full(len(n), float((v + node.child_w.sum()) / (1.0 + total)))
+    q[seen] = seen_q
+    return np.clip((q - lo) / (hi - lo), 0.0, 1.0) + explore
 
 
 def pruned_visits(node: Node, c1: float, c2: float, k: float) -> FloatArray:
@@ -283,9 +296,8 @@ class TreeSearch:
     # --- nodes ----------------------------------------------------------------------------------------------
     def _node(self, cov: PredictedCovariance, position_m: FloatArray, budget_s: float, depth: int,
               history: tuple[Snapshot, ...]) -> Node:
-        valid = self.problem.valid_mask(position_m, budget_s)
+        valid, cost_all = self.problem.moves(position_m, budget_s)
         actions = np.flatnonzero(valid)
-        cost_all = self.problem.cost_s(position_m, self._positions)
         node = Node(cov, position_m, budget_s, depth, history, actions, cost_all[actions])
         if not node.terminal:
             node.features = self.encoder.encode(self._mean, self._roi, node.snapshots(), valid, cost_s=cost_all)
@@ -413,7 +425,7 @@ class TreeSearch:
         ``None`` when every reward is 0 (an empty planning ROI: greedy's choice would be arbitrary)."""
         if not self._roi.any():
             return None
-        gains = node.cov.gains([self.problem.action_model(int(a)) for a in node.actions], self._roi)
+        gains = node.cov.action_gains(self.problem.images, node.actions, self._roi)
         rewards = self.problem.reward(gains, node.costs_s)
         return int(np.argmax(rewards)) if float(rewards.max()) > 0 else None
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mapping import Belief, predict_covariance, trace_reduction, update
-from planning.prediction import PredictedCovariance
+from planning.prediction import ImageRows, PredictedCovariance
 from planning.problem import PlanningProblem
 
 
@@ -55,3 +55,28 @@ def test_batched_gains_equal_one_at_a_time_on_every_footprint_shape() -> None:
         predicted, _ = predicted.after(models[int(rng.integers(len(models)))], roi)
     assert predicted.n_predicted > 0
     assert predicted.gains([], roi).shape == (0,)
+
+
+def test_action_gains_equal_gains_on_every_footprint_shape_with_and_without_predictions() -> None:
+    problem = PlanningProblem.from_preset("benchmark")
+    rng = np.random.default_rng(7)
+    images = ImageRows(problem.action_model, problem.lattice.size)
+    predicted = PredictedCovariance(problem.prior_belief().cov)
+    everything = np.arange(problem.lattice.size)  # edges and corners clip footprints at both altitudes
+    roi = rng.random(225) > 0.5
+    for _ in range(3):  # the prior, then with predicted images (the F term)
+        for mask in (None, roi):
+            some = rng.choice(everything, 60, replace=False)  # a fresh table meets actions in any order
+            for actions in (some, everything):
+                expected = predicted.gains([problem.action_model(int(a)) for a in actions], mask)
+                np.testing.assert_allclose(predicted.action_gains(images, actions, mask), expected,
+                                           rtol=1e-9, atol=1e-12)
+        predicted, _ = predicted.after(problem.action_model(int(rng.integers(problem.lattice.size))), roi)
+    assert predicted.action_gains(images, np.zeros(0, dtype=np.intp), roi).shape == (0,)
+    # every row of every image is one support, and one support is never stored twice
+    rows, live, noise = images.rows(everything)
+    assert live.sum() == sum(problem.action_model(int(a)).n_measurements for a in everything)
+    cells, weights = images.supports(np.unique(rows[live]))
+    keys = {(tuple(c[w > 0]), tuple(w[w > 0])) for c, w in zip(cells, weights, strict=True)}
+    assert len(keys) == len(cells)
+    np.testing.assert_array_equal(noise, [problem.action_model(int(a)).noise_variance for a in everything])

@@ -129,3 +129,24 @@ def test_plan_from_array() -> None:
 def test_problem_config_rejects_a_start_outside_the_map() -> None:
     with pytest.raises(ValueError, match="start_m must lie over the map"):
         ProblemConfig(start_m=(-1.0, 2.0, 14.0))
+
+
+def test_moves_equal_valid_mask_and_cost_through_the_cache_and_after_it_wraps() -> None:
+    problem = PlanningProblem.from_preset("benchmark")
+    rng = np.random.default_rng(3)
+    positions = problem.lattice.positions
+    # lattice points (met again and again) and off-lattice ones, more than the cache holds, each asked twice
+    chosen = [positions[int(i)] for i in rng.integers(problem.lattice.size, size=300)]
+    chosen += [rng.uniform([0, 0, 8], [37.5, 37.5, 14]) for _ in range(20)]
+    for _ in range(2):
+        for position in chosen:
+            budget = float(rng.uniform(0, 40))
+            valid, cost = problem.moves(position, budget)
+            np.testing.assert_array_equal(valid, problem.valid_mask(position, budget))
+            np.testing.assert_array_equal(cost, problem.cost_s(position, positions))
+    valid, cost = problem.moves(chosen[0], 10.0)
+    cost[:] = -1.0  # the caller's own arrays: writing them changes nothing kept
+    valid[:] = True
+    again_valid, again_cost = problem.moves(chosen[0], 10.0)
+    np.testing.assert_array_equal(again_cost, problem.cost_s(chosen[0], positions))
+    np.testing.assert_array_equal(again_valid, problem.valid_mask(chosen[0], 10.0))
