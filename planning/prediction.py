@@ -203,16 +203,21 @@ class ImageRows:
 
     def _register(self, action: int) -> NDArray[np.intp]:
         model = self._model_of(action)
-        ids = np.empty(model.n_measurements, dtype=np.intp)
-        for r, row in enumerate(model.h):
-            nonzero = np.flatnonzero(row)
-            cells, weights = model.cells[nonzero], row[nonzero]
-            key = (cells.tobytes(), weights.tobytes())
+        m = model.n_measurements
+        rows, cols = np.nonzero(model.h)                                         # row-major: by row, then cell
+        cells, weights = model.cells[cols], model.h[rows, cols]
+        bounds = np.searchsorted(rows, np.arange(m + 1))                         # row r: entries bounds[r]:bounds[r+1]
+        cell_bytes, weight_bytes = cells.tobytes(), weights.tobytes()
+        size, wsize = cells.itemsize, weights.itemsize
+        ids = np.empty(m, dtype=np.intp)
+        for r in range(m):
+            lo, hi = int(bounds[r]), int(bounds[r + 1])
+            key = (cell_bytes[lo * size:hi * size], weight_bytes[lo * wsize:hi * wsize])
             index = self._index.get(key)
             if index is None:
                 index = self._index[key] = len(self._cells)
-                self._cells.append(cells)
-                self._weights.append(weights)
+                self._cells.append(cells[lo:hi])
+                self._weights.append(weights[lo:hi])
                 self._packed = None
             ids[r] = index
         self._rows[action] = ids
