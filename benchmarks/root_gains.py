@@ -7,6 +7,8 @@ otherwise, its prior covariance; ROI a fixed random two thirds of the cells), at
 the map, on the root belief and after two predicted images (the ``F`` term of a tree node), against
 
 - ``one``: the same gains one image at a time (:meth:`PredictedCovariance.gain`, what the greedy planner does);
+- ``actions``: :meth:`PredictedCovariance.action_gains` over the problem's shared image supports
+  (:class:`~planning.prediction.ImageRows`, registered before the timing: what the learned planner's root uses);
 - ``--ref REV``: ``gains`` of ``planning/prediction.py`` at git revision ``REV`` (the "before"), interleaved.
 
 Every row checks that all versions agree to 1e-9 (relative). Medians of 40 interleaved calls; ratios are the
@@ -27,7 +29,7 @@ import _common  # noqa: F401  (first: pins BLAS threads)
 import numpy as np
 
 from mapping.grid import Grid
-from planning.prediction import PredictedCovariance
+from planning.prediction import ImageRows, PredictedCovariance
 from planning.problem import PlanningProblem, preset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,6 +50,7 @@ def main() -> None:
     args = parser.parse_args()
     reference = _reference(args.ref) if args.ref else None
     print(f"{'map':>7} {'where':>8} {'state':>5} {'images':>6} {'this ms':>8} {'one ms':>7} {'one/this':>8}"
+          f" {'actions ms':>10} {'this/actions':>12}"
           + (f" {'ref ms':>7} {'ref/this':>8}" if reference else ""))
     for cells in (15, 40):
         problem = PlanningProblem(replace(preset("benchmark"), grid=Grid(cells, cells, 2.5), budget_s=600.0))
@@ -56,8 +59,11 @@ def main() -> None:
         positions = problem.lattice.positions
         for where, xy in (("corner", (2.0, 2.0)), ("middle", (cells * 1.25, cells * 1.25))):
             here = np.array([*xy, 14.0])
-            models = [problem.action_model(a) for a in range(problem.lattice.size)
-                      if np.linalg.norm(positions[a] - here) <= problem.config.radius_m]
+            actions = np.array([a for a in range(problem.lattice.size)
+                                if np.linalg.norm(positions[a] - here) <= problem.config.radius_m])
+            models = [problem.action_model(int(a)) for a in actions]
+            images = ImageRows(problem.action_model, problem.lattice.size)
+            images.rows(actions)
             for state in ("root", "F"):
                 versions: dict[str, Callable[[], np.ndarray]] = {}
                 this = PredictedCovariance(cov)
@@ -69,6 +75,7 @@ def main() -> None:
                             ref, _ = ref.after(model, roi)
                 versions["this"] = lambda p=this, ms=models, r=roi: p.gains(ms, r)
                 versions["one"] = lambda p=this, ms=models, r=roi: np.array([p.gain(m, r) for m in ms])
+                versions["actions"] = lambda p=this, a=actions, r=roi, i=images: p.action_gains(i, a, r)
                 if ref is not None:
                     versions["ref"] = lambda p=ref, ms=models, r=roi: p.gains(ms, r)
                 expected = versions["one"]()
@@ -83,7 +90,8 @@ def main() -> None:
                 t = {name: np.array(v) for name, v in times.items()}
                 line = (f"{cells:>3}×{cells:<3} {where:>8} {state:>5} {len(models):>6} "
                         f"{np.median(t['this']) * 1e3:>8.2f} {np.median(t['one']) * 1e3:>7.2f} "
-                        f"{np.median(t['one'] / t['this']):>8.2f}")
+                        f"{np.median(t['one'] / t['this']):>8.2f} {np.median(t['actions']) * 1e3:>10.2f} "
+                        f"{np.median(t['this'] / t['actions']):>12.2f}")
                 if reference:
                     line += f" {np.median(t['ref']) * 1e3:>7.2f} {np.median(t['ref'] / t['this']):>8.2f}"
                 print(line, flush=True)
