@@ -79,6 +79,18 @@ class PredictedCovariance:
             w = w[:, mask]
         return float(np.einsum("ij,ij->", w, w))
 
+    def _blocks(self, union: NDArray[np.intp], mask: NDArray[np.bool_] | None) -> tuple[FloatArray, FloatArray]:
+        """``(P[C, C], G = P[C, I] P[I, C])`` over the cells ``C = union`` and the mask's cells ``I``."""
+        f = self.factor
+        cols = np.arange(self.base.shape[0]) if mask is None else np.flatnonzero(mask)
+        p_ci = self.base[np.ix_(union, cols)]                                    # P[C, I]
+        p_cc = self.base[np.ix_(union, union)]                                   # P[C, C]
+        if f.shape[0]:
+            fc = f[:, union]
+            p_ci = p_ci - fc.T @ f[:, cols]
+            p_cc = p_cc - fc.T @ fc
+        return p_cc, p_ci @ p_ci.T
+
     def gains(self, models: Sequence[MeasurementModel], mask: NDArray[np.bool_] | None = None) -> FloatArray:
         """``[len(models)]`` :meth:`gain` of each model, computed together. Equal to :meth:`gain` up to rounding.
 
@@ -99,15 +111,7 @@ class PredictedCovariance:
         union = np.unique(np.concatenate([models[i].cells for index in groups.values() for i in index]))
         local = np.full(self.base.shape[0], -1, dtype=np.intp)
         local[union] = np.arange(len(union))
-        f = self.factor
-        cols = np.arange(self.base.shape[0]) if mask is None else np.flatnonzero(mask)
-        p_ci = self.base[np.ix_(union, cols)]                                    # P[C, I]
-        p_cc = self.base[np.ix_(union, union)]                                   # P[C, C]
-        if f.shape[0]:
-            fc = f[:, union]
-            p_ci = p_ci - fc.T @ f[:, cols]
-            p_cc = p_cc - fc.T @ fc
-        g = p_ci @ p_ci.T                                                        # G = P[C, I] P[I, C]
+        p_cc, g = self._blocks(union, mask)                                      # P[C, C], G
         for index in groups.values():
             cells = local[np.stack([models[i].cells for i in index])]            # [A, k] positions in C
             h = np.stack([models[i].h for i in index])                           # [A, m, k]
@@ -143,15 +147,7 @@ class PredictedCovariance:
         support_cells, support_weights = images.supports(used)                   # [U, q], [U, q]
         union, cell_local = np.unique(support_cells, return_inverse=True)         # C, and each entry's index in it
         cell_local = cell_local.reshape(support_cells.shape)
-        f = self.factor
-        cols = np.arange(self.base.shape[0]) if mask is None else np.flatnonzero(mask)
-        p_ci = self.base[np.ix_(union, cols)]                                    # P[C, I]
-        p_cc = self.base[np.ix_(union, union)]                                   # P[C, C]
-        if f.shape[0]:
-            fc = f[:, union]
-            p_ci = p_ci - fc.T @ f[:, cols]
-            p_cc = p_cc - fc.T @ fc
-        g = p_ci @ p_ci.T                                                        # G = P[C, I] P[I, C]
+        p_cc, g = self._blocks(union, mask)                                      # P[C, C], G
         s_hat, n_hat = _supports_sandwich(cell_local, support_weights, len(union), p_cc, g)     # [U, U] each
         pairs = local_rows[:, :, None] * len(used) + local_rows[:, None, :]     # [A, m, m] flat (r_i, r_j)
         both = live[:, :, None] & live[:, None, :]
