@@ -88,6 +88,8 @@ from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem
 _COST_CLIP = 4.0
 _SPLAT_CACHE = 1024
 """Position planes an encoder keeps (≈ 2 MB at 15 × 15 planes); cleared when full."""
+_COST_PLANE_CACHE = 256
+"""Cost planes an encoder keeps (≈ 1.4 MB at 15 × 15 planes and two levels); cleared when full."""
 SUMMARY_PLANES = 5
 """Planes a ``summary`` encoder adds (see the module docstring)."""
 BUDGET_REFERENCE_S = 600.0
@@ -246,6 +248,7 @@ class FeatureEncoder:
         self._splat_scale = 1.0 / (2.0 * grid.resolution_m ** 2)
         self._cells: dict[tuple[int, int], IntArray] = {}
         self._splats: dict[tuple[bytes, tuple[int, int]], FloatArray] = {}
+        self._costs: dict[tuple[bytes, tuple[int, int]], tuple[FloatArray, FloatArray]] = {}
 
     def window_origin(self, position_m: FloatArray) -> tuple[int, int]:
         """``(row, col)`` of the window's first cell: centred on the cell under ``position_m``, moved inside
@@ -329,6 +332,20 @@ class FeatureEncoder:
             plane = self._splats[key] = np.exp(-d2 * self._splat_scale)
         return plane
 
+    def _cost_planes(self, now: Snapshot, cost_s: FloatArray | None, cells: IntArray | slice,
+                     origin: tuple[int, int]) -> tuple[FloatArray, FloatArray]:
+        """``(min(c / c_r, clip) [L, cells], exp(−c_min / (2 c_r)) [cells])``: the cost planes and the reach
+        weight of the position of ``now`` (costs ``c`` scaled by the cost of a move of ``radius_m``), computed
+        once per position and window like :meth:`_splat`."""
+        key = (now.position_m.tobytes(), origin)
+        planes = self._costs.get(key)
+        if planes is None:
+            if len(self._costs) >= _COST_PLANE_CACHE:
+                self._costs.clear()
+            cost = self._cost(now, cost_s).reshape(self.levels, -1)[:, cells] / self._cost_scale
+            planes = self._costs[key] = np.minimum(cost, _COST_CLIP), np.exp(-0.5 * cost.min(axis=0))
+        return planes
+
     def _cost(self, now: Snapshot, cost_s: FloatArray | None) -> FloatArray:
         return self.problem.cost_s(now.position_m, self.problem.lattice.positions) if cost_s is None else cost_s
 
@@ -344,10 +361,10 @@ class FeatureEncoder:
         flat[0] = roi_variance
         flat[1] = mean[cells] if on_map is None else np.where(on_map, mean[cells], 0.0)
         flat[2] = roi_here
-        cost = (self._cost(now, cost_s).reshape(L, -1)[:, cells] / self._cost_scale)
-        flat[3:3 + L] = np.minimum(cost, _COST_CLIP)
+        clipped, nearness = self._cost_planes(now, cost_s, cells, origin)
+        flat[3:3 + L] = clipped
         reach = 7 + 2 * L + 4 * HISTORY_DEPTH - 1
-        flat[reach] = roi_variance * np.exp(-0.5 * cost.min(axis=0))
+        flat[reach] = roi_variance * nearness
         flat[3 + L:3 + 2 * L] = valid.reshape(L, -1)[:, cells]
         c = 3 + 2 * L
         for step, s in enumerate((now, *history)):

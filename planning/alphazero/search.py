@@ -327,9 +327,11 @@ class TreeSearch:
         batch = np.stack([n.features for n in nodes])  # type: ignore[misc]
         logits, values = self.evaluator(batch)
         for node, row, v in zip(nodes, logits, values, strict=True):
-            z = row[node.logit_index].astype(np.float64)
-            z = np.exp(z - z.max())
-            node.prior = z / z.sum()
+            z = row.take(node.logit_index).astype(np.float64)
+            z -= z.max()
+            np.exp(z, out=z)
+            z /= z.sum()
+            node.prior = z
             node.value = float(v)
 
     # --- one search -----------------------------------------------------------------------------------------
