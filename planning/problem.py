@@ -371,7 +371,10 @@ class Plan:
 class PlanningProblem:
     """A :class:`ProblemConfig` with the derived lattice and per-action measurement models (cached).
 
-    Immutable by convention; planners share one instance.
+    Immutable by convention; planners share one instance, one plan at a time: the caches it fills as it is used
+    (measurement models, :attr:`images`, :meth:`moves`) are not guarded against two threads filling them at
+    once. Nothing here plans concurrently on one problem (the companion's planner owns its problem in its own
+    worker; parallel evaluation and self-play use processes).
     """
 
     def __init__(self, config: ProblemConfig) -> None:
