@@ -130,8 +130,8 @@ class PredictedCovariance:
         :meth:`gains` of their models up to rounding, and cheaper when they are many.
 
         Every image is a set of rows over shared *supports* (:class:`ImageRows`): the ≈ 100 candidate images
-        around the vehicle are ≈ 1 600 rows, but only ≈ 200 distinct supports (a cell, or a coarse block clipped
-        by the footprint). So ``Ŝ = Hs P[C, C] Hsᵀ`` and ``N̂ = Hs G Hsᵀ`` over the supports ``Hs`` in use, with
+        in the open are ≈ 1 400 rows, but only ≈ 250 distinct supports (a cell, or a coarse block clipped by the
+        footprint; 320 rows and 63 supports at a corner). So ``Ŝ = Hs P[C, C] Hsᵀ`` and ``N̂ = Hs G Hsᵀ`` over the supports ``Hs`` in use, with
         ``G = P[C, I] P[I, C]`` as in :meth:`gains`, are formed once, and each image's ``S = Ŝ[r, r] + σ² I``,
         ``U_Iᵀ U_I = N̂[r, r]`` are gathered from them at its rows ``r``: no per-image ``h X hᵀ`` products and no
         ``[images, k, k]`` gathers. Images with fewer rows than the longest are padded with rows decoupled from
