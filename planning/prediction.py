@@ -129,14 +129,14 @@ class PredictedCovariance:
         """``[len(actions)]`` :meth:`gain` of the images of ``actions`` (indices into ``images``); equal to
         :meth:`gains` of their models up to rounding, and cheaper when they are many.
 
-        Every image is a set of rows over shared *supports* (:class:`ImageRows`): the ≈ 100 candidate images
-        in the open are ≈ 1 400 rows, but only ≈ 250 distinct supports (a cell, or a coarse block clipped by the
-        footprint; 320 rows and 63 supports at a corner). So ``Ŝ = Hs P[C, C] Hsᵀ`` and ``N̂ = Hs G Hsᵀ`` over the supports ``Hs`` in use, with
-        ``G = P[C, I] P[I, C]`` as in :meth:`gains`, are formed once, and each image's ``S = Ŝ[r, r] + σ² I``,
-        ``U_Iᵀ U_I = N̂[r, r]`` are gathered from them at its rows ``r``: no per-image ``h X hᵀ`` products and no
-        ``[images, k, k]`` gathers. Images with fewer rows than the longest are padded with rows decoupled from
-        the rest (``σ²`` on the diagonal of ``S``, zero in ``U_Iᵀ U_I``), so one batch of ``m × m`` systems
-        serves all; ``tr(S⁻¹ U_Iᵀ U_I)`` is ``Σ S⁻¹ ∘ U_Iᵀ U_I`` (both symmetric)."""
+        Every image is a set of rows over shared *supports* (:class:`ImageRows`): the ≈ 100 candidate images in the
+        open are ≈ 1 400 rows, but only ≈ 250 distinct supports (a cell, or a coarse block clipped by the footprint;
+        320 rows and 63 supports at a corner). So ``Ŝ = Hs P[C, C] Hsᵀ`` and ``N̂ = Hs G Hsᵀ`` over the supports
+        ``Hs`` in use, with ``G = P[C, I] P[I, C]`` as in :meth:`gains`, are formed once, and each image's ``S =
+        Ŝ[r, r] + σ² I``, ``U_Iᵀ U_I = N̂[r, r]`` are gathered from them at its rows ``r``: no per-image ``h X hᵀ``
+        products and no ``[images, k, k]`` gathers. Images with fewer rows than the longest are padded with rows
+        decoupled from the rest (``σ²`` on the diagonal of ``S``, zero in ``U_Iᵀ U_I``), so one batch of ``m × m``
+        systems serves all; ``tr(S⁻¹ U_Iᵀ U_I)`` is ``Σ S⁻¹ ∘ U_Iᵀ U_I`` (both symmetric)."""
         out = np.zeros(len(actions))
         rows, live, noise = images.rows(actions)                                  # [A, m], [A, m], [A]
         if not live.any():
