@@ -195,6 +195,11 @@ class FlightModel:
                        overhead_s_per_m=max(float(overhead_s_per_m), -0.5 / self.max_speed_m_s))
 
 
+def _within(distances_m: FloatArray, radius_m: float) -> BoolArray:
+    """Moves that go somewhere and reach at most ``radius_m`` (the distance part of a valid action)."""
+    return (distances_m > _ZERO_MOVE_M) & (distances_m <= radius_m + 1e-9)
+
+
 def distances_m(origin_m: Position | NDArray[np.floating], points_m: NDArray[np.floating]) -> FloatArray:
     """3-D Euclidean distances ``[...]`` from one position to points ``[..., 3]``."""
     diff = np.asarray(points_m, dtype=np.float64) - np.asarray(origin_m, dtype=np.float64)
@@ -458,7 +463,7 @@ class PlanningProblem:
         """``[A]``: lattice actions with ``0 < d ≤ radius`` and cost ``≤ budget_s`` from ``position_m``."""
         r = self.config.radius_m if radius_m is None else radius_m
         d = distances_m(position_m, self.lattice.positions)
-        return (d > _ZERO_MOVE_M) & (d <= r + 1e-9) & (self.flight.cost_s(d) <= budget_s)
+        return _within(d, r) & (self.flight.cost_s(d) <= budget_s)
 
     def moves(self, position_m: Position | NDArray[np.floating], budget_s: float) -> tuple[BoolArray, FloatArray]:
         """``(valid [A], cost_s [A])``: :meth:`valid_mask` and the cost of every lattice action from
@@ -473,7 +478,7 @@ class PlanningProblem:
             self._moves_slot.pop(self._moves_keys[slot], None)
             d = distances_m(position_m, self.lattice.positions)
             self._moves_cost[slot] = self.flight.cost_s(d)
-            self._moves_near[slot] = (d > _ZERO_MOVE_M) & (d <= self.config.radius_m + 1e-9)
+            self._moves_near[slot] = _within(d, self.config.radius_m)
             self._moves_keys[slot] = key
             self._moves_slot[key] = slot
         cost = self._moves_cost[slot].copy()

@@ -74,8 +74,9 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -84,6 +85,8 @@ from mapping.grid import FloatArray
 from planning.alphazero.spec import Architecture, Encoding
 from planning.prediction import PredictedCovariance
 from planning.problem import HISTORY_DEPTH, BoolArray, IntArray, PlanningProblem, PlanningState
+
+T = TypeVar("T")
 
 _COST_CLIP = 4.0
 _SPLAT_CACHE = 1024
@@ -180,6 +183,16 @@ def noise_shares(problem: PlanningProblem) -> FloatArray:
     c = problem.config
     noise = np.array([c.camera.noise_variance(h) for h in c.altitudes_m])
     return noise / (noise + c.gp.variance)
+
+
+def _kept(cache: dict[Any, T], key: Any, limit: int, make: Callable[[], T]) -> T:
+    """``cache[key]``, made by ``make()`` the first time; the cache is emptied when it holds ``limit``."""
+    value = cache.get(key)
+    if value is None:
+        if len(cache) >= limit:
+            cache.clear()
+        value = cache[key] = make()
+    return value
 
 
 def prior_planes(problem: PlanningProblem) -> FloatArray:
@@ -323,28 +336,22 @@ class FeatureEncoder:
     def _splat(self, s: Snapshot, cells: IntArray | slice, origin: tuple[int, int]) -> FloatArray:
         """The position plane of ``s`` over ``cells`` (the window at ``origin``), computed once per position and
         window: a search encodes the same few positions (the path's) over and over."""
-        key = (s.position_m[:2].tobytes(), origin)
-        plane = self._splats.get(key)
-        if plane is None:
-            if len(self._splats) >= _SPLAT_CACHE:
-                self._splats.clear()
+        def make() -> FloatArray:
             d2 = ((self._centres[cells] - s.position_m[:2]) ** 2).sum(axis=1)
-            plane = self._splats[key] = np.exp(-d2 * self._splat_scale)
-        return plane
+            return np.exp(-d2 * self._splat_scale)
+
+        return _kept(self._splats, (s.position_m[:2].tobytes(), origin), _SPLAT_CACHE, make)
 
     def _cost_planes(self, now: Snapshot, cost_s: FloatArray | None, cells: IntArray | slice,
                      origin: tuple[int, int]) -> tuple[FloatArray, FloatArray]:
         """``(min(c / c_r, clip) [L, cells], exp(−c_min / (2 c_r)) [cells])``: the cost planes and the reach
         weight of the position of ``now`` (costs ``c`` scaled by the cost of a move of ``radius_m``), computed
         once per position and window like :meth:`_splat`."""
-        key = (now.position_m.tobytes(), origin)
-        planes = self._costs.get(key)
-        if planes is None:
-            if len(self._costs) >= _COST_PLANE_CACHE:
-                self._costs.clear()
+        def make() -> tuple[FloatArray, FloatArray]:
             cost = self._cost(now, cost_s).reshape(self.levels, -1)[:, cells] / self._cost_scale
-            planes = self._costs[key] = np.minimum(cost, _COST_CLIP), np.exp(-0.5 * cost.min(axis=0))
-        return planes
+            return np.minimum(cost, _COST_CLIP), np.exp(-0.5 * cost.min(axis=0))
+
+        return _kept(self._costs, (now.position_m.tobytes(), origin), _COST_PLANE_CACHE, make)
 
     def _cost(self, now: Snapshot, cost_s: FloatArray | None) -> FloatArray:
         return self.problem.cost_s(now.position_m, self.problem.lattice.positions) if cost_s is None else cost_s

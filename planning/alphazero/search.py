@@ -216,15 +216,27 @@ class SearchResult:
     """The root slot the search chose: the most visited (PUCT; :func:`best_slot`), or the Gumbel root's pick."""
 
 
+def _normalised_q(node: Node, total: float) -> FloatArray | None:
+    """:func:`normalised_q` for a node with ``total`` visits, or ``None`` where it is 0.5 everywhere."""
+    n = node.child_n
+    seen = n > 0
+    seen_q = node.child_w[seen] / n[seen]
+    if seen_q.size < 2:
+        return None
+    lo, hi = float(seen_q.min()), float(seen_q.max())
+    if hi - lo <= 1e-12:
+        return None
+    v = node.value if node.value is not None else 0.0
+    q = np.full(len(n), float((v + node.child_w.sum()) / (1.0 + total)))  # unvisited: V̄(s)
+    q[seen] = seen_q
+    return np.clip((q - lo) / (hi - lo), 0.0, 1.0)
+
+
 def normalised_q(node: Node) -> FloatArray:
     """``Q̃ [K]``: min-max over the visited actions' ``Q`` (unvisited: ``V̄(s)`` on the same scale, clipped to
     [0, 1]); 0.5 everywhere while fewer than two visited actions differ."""
-    q = node.q_values()
-    seen = q[node.child_n > 0]
-    if seen.size < 2 or float(seen.max() - seen.min()) <= 1e-12:
-        return np.full_like(q, 0.5)
-    lo, hi = float(seen.min()), float(seen.max())
-    return np.clip((q - lo) / (hi - lo), 0.0, 1.0)
+    q = _normalised_q(node, node.visits)
+    return np.full(len(node.actions), 0.5) if q is None else q
 
 
 def exploration_factor(total_visits: float, c1: float, c2: float) -> float:
@@ -233,22 +245,11 @@ def exploration_factor(total_visits: float, c1: float, c2: float) -> float:
 
 
 def puct_scores(node: Node, c1: float, c2: float) -> FloatArray:
-    """``PUCT(s, a) [K]`` of eq. 7: :func:`normalised_q` plus the exploration term, in one pass over the
-    node's statistics (this runs at every step of every simulation)."""
-    n = node.child_n
-    total = float(n.sum())
-    explore = node.prior * exploration_factor(total, c1, c2) / (1.0 + n)
-    seen = n > 0
-    seen_q = node.child_w[seen] / n[seen]
-    if seen_q.size < 2:
-        return 0.5 + explore
-    lo, hi = float(seen_q.min()), float(seen_q.max())
-    if hi - lo <= 1e-12:
-        return 0.5 + explore
-    v = node.value if node.value is not None else 0.0
-    q = np.full(len(n), float((v + node.child_w.sum()) / (1.0 + total)))
-    q[seen] = seen_q
-    return np.clip((q - lo) / (hi - lo), 0.0, 1.0) + explore
+    """``PUCT(s, a) [K]`` of eq. 7 (this runs at every step of every simulation: the visit total is summed once)."""
+    total = float(node.child_n.sum())
+    explore = node.prior * exploration_factor(total, c1, c2) / (1.0 + node.child_n)
+    q = _normalised_q(node, total)
+    return 0.5 + explore if q is None else q + explore
 
 
 def pruned_visits(node: Node, c1: float, c2: float, k: float) -> FloatArray:
