@@ -45,6 +45,13 @@ schedules the root's actions by Gumbel-top-k and sequential halving and plays th
 Batched leaf evaluation: up to ``batch_size`` leaves are selected one after another with a *virtual loss* (each
 edge on a pending path counts one extra visit that returned 0, so the next selection prefers other paths), then
 evaluated by one network call, then backed up. ``batch_size = 1`` is the plain sequential search.
+
+Deferred final leaves (``SearchConfig.defer_final_leaves``, mission time with the PUCT root): once the last
+batch is selected every visit count is final, and the plan (the most visited root action, then the most visited
+child at each step below it) reads values only to break a tie in visits. So the last batch is evaluated only
+when a tie along that chain involves an action a pending leaf lies below (:func:`plan_is_settled`); otherwise
+its leaves are left unevaluated and the plan is the one the full search gives (their visits count, their returns
+are missing from ``Q``).
 """
 
 from __future__ import annotations
@@ -116,6 +123,10 @@ class SearchConfig:
     unmeasured_in_roi: bool = False
     """Where the prior mean ``μ₀`` is below the ROI threshold ``μ_th``, plan for the ROI of
     ``β = max(β, 2 (μ_th − μ₀) / σ²)``, which keeps a cell in it until it is measured (:func:`planning_roi`)."""
+    defer_final_leaves: bool = True
+    """PUCT root at mission time: evaluate the last batch's leaves only when their values can change the plan
+    (:meth:`TreeSearch.run`); the plan is the same either way. Ignored in training and with the Gumbel root,
+    whose targets and finalists read every value."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -214,6 +225,9 @@ class SearchResult:
     """Network value of the root."""
     action_slot: int
     """The root slot the search chose: the most visited (PUCT; :func:`best_slot`), or the Gumbel root's pick."""
+    deferred: int = 0
+    """Simulations whose leaf was never evaluated (``SearchConfig.defer_final_leaves``): their visits are in
+    ``visits``, their returns are not in ``q``."""
 
 
 def _normalised_q(node: Node, total: float) -> FloatArray | None:
@@ -370,9 +384,12 @@ class TreeSearch:
             node.child_n[k] += 1.0
             node.child_w[k] += g
 
-    def _simulate(self, root: Node, count: int, firsts: list[int] | None = None) -> None:
+    def _simulate(self, root: Node, count: int, firsts: list[int] | None = None,
+                  defer_last: bool = False) -> list[tuple[list[tuple[Node, int]], Node]]:
         """``count`` simulations from ``root`` (the ``i``-th through root slot ``firsts[i]`` when given), in
-        batches of up to ``batch_size`` leaves under virtual loss; every batch is evaluated before returning."""
+        batches of up to ``batch_size`` leaves under virtual loss. Every batch is evaluated and backed up before
+        returning, except with ``defer_last`` the last one: it is returned as ``(path, leaf)`` pairs, its
+        virtual losses in place (:meth:`_finish` evaluates it)."""
         done = 0
         while done < count:
             pending: list[tuple[list[tuple[Node, int]], Node]] = []
@@ -388,12 +405,20 @@ class TreeSearch:
                     node.child_n[k] += 1.0  # virtual loss: one more visit that returned 0
                 pending.append((path, leaf))
                 done += 1
-            if pending:
-                self._evaluate([leaf for _, leaf in pending])
-                for path, leaf in pending:
-                    for node, k in path:
-                        node.child_n[k] -= 1.0
-                    self._backup(path, leaf.value)  # type: ignore[arg-type]
+            if pending and defer_last and done >= count:
+                return pending
+            self._finish(pending)
+        return []
+
+    def _finish(self, pending: list[tuple[list[tuple[Node, int]], Node]]) -> None:
+        """Evaluate the pending leaves in one network call, lift their virtual losses and back them up."""
+        if not pending:
+            return
+        self._evaluate([leaf for _, leaf in pending])
+        for path, leaf in pending:
+            for node, k in path:
+                node.child_n[k] -= 1.0
+            self._backup(path, leaf.value)  # type: ignore[arg-type]
 
     def run(self, root: Node, rng: np.random.Generator) -> SearchResult:
         """``simulations`` simulations from ``root``; ``rng`` draws the root noise (training only)."""
@@ -412,7 +437,10 @@ class TreeSearch:
         if cfg.training and cfg.dirichlet_epsilon > 0:
             eta = rng.dirichlet(np.full(len(root.actions), cfg.dirichlet_alpha))
             root.prior = (1.0 - cfg.dirichlet_epsilon) * root.prior + cfg.dirichlet_epsilon * eta
-        self._simulate(root, cfg.simulations)
+        deferred = self._simulate(root, cfg.simulations, defer_last=cfg.defer_final_leaves and not cfg.training)
+        if deferred and not plan_is_settled(root, deferred):
+            self._finish(deferred)
+            deferred = []
         visits = root.child_n.copy()
         if cfg.training and cfg.forced_playouts:
             target = pruned_visits(root, cfg.c1, cfg.c2, cfg.forced_k)
@@ -420,8 +448,9 @@ class TreeSearch:
                 target = visits
         else:
             target = visits
-        return SearchResult(root.actions, visits, target / target.sum(), root.q_values(), root.prior.copy(),
-                            float(root.value), best_slot(root))  # type: ignore[arg-type]
+        q = root.q_values() if not deferred else _evaluated_q(root, deferred)
+        return SearchResult(root.actions, visits, target / target.sum(), q, root.prior.copy(),
+                            float(root.value), best_slot(root), len(deferred))  # type: ignore[arg-type]
 
     def _greedy_slot(self, node: Node) -> int | None:
         """The slot of the greedy planner's choice at ``node``: the highest one-step reward ``ΔTr / (c + c₀)``;
@@ -458,6 +487,38 @@ class TreeSearch:
         target = gumbel.improved_policy(logits, sig)
         return SearchResult(root.actions, root.child_n.copy(), target, root.q_values(), root.prior.copy(),
                             float(root.value), in_play[0])  # type: ignore[arg-type]
+
+
+def plan_is_settled(root: Node, pending: list[tuple[list[tuple[Node, int]], Node]]) -> bool:
+    """Whether the plan is the same whatever values the ``pending`` leaves (under virtual loss) turn out to have.
+
+    The plan is the chain :func:`principal_variation` walks from ``root`` by :func:`best_slot`: the most visited
+    action, ties broken by ``Q``, then by the prior. Visit counts are final once the last batch is selected, so
+    a node's choice can change only where its most visited actions tie and a pending path runs through one of
+    them (the tied actions are visited, so their ``Q`` is their own returns' mean). The check walks the whole
+    chain, so it holds for any ``horizon``."""
+    through = {(id(node), k) for path, _ in pending for node, k in path}
+    node: Node | None = root
+    while node is not None and not node.terminal and node.visits > 0:
+        n = node.child_n
+        tied = np.flatnonzero(n == n.max())
+        if len(tied) > 1 and any((id(node), int(k)) in through for k in tied):
+            return False
+        node = node.children[best_slot(node)]
+    return True
+
+
+def _evaluated_q(root: Node, deferred: list[tuple[list[tuple[Node, int]], Node]]) -> FloatArray:
+    """``[K]`` the root's mean action values over its evaluated simulations only (:meth:`Node.q_values` with the
+    deferred simulations' visits taken out)."""
+    n = root.child_n.copy()
+    for path, _ in deferred:
+        n[path[0][1]] -= 1.0
+    v = root.value if root.value is not None else 0.0
+    q = np.full(len(n), float((v + root.child_w.sum()) / (1.0 + n.sum())))
+    seen = n > 0
+    q[seen] = root.child_w[seen] / n[seen]
+    return q
 
 
 def best_slot(root: Node) -> int:

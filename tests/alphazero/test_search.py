@@ -1,13 +1,15 @@
-"""PUCT on a hand-built tree, pruned targets, no noise at mission time, valid-action masking, virtual loss."""
+"""PUCT on a hand-built tree, pruned targets, no noise at mission time, valid-action masking, virtual loss,
+deferred final leaves."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from mapping import predict_covariance
+from mapping import predict_covariance, update
 from planning.alphazero.features import FeatureEncoder
 from planning.alphazero.inference import make_evaluator
 from planning.alphazero.model import Model
@@ -17,10 +19,13 @@ from planning.alphazero.search import (
     TreeSearch,
     best_slot,
     normalised_q,
+    plan_is_settled,
+    principal_variation,
     pruned_visits,
     puct_scores,
     step_reward,
 )
+from planning.planner import make_planner
 from planning.prediction import PredictedCovariance
 from planning.problem import PlanningProblem, PlanningState
 
@@ -221,3 +226,42 @@ def test_nodes_hold_low_rank_factors_and_a_finished_tree_is_freed_without_the_co
         assert all(r() is None for r in refs)  # no reference cycle (children do not point back at parents)
     finally:
         gc.enable()
+
+
+def test_a_plan_is_settled_unless_a_pending_leaf_lies_below_a_tie_on_its_chain() -> None:
+    root = _hand_node([0.5, 0.3, 0.2], [3, 3, 1], [1.0, 2.0, 0.0], value=0.0)  # tie at the top: Q decides
+    child = _hand_node([0.6, 0.4], [2, 0], [1.0, 0.0], value=0.0)
+    root.children[1] = child  # best_slot(root) = 1 (higher Q), then the child's unique most visited action
+    assert plan_is_settled(root, [])
+    assert plan_is_settled(root, [([(root, 2)], child)])  # below an action outside the tie
+    assert not plan_is_settled(root, [([(root, 0)], child)])  # its value could lift action 0's Q over 1's
+    assert not plan_is_settled(root, [([(root, 1), (child, 0)], child)])
+    child.child_n[:] = [1, 1]  # a tie one step down the chain, with a pending leaf below it
+    assert not plan_is_settled(root, [([(root, 1), (child, 1)], child)])
+    assert plan_is_settled(_hand_node([0.5, 0.5], [4, 3], [1.0, 2.0], value=0.0), [([(root, 1)], child)])
+
+
+def test_deferred_final_leaves_give_the_full_searchs_plans_with_fewer_network_calls(
+        benchmark: PlanningProblem) -> None:
+    planner = make_planner("alphazero", benchmark, {})
+    full = TreeSearch(benchmark, planner.search.encoder, planner.search.evaluator,  # type: ignore[attr-defined]
+                      replace(planner.search.config, defer_final_leaves=False))  # type: ignore[attr-defined]
+    lazy = TreeSearch(benchmark, full.encoder, full.evaluator, replace(full.config, defer_final_leaves=True))
+    rng = np.random.default_rng(4)
+    truth = rng.uniform(0.0, 1.0, benchmark.grid.n_cells)
+    state, deferred, settled_by_values = benchmark.initial_state(), 0, 0
+    for _ in range(12):
+        roots = [lazy.root(state), full.root(state)]
+        results = [search.run(root, rng) for search, root in zip((lazy, full), roots, strict=True)]
+        assert results[0].action_slot == results[1].action_slot
+        np.testing.assert_array_equal(results[0].visits, results[1].visits)
+        assert principal_variation(roots[0], results[0].action_slot, 99) == \
+            principal_variation(roots[1], results[1].action_slot, 99)
+        deferred += results[0].deferred
+        settled_by_values += results[0].deferred == 0
+        assert results[1].deferred == 0
+        target = benchmark.lattice.positions[int(roots[0].actions[results[0].action_slot])]
+        model = benchmark.measurement_model(target)
+        state = state.advanced(update(state.belief, model, model.simulate(truth, rng)), target,
+                               float(benchmark.cost_s(state.position_m, target)))
+    assert deferred > 0 and settled_by_values > 0  # both branches ran
