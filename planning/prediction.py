@@ -190,7 +190,8 @@ class ImageRows:
 
     def __init__(self, model_of: Callable[[int], MeasurementModel], size: int) -> None:
         self._model_of = model_of
-        self._rows: list[NDArray[np.intp] | None] = [None] * size
+        self._table = np.zeros((size, 0), dtype=np.intp)                        # [size, m]: support ids, 0-padded
+        self._lengths = np.full(size, -1, dtype=np.intp)                         # rows per action; -1: unregistered
         self._noise = np.zeros(size)
         self._index: dict[tuple[bytes, bytes], int] = {}
         self._cells: list[NDArray[np.intp]] = []
@@ -216,21 +217,24 @@ class ImageRows:
                 self._weights.append(weights[lo:hi])
                 self._packed = None
             ids[r] = index
-        self._rows[action] = ids
+        if m > self._table.shape[1]:
+            self._table = np.pad(self._table, ((0, 0), (0, m - self._table.shape[1])))
+        self._table[action, :m] = ids
+        self._lengths[action] = m
         self._noise[action] = model.noise_variance
         return ids
 
     def rows(self, actions: NDArray[np.integer]) -> tuple[NDArray[np.intp], NDArray[np.bool_], FloatArray]:
         """``(rows [A, m], live [A, m], noise [A])``: each action's support indices, zero-padded to the longest
         image (``live`` marks the real ones), and its measurement noise variance."""
-        ids = [self._rows[a] if self._rows[a] is not None else self._register(int(a)) for a in actions]
-        lengths = np.array([len(i) for i in ids], dtype=np.intp)
+        actions = np.asarray(actions, dtype=np.intp)
+        lengths = self._lengths[actions]
+        for a in actions[lengths < 0]:
+            self._register(int(a))
+        lengths = self._lengths[actions]
         m = int(lengths.max(initial=0))
         live = np.arange(m)[None, :] < lengths[:, None]
-        rows = np.zeros((len(ids), m), dtype=np.intp)
-        if m:
-            rows[live] = np.concatenate(ids)
-        return rows, live, self._noise[np.asarray(actions, dtype=np.intp)]
+        return self._table[actions, :m], live, self._noise[actions]
 
     def supports(self, indices: NDArray[np.intp]) -> tuple[NDArray[np.intp], FloatArray]:
         """``(cells [U, q], weights [U, q])`` of the supports ``indices`` (padding: the support's first cell,

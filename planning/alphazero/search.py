@@ -156,12 +156,12 @@ def planning_roi(problem: PlanningProblem, belief: Belief, unmeasured_in_roi: bo
 class Node:
     """A state inside the tree; see the module docstring."""
 
-    __slots__ = ("cov", "position_m", "budget_s", "depth", "actions", "costs_s", "prior", "value",
-                 "child_n", "child_w", "child_r", "children", "features", "history", "logit_index")
+    __slots__ = ("_cov", "position_m", "budget_s", "depth", "actions", "costs_s", "prior", "value",
+                 "child_n", "child_w", "child_r", "children", "features", "history", "logit_index", "moves")
 
-    def __init__(self, cov: PredictedCovariance, position_m: FloatArray, budget_s: float, depth: int,
+    def __init__(self, cov: PredictedCovariance | None, position_m: FloatArray, budget_s: float, depth: int,
                  history: tuple[Snapshot, ...], actions: IntArray, costs_s: FloatArray) -> None:
-        self.cov = cov                      # P = P₀ − FᵀF, F [M, N]: nothing N×N is held per node
+        self._cov = cov                     # P = P₀ − FᵀF, F [M, N]: nothing N×N is held per node
         self.position_m = position_m        # [3]
         self.budget_s = budget_s
         self.depth = depth
@@ -177,6 +177,19 @@ class Node:
         self.children: list[Node | None] = [None] * k
         self.features: NDArray[np.float32] | None = None
         self.logit_index: IntArray = actions  # [K] where each action's logit is in the network's output
+        self.moves: tuple[BoolArray, FloatArray] | None = None  # (valid [A], cost [A]) until the leaf is made
+
+    @property
+    def cov(self) -> PredictedCovariance:
+        """``P`` at this node; a leaf's is predicted when it is made, i.e. evaluated (:meth:`TreeSearch._make`)."""
+        if self._cov is None:
+            raise RuntimeError("alphazero: a leaf's covariance is predicted when it is evaluated, not before")
+        return self._cov
+
+    @property
+    def made(self) -> bool:
+        """Whether the covariance (and, for a non-terminal node, the input planes) exist."""
+        return self._cov is not None
 
     @property
     def terminal(self) -> bool:
@@ -233,17 +246,18 @@ class SearchResult:
 def _normalised_q(node: Node, total: float) -> FloatArray | None:
     """:func:`normalised_q` for a node with ``total`` visits, or ``None`` where it is 0.5 everywhere."""
     n = node.child_n
-    seen = n > 0
-    seen_q = node.child_w[seen] / n[seen]
-    if seen_q.size < 2:
+    seen = np.flatnonzero(n)
+    if seen.size < 2:
         return None
+    seen_q = node.child_w[seen] / n[seen]
     lo, hi = float(seen_q.min()), float(seen_q.max())
     if hi - lo <= 1e-12:
         return None
     v = node.value if node.value is not None else 0.0
-    q = np.full(len(n), float((v + node.child_w.sum()) / (1.0 + total)))  # unvisited: V̄(s)
-    q[seen] = seen_q
-    return np.clip((q - lo) / (hi - lo), 0.0, 1.0)
+    fill = ((v + float(node.child_w.sum())) / (1.0 + total) - lo) / (hi - lo)  # unvisited: V̄(s), clipped
+    q = np.full(len(n), min(max(fill, 0.0), 1.0))
+    q[seen] = (seen_q - lo) / (hi - lo)  # already in [0, 1]: lo ≤ Q ≤ hi
+    return q
 
 
 def normalised_q(node: Node) -> FloatArray:
@@ -258,12 +272,18 @@ def exploration_factor(total_visits: float, c1: float, c2: float) -> float:
     return math.sqrt(total_visits) * (c1 + math.log((total_visits + c2 + 1.0) / c2))
 
 
-def puct_scores(node: Node, c1: float, c2: float) -> FloatArray:
-    """``PUCT(s, a) [K]`` of eq. 7 (this runs at every step of every simulation: the visit total is summed once)."""
-    total = float(node.child_n.sum())
+def puct_scores(node: Node, c1: float, c2: float, total: float | None = None) -> FloatArray:
+    """``PUCT(s, a) [K]`` of eq. 7 (this runs at every step of every simulation: the visit total is summed once,
+    or passed in as ``total``)."""
+    if total is None:
+        total = float(node.child_n.sum())
     explore = node.prior * exploration_factor(total, c1, c2) / (1.0 + node.child_n)
     q = _normalised_q(node, total)
-    return 0.5 + explore if q is None else q + explore
+    if q is None:
+        explore += 0.5
+        return explore
+    q += explore
+    return q
 
 
 def pruned_visits(node: Node, c1: float, c2: float, k: float) -> FloatArray:
@@ -328,15 +348,32 @@ class TreeSearch:
         return self._node(now.cov, now.position_m, now.budget_s, 0, tuple(snapshots[1:HISTORY_DEPTH + 1]))
 
     def _expand(self, node: Node, k: int) -> Node:
-        """Create the child of action slot ``k``: predicted covariance (one more low-rank factor), reward,
-        valid actions."""
+        """Create the child of action slot ``k`` with its valid actions. A terminal child is made at once (its
+        reward is backed up now); any other is made when it is evaluated (:meth:`_make`), so a leaf that is
+        never evaluated (:attr:`SearchConfig.defer_final_leaves`) costs no predicted covariance or planes."""
         a = int(node.actions[k])
-        cov, gain = node.cov.after(self.problem.action_model(a), self._roi)
-        node.child_r[k] = step_reward(self.problem, self.reward, gain, float(node.costs_s[k]))
+        position_m, budget_s = self._positions[a], node.budget_s - float(node.costs_s[k])
+        valid, cost_all = self.problem.moves(position_m, budget_s)
+        actions = np.flatnonzero(valid)
         history = (node.snapshot(), *node.history)[:HISTORY_DEPTH]
-        child = self._node(cov, self._positions[a], node.budget_s - float(node.costs_s[k]), node.depth + 1, history)
+        child = Node(None, position_m, budget_s, node.depth + 1, history, actions, cost_all[actions])
+        child.moves = valid, cost_all
         node.children[k] = child
+        if child.terminal:
+            self._make(node, k, child)
         return child
+
+    def _make(self, parent: Node, k: int, child: Node) -> None:
+        """The child of ``parent``'s slot ``k``: predicted covariance (one more low-rank factor), the edge's
+        reward, and the input planes of a non-terminal child."""
+        cov, gain = parent.cov.after(self.problem.action_model(int(parent.actions[k])), self._roi)
+        parent.child_r[k] = step_reward(self.problem, self.reward, gain, float(parent.costs_s[k]))
+        child._cov = cov
+        valid, cost_all = child.moves  # type: ignore[misc]
+        child.moves = None
+        if not child.terminal:
+            child.features = self.encoder.encode(self._mean, self._roi, child.snapshots(), valid, cost_s=cost_all)
+            child.logit_index = self.encoder.logit_index(child.position_m, child.actions)
 
     def _evaluate(self, nodes: list[Node]) -> None:
         batch = np.stack([n.features for n in nodes])  # type: ignore[misc]
@@ -352,11 +389,12 @@ class TreeSearch:
     # --- one search -----------------------------------------------------------------------------------------
     def _select(self, node: Node, is_root: bool) -> int:
         cfg = self.config
-        if node.visits == 0:
+        total = float(node.child_n.sum())
+        if total == 0:
             return int(np.argmax(node.prior))
-        scores = puct_scores(node, cfg.c1, cfg.c2)
+        scores = puct_scores(node, cfg.c1, cfg.c2, total)
         if is_root and cfg.training and cfg.forced_playouts:
-            forced = np.sqrt(cfg.forced_k * node.prior * node.visits)
+            forced = np.sqrt(cfg.forced_k * node.prior * total)
             under = (node.child_n > 0) & (node.child_n < forced)
             if under.any():
                 scores = np.where(under, scores + 1e9, scores)
@@ -414,6 +452,8 @@ class TreeSearch:
         """Evaluate the pending leaves in one network call, lift their virtual losses and back them up."""
         if not pending:
             return
+        for path, leaf in pending:
+            self._make(*path[-1], leaf)
         self._evaluate([leaf for _, leaf in pending])
         for path, leaf in pending:
             for node, k in path:

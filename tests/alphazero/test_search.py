@@ -175,7 +175,7 @@ def test_only_the_covariance_evolves_and_rewards_are_roi_trace_reductions(ablati
     search.run(root, np.random.default_rng(0))
     roi = ablation.roi(state.belief)
     for k, child in enumerate(root.children):
-        if child is None:
+        if child is None or not child.made:  # a deferred final leaf: never evaluated, never predicted
             continue
         a = int(root.actions[k])
         gain = ablation.gain(state.belief.cov, ablation.action_model(a), roi)
@@ -214,7 +214,8 @@ def test_nodes_hold_low_rank_factors_and_a_finished_tree_is_freed_without_the_co
     state = ablation.initial_state()
     root = search.root(state)
     search.run(root, np.random.default_rng(0))
-    nodes = _walk(root)
+    nodes = [n for n in _walk(root) if n.made]
+    assert all(n.value is None and n.visits == 0 for n in _walk(root) if not n.made)  # deferred leaves only
     largest = max(ablation.action_model(a).n_measurements for a in range(ablation.lattice.size))
     for node in nodes:  # P₀ shared, F grows by one image's rows per level: nothing N×N per node
         assert node.cov.base is state.belief.cov
