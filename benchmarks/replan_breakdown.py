@@ -10,10 +10,12 @@ every recorded state ``--rounds`` times, with timers around
 - ``encode``: the input planes of a node; ``predict``: a child's predicted covariance (``PredictedCovariance.after``);
 - ``rest``: everything else in ``plan()`` (selection, backup, node bookkeeping, the principal variation).
 
+``--gp VARIANCE,LENGTHSCALE_M,MEAN`` flies and replans on that prior instead of the preset's (the paper's).
+
 ``--ref REV`` runs the same on git revision ``REV`` in a temporary worktree, alternating ``--pairs`` runs of
 each (so a machine whose speed drifts slows both alike), checks that both give the same plans on every state,
 and prints the median of the per-pair ratios of the replan p50. Run:
-``python benchmarks/replan_breakdown.py [--ref REV] [--cells 15] [--pairs 6] [--rounds 2]``.
+``python benchmarks/replan_breakdown.py [--ref REV] [--cells 15] [--pairs 6] [--rounds 2] [--gp V,L,M]``.
 """
 
 from __future__ import annotations
@@ -47,8 +49,10 @@ from planning.problem import PlanningProblem, preset
 import planning.prediction as prediction
 
 args = json.loads(sys.argv[1])
-problem = PlanningProblem(replace(preset("benchmark"), grid=Grid(args["cells"], args["cells"], 2.5),
-                                  budget_s=args["budget_s"]))
+from mapping.gp import GPParams
+base = preset("benchmark")
+gp = GPParams(*args["gp"]) if args["gp"] else base.gp
+problem = PlanningProblem(replace(base, grid=Grid(args["cells"], args["cells"], 2.5), budget_s=args["budget_s"], gp=gp))
 planner = make_planner("alphazero", problem)
 search = planner.search
 rng = np.random.default_rng(0)
@@ -111,10 +115,10 @@ print(json.dumps({"plans": plans, "p50_ms": float(np.median(walls) * 1e3), "mean
 """
 
 
-def run(tree: Path, cells: int, rounds: int) -> dict[str, Any]:
+def run(tree: Path, cells: int, rounds: int, gp: list[float] | None = None) -> dict[str, Any]:
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
            "MKL_NUM_THREADS": "1"}
-    payload = json.dumps({"cells": cells, "budget_s": BUDGETS[cells], "rounds": rounds})
+    payload = json.dumps({"cells": cells, "budget_s": BUDGETS[cells], "rounds": rounds, "gp": gp})
     done = subprocess.run([sys.executable, "-c", CHILD, payload], env=env, cwd=tree, capture_output=True, text=True,
                           check=False)
     if done.returncode != 0:
@@ -137,7 +141,19 @@ def main() -> None:
     parser.add_argument("--cells", type=int, default=15, choices=sorted(BUDGETS))
     parser.add_argument("--pairs", type=int, default=6, help="runs of each version (default 6)")
     parser.add_argument("--rounds", type=int, default=2, help="replans of every state per run (default 2)")
+    parser.add_argument("--gp", metavar="VARIANCE,LENGTHSCALE_M,MEAN",
+                        help="the prior instead of the preset's (the paper's 1.82, 3.67, 0.5), e.g. the calibrated "
+                             "prior of the grid's random fields: 0.1524,19.01,0.5222")
     args = parser.parse_args()
+    gp = None
+    if args.gp:
+        try:
+            gp = [float(x) for x in args.gp.split(",")]
+        except ValueError:
+            gp = []
+        if len(gp) != 3 or gp[0] <= 0 or gp[1] <= 0:
+            parser.error(f"--gp {args.gp!r}: give three numbers VARIANCE,LENGTHSCALE_M,MEAN with a positive "
+                         "variance and length scale")
     with tempfile.TemporaryDirectory() as scratch:
         ref_tree = None
         if args.ref:
@@ -148,12 +164,13 @@ def main() -> None:
             this, ref = [], []
             for _ in range(args.pairs):
                 if ref_tree is not None:
-                    ref.append(run(ref_tree, args.cells, args.rounds))
-                this.append(run(REPO, args.cells, args.rounds))
+                    ref.append(run(ref_tree, args.cells, args.rounds, gp))
+                this.append(run(REPO, args.cells, args.rounds, gp))
         finally:
             if ref_tree is not None:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(ref_tree)], check=False)
-    print(f"{args.cells}×{args.cells} cells, budget {BUDGETS[args.cells]:g} s; load average at the end "
+    prior = f"prior σ² {gp[0]:g}, ℓ {gp[1]:g} m, mean {gp[2]:g}" if gp else "the preset's prior"
+    print(f"{args.cells}×{args.cells} cells, budget {BUDGETS[args.cells]:g} s, {prior}; load average at the end "
           f"{os.getloadavg()[0]:.1f}")
     describe("this", this)
     if ref:
