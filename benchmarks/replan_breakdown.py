@@ -42,6 +42,7 @@ from collections import defaultdict
 from dataclasses import replace
 import numpy as np
 from mapping import update
+from mapping.gp import GPParams
 from mapping.grid import Grid
 from planning.evaluation import EvaluationSettings, repetitions
 from planning.planner import make_planner
@@ -49,7 +50,6 @@ from planning.problem import PlanningProblem, preset
 import planning.prediction as prediction
 
 args = json.loads(sys.argv[1])
-from mapping.gp import GPParams
 base = preset("benchmark")
 gp = GPParams(*args["gp"]) if args["gp"] else base.gp
 problem = PlanningProblem(replace(base, grid=Grid(args["cells"], args["cells"], 2.5), budget_s=args["budget_s"], gp=gp))

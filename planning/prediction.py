@@ -198,7 +198,7 @@ class ImageRows:
         self._weights: list[FloatArray] = []
         self._packed: tuple[NDArray[np.intp], FloatArray] | None = None
 
-    def _register(self, action: int) -> NDArray[np.intp]:
+    def _register(self, action: int) -> None:
         model = self._model_of(action)
         m = model.n_measurements
         rows, cols = np.nonzero(model.h)                                         # row-major: by row, then cell
@@ -222,7 +222,6 @@ class ImageRows:
         self._table[action, :m] = ids
         self._lengths[action] = m
         self._noise[action] = model.noise_variance
-        return ids
 
     def rows(self, actions: NDArray[np.integer]) -> tuple[NDArray[np.intp], NDArray[np.bool_], FloatArray]:
         """``(rows [A, m], live [A, m], noise [A])``: each action's support indices, zero-padded to the longest

@@ -211,11 +211,14 @@ class Node:
         v = self.value if self.value is not None else 0.0
         return float((v + self.child_w.sum()) / (1.0 + self.child_n.sum()))
 
-    def q_values(self) -> FloatArray:
-        """``[K]`` mean ``Q(s, a)``; unvisited actions take :meth:`mean_value`."""
-        q = np.full(len(self.actions), self.mean_value())
-        seen = self.child_n > 0
-        q[seen] = self.child_w[seen] / self.child_n[seen]
+    def q_values(self, visits: FloatArray | None = None) -> FloatArray:
+        """``[K]`` mean ``Q(s, a)``; unvisited actions take :meth:`mean_value`. ``visits``: counts to divide by
+        instead of ``child_n`` (the evaluated simulations only, :meth:`TreeSearch.run`)."""
+        n = self.child_n if visits is None else visits
+        v = self.value if self.value is not None else 0.0
+        q = np.full(len(self.actions), float((v + self.child_w.sum()) / (1.0 + n.sum())))
+        seen = n > 0
+        q[seen] = self.child_w[seen] / n[seen]
         return q
 
 
@@ -329,15 +332,22 @@ class TreeSearch:
         self._roi: BoolArray = np.zeros(0, dtype=bool)
 
     # --- nodes ----------------------------------------------------------------------------------------------
-    def _node(self, cov: PredictedCovariance, position_m: FloatArray, budget_s: float, depth: int,
+    def _node(self, cov: PredictedCovariance | None, position_m: FloatArray, budget_s: float, depth: int,
               history: tuple[Snapshot, ...]) -> Node:
+        """A node with its valid actions and their costs; the input planes come later (:meth:`_inputs`)."""
         valid, cost_all = self.problem.moves(position_m, budget_s)
         actions = np.flatnonzero(valid)
         node = Node(cov, position_m, budget_s, depth, history, actions, cost_all[actions])
+        node.moves = valid, cost_all
+        return node
+
+    def _inputs(self, node: Node) -> None:
+        """The input planes of a node whose covariance is known (none for a terminal one)."""
+        valid, cost_all = node.moves  # type: ignore[misc]
+        node.moves = None
         if not node.terminal:
             node.features = self.encoder.encode(self._mean, self._roi, node.snapshots(), valid, cost_s=cost_all)
-            node.logit_index = self.encoder.logit_index(position_m, actions)
-        return node
+            node.logit_index = self.encoder.logit_index(node.position_m, node.actions)
 
     def root(self, state: PlanningState) -> Node:
         """A fresh root for ``state``; fixes the planning ROI from its belief for this search."""
@@ -345,19 +355,17 @@ class TreeSearch:
         self._roi = planning_roi(self.problem, state.belief, self.config.unmeasured_in_roi)
         snapshots = state_snapshots(self.problem, state)
         now = snapshots[0]
-        return self._node(now.cov, now.position_m, now.budget_s, 0, tuple(snapshots[1:HISTORY_DEPTH + 1]))
+        root = self._node(now.cov, now.position_m, now.budget_s, 0, tuple(snapshots[1:HISTORY_DEPTH + 1]))
+        self._inputs(root)
+        return root
 
     def _expand(self, node: Node, k: int) -> Node:
         """Create the child of action slot ``k`` with its valid actions. A terminal child is made at once (its
         reward is backed up now); any other is made when it is evaluated (:meth:`_make`), so a leaf that is
         never evaluated (:attr:`SearchConfig.defer_final_leaves`) costs no predicted covariance or planes."""
-        a = int(node.actions[k])
-        position_m, budget_s = self._positions[a], node.budget_s - float(node.costs_s[k])
-        valid, cost_all = self.problem.moves(position_m, budget_s)
-        actions = np.flatnonzero(valid)
         history = (node.snapshot(), *node.history)[:HISTORY_DEPTH]
-        child = Node(None, position_m, budget_s, node.depth + 1, history, actions, cost_all[actions])
-        child.moves = valid, cost_all
+        child = self._node(None, self._positions[int(node.actions[k])], node.budget_s - float(node.costs_s[k]),
+                           node.depth + 1, history)
         node.children[k] = child
         if child.terminal:
             self._make(node, k, child)
@@ -369,11 +377,7 @@ class TreeSearch:
         cov, gain = parent.cov.after(self.problem.action_model(int(parent.actions[k])), self._roi)
         parent.child_r[k] = step_reward(self.problem, self.reward, gain, float(parent.costs_s[k]))
         child._cov = cov
-        valid, cost_all = child.moves  # type: ignore[misc]
-        child.moves = None
-        if not child.terminal:
-            child.features = self.encoder.encode(self._mean, self._roi, child.snapshots(), valid, cost_s=cost_all)
-            child.logit_index = self.encoder.logit_index(child.position_m, child.actions)
+        self._inputs(child)
 
     def _evaluate(self, nodes: list[Node]) -> None:
         batch = np.stack([n.features for n in nodes])  # type: ignore[misc]
@@ -488,7 +492,10 @@ class TreeSearch:
                 target = visits
         else:
             target = visits
-        q = root.q_values() if not deferred else _evaluated_q(root, deferred)
+        evaluated = root.child_n.copy()  # the deferred simulations' visits taken out of Q
+        for path, _ in deferred:
+            evaluated[path[0][1]] -= 1.0
+        q = root.q_values(evaluated)
         return SearchResult(root.actions, visits, target / target.sum(), q, root.prior.copy(),
                             float(root.value), best_slot(root), len(deferred))  # type: ignore[arg-type]
 
@@ -546,19 +553,6 @@ def plan_is_settled(root: Node, pending: list[tuple[list[tuple[Node, int]], Node
             return False
         node = node.children[best_slot(node)]
     return True
-
-
-def _evaluated_q(root: Node, deferred: list[tuple[list[tuple[Node, int]], Node]]) -> FloatArray:
-    """``[K]`` the root's mean action values over its evaluated simulations only (:meth:`Node.q_values` with the
-    deferred simulations' visits taken out)."""
-    n = root.child_n.copy()
-    for path, _ in deferred:
-        n[path[0][1]] -= 1.0
-    v = root.value if root.value is not None else 0.0
-    q = np.full(len(n), float((v + root.child_w.sum()) / (1.0 + n.sum())))
-    seen = n > 0
-    q[seen] = root.child_w[seen] / n[seen]
-    return q
 
 
 def best_slot(root: Node) -> int:
