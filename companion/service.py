@@ -240,14 +240,11 @@ class Service:
     # the state machine
     def _advance(self, now: float) -> None:
         v = self.vehicle
-        # The link is lost when the autopilot falls silent. A late HEARTBEAT alone (two lost in a row on a lossy
-        # link) only closes the safety gate until the next one arrives.
-        lost = v.silence_s(now) > self.config.link.heartbeat_timeout_s or \
-            v.heartbeat_age_s(now) > 2 * self.config.link.heartbeat_timeout_s
-        if self.state != "connecting" and lost:
+        timeout_s = self.config.link.heartbeat_timeout_s
+        if self.state != "connecting" and v.link_lost(now, timeout_s):
             self._lose_link(now)
         elif self.state == "connecting":
-            if v.known and not lost:
+            if v.link_found(now, timeout_s):
                 self.set_state("syncing", f"{self.profile.name} autopilot found")
                 self._sync()
         elif self.state == "syncing":

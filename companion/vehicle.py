@@ -191,6 +191,22 @@ class VehicleState:
         """Seconds since anything at all was heard from the autopilot."""
         return math.inf if self.heard_local_s is None else local_now_s - self.heard_local_s
 
+    def link_lost(self, local_now_s: float, timeout_s: float) -> bool:
+        """Nothing heard for ``timeout_s``, or no HEARTBEAT for twice that (a single late HEARTBEAT on a lossy link
+        only closes the safety gate until the next one arrives)."""
+        return self.silence_s(local_now_s) > timeout_s or self.heartbeat_age_s(local_now_s) > 2 * timeout_s
+
+    def link_found(self, local_now_s: float, timeout_s: float) -> bool:
+        """The bound autopilot is heard, and its latest HEARTBEAT is at most ``timeout_s`` old.
+
+        After a loss, other messages alone do not bring the link back: an outage of 5–6 s (1 Hz HEARTBEAT, 3 s
+        timeout) ends with a HEARTBEAT 5–6 s old, so "not lost" would hold until the next one is due, and lapse
+        (no HEARTBEAT for 6 s) if it came a moment late or was lost: a second loss in the middle of the resync.
+        The link's own loss needs silence or a HEARTBEAT older than ``timeout_s``, so a HEARTBEAT this fresh
+        was heard after it."""
+        return self.known and self.silence_s(local_now_s) <= timeout_s and \
+            self.heartbeat_age_s(local_now_s) <= timeout_s
+
     def airborne(self, min_altitude_m: float) -> bool:
         if self.landed_state != MAV_LANDED_STATE_UNDEFINED:
             return self.landed_state != MAV_LANDED_STATE_ON_GROUND

@@ -292,3 +292,21 @@ def test_a_plane_is_watched_never_commanded(tmp_path, monkeypatch) -> None:
     assert [r["type"] for r in records(service, "vehicle_type_refused")] == ["FIXED_WING"]
     assert not records(service, "preflight") and not records(service, "upload") and not records(service, "plan")
     assert {r["command"] for r in records(service, "command")} <= {511, 512}  # telemetry rates and HOME only
+
+
+def test_after_an_outage_positions_alone_do_not_bring_the_link_back() -> None:
+    """A 5.5 s outage ends with the last HEARTBEAT 5.5 s old: not lost by either limit once positions flow again,
+    but not found either until a HEARTBEAT heard after the loss (it would lapse at 6 s, mid-resync)."""
+    v = _bound()
+    for t in (4.0, 5.0):
+        v.handle(_heartbeat(1), t)
+        v.handle(_position(1, round(t * 1000)), t + 0.1)
+    assert v.link_found(5.2, 3.0) and not v.link_lost(5.2, 3.0)
+    assert v.link_lost(8.2, 3.0)  # 3.1 s of silence
+    v.handle(_position(1, 10_600), 10.6)  # the outage ends between two HEARTBEATs
+    assert not v.link_lost(10.6, 3.0) and not v.link_found(10.6, 3.0)
+    assert v.link_lost(11.1, 3.0)  # no HEARTBEAT for 6.1 s
+    v.handle(_heartbeat(1), 11.2)
+    assert v.link_found(11.2, 3.0) and not v.link_lost(11.2, 3.0)
+    v.handle(_heartbeat(1), 12.0)
+    assert not v.link_found(15.1, 3.0) and v.link_lost(15.1, 3.0)  # 3.1 s after the last message

@@ -86,6 +86,36 @@ def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
     assert measured_after and summary["upload_failures"] == 0
 
 
+def test_after_a_link_loss_only_a_fresh_heartbeat_brings_the_link_back(tmp_path) -> None:
+    """CI (and the suite under load, once) saw connecting, syncing, connecting, syncing after a 5 s drop: the
+    outage ended with the last HEARTBEAT 5-6 s old, positions alone began the resync, and when the next
+    HEARTBEAT came a moment late the 6 s HEARTBEAT limit lost the link again in the middle of the resync. Here
+    that HEARTBEAT is lost for sure: the drops are placed on the HEARTBEAT's phase (1 Hz on the simulation
+    clock, read off its arrival): 5.1 s of silence, 0.4 s of positions with the HEARTBEAT 5.4-5.8 s old, then
+    0.6 s more that swallow the next one. The resync waits for the HEARTBEAT after it and runs once."""
+    plan: dict[str, float] = {}
+
+    def drops_on_the_heartbeat_phase(service, sim, operator) -> None:
+        heard = service.vehicle.heartbeat_local_s
+        if "h" in plan or service.state != "active" or service.record.measurements < 2:
+            plan["seen"] = heard if heard is not None else -1.0
+            return
+        if heard != plan.get("seen"):  # a HEARTBEAT arrived in this pass: it was sent a moment ago
+            h = plan["h"] = sim.time_s
+            sim.faults.drop_link(5.1, at_s=h + 0.3)
+            sim.faults.drop_link(0.6, at_s=h + 5.8)
+
+    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=40.0, during=drops_on_the_heartbeat_phase,
+                               timeout_s=120.0)
+    assert "h" in plan
+    assert summary["state"] == "done", summary
+    states = [(r["state"], r["reason"]) for r in records(service, "state")]
+    lost = next(i for i, (s, why) in enumerate(states) if s == "connecting" and "link lost" in why)
+    assert [s for s, _ in states].count("connecting") == 1, states  # one loss, one resync
+    assert [s for s, _ in states[lost:]][:4] == ["connecting", "syncing", "passive", "active"], states[lost:]
+    assert len(records(service, "synced")) == 2
+
+
 def test_a_mission_whose_budget_ran_out_during_a_link_loss_is_finished_after_the_reconnect(tmp_path) -> None:
     """Seen in the suite-under-load record: a heartbeat gap on a starved machine lost the link near the end of a
     mission; the budget ran out and the vehicle flew its end action (RTL, an item of the mission, in AUTO) while
