@@ -124,6 +124,9 @@ class Service:
         self.housekeeping = Housekeeping(self)
         self.files = MissionFiles(self)
         self._stay_done = False
+        self._passes = 0
+        """Loop passes so far; ``_state_pass``: the pass in which the state was last entered."""
+        self._state_pass = 0
         """``run(until_landed=True)``: after the end action, wait in done for the landing instead of the next
         flight."""
         self.landed = False
@@ -186,6 +189,7 @@ class Service:
         """One pass: read what arrived, then timers, the state machine, transfers, the planner, captures."""
         msgs = self.link.poll(timeout_s)
         now = self.clock()
+        self._passes += 1
         self.housekeeping.ready()
         # Heartbeats first: a pilot's takeover anywhere in this batch ends every transfer before a request read
         # with it is answered (not one more item after the takeover's HEARTBEAT was read, whatever the order in
@@ -232,6 +236,7 @@ class Service:
         if state == self.state:
             return
         previous, self.state = self.state, state
+        self._state_pass = self._passes
         self.event("state", previous=previous, state=state, reason=reason)
         self.announce(f"{state}: {reason}", "warning" if previous == "active" and state != "ending" else "notice")
         self.notifier.status(f"{state}: {reason}")
@@ -259,7 +264,10 @@ class Service:
             self._active()
         elif self.state == "ending":
             self.ending.poll(now)
-        elif self.state == "done" and not v.armed and not v.airborne(self.config.handover.airborne_altitude_m):
+        elif self.state == "done" and self._state_pass < self._passes and not v.armed and \
+                not v.airborne(self.config.handover.airborne_altitude_m):
+            # Not in the pass that finished the mission: a disarm seen in this pass's HEARTBEATs (read before the
+            # state machine) finishes it there, and ``run(until_done=True)`` must see done before the next one.
             if not self.landed:
                 self.landed = True
                 self.event("landed", mode=v.mode)

@@ -286,6 +286,56 @@ def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(t
     assert not [r for r in records(service, "state") if r["state"] == "passive" and r["previous"] == "active"]
 
 
+def test_a_disarm_seen_after_the_landing_still_ends_the_run_in_done(tmp_path, monkeypatch) -> None:
+    """The suite under load once saw ``run(until_done=True)`` return a fresh mission's summary (state passive, 0
+    images): ArduPilot flies the RTL item in AUTO, so its own end is seen only at the disarm, in the HEARTBEATs a
+    pass reads before the state machine; that finished the mission, and when the landing was already known
+    (EXTENDED_SYS_STATE on the ground, read first) the state machine went on to the next flight in the same
+    pass. Here every disarmed HEARTBEAT after the hand-over comes 0.2 wall seconds late, so the landing is
+    always known first."""
+    from companion.link import Link
+    from companion.mav import MAV_MODE_FLAG_SAFETY_ARMED
+
+    blocked: dict[str, bool] = {}
+    held: list[tuple[float, object]] = []
+    send, poll = Link.send, Link.poll
+
+    def lossy(self, msg) -> bool:  # as in the test above: the vehicle ends the mission by itself
+        if self.component_id == 191 and blocked.get("on") \
+                and msg.get_type() in ("MISSION_ITEM_INT", "MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"):
+            return True
+        return send(self, msg)
+
+    def late_disarm(self, timeout_s: float) -> list:
+        msgs = poll(self, timeout_s)
+        if "on" not in blocked:
+            return msgs
+        now = time.monotonic()
+        out = []
+        for m in msgs:
+            if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1 and m.get_srcComponent() == 1 \
+                    and not m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED:
+                held.append((now, m))
+            else:
+                out.append(m)
+        while held and now - held[0][0] >= 0.2:
+            out.append(held.pop(0)[1])
+        return out
+
+    def during(service, sim, operator) -> None:
+        if "on" not in blocked and service.state == "active" and service.record.measurements >= 3:
+            blocked["on"] = True
+        elif blocked.get("on") and service.state != "active":
+            blocked["on"] = False
+
+    monkeypatch.setattr(Link, "send", lossy)
+    monkeypatch.setattr(Link, "poll", late_disarm)
+    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", budget_s=200.0, during=during)
+    assert summary["state"] == "done" and summary["measurements"] >= 3, summary
+    assert records(service, "end")[-1]["reason"] == "the vehicle landed after its own end action"
+    assert service.vehicle.landed_state == 1  # MAV_LANDED_STATE_ON_GROUND was known before the disarm
+
+
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_rejected_upload_and_lost_final_ack_are_recovered(tmp_path, flavour) -> None:
     summary, service = mission(tmp_path, flavour, faults=("reject-upload=1", "lose-final-ack=2"),
