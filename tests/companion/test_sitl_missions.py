@@ -251,18 +251,14 @@ def test_an_unanswered_rate_request_is_sent_again(tmp_path, monkeypatch) -> None
     assert summary["state"] == "done", summary
 
 
-@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
-def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(tmp_path, monkeypatch,
-                                                                             flavour) -> None:
-    """Uploads that do not land for longer than the hold (a slow, lossy link; seen as a rare 20 %-loss failure):
-    the vehicle flies its mission's end action by itself, lands and disarms. That is the mission's end, not a
-    pilot takeover: the companion finishes it (state done, log closed) instead of waiting passive for good."""
+def _uploads_blocked_after_three_images(monkeypatch, blocked: dict[str, bool]) -> Any:
+    """Not a single upload message gets through from the third image on while the companion is active, so the
+    vehicle flies its end action by itself; returns the ``during`` hook that switches the block."""
     from companion.link import Link
 
-    blocked: dict[str, bool] = {}
     send = Link.send
 
-    def lossy(self, msg) -> bool:  # not a single upload message gets through until the vehicle has ended itself
+    def lossy(self, msg) -> bool:
         if self.component_id == 191 and blocked.get("on") \
                 and msg.get_type() in ("MISSION_ITEM_INT", "MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"):
             return True
@@ -275,6 +271,16 @@ def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(t
             blocked["on"] = False
 
     monkeypatch.setattr(Link, "send", lossy)
+    return during
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(tmp_path, monkeypatch,
+                                                                             flavour) -> None:
+    """Uploads that do not land for longer than the hold (a slow, lossy link; seen as a rare 20 %-loss failure):
+    the vehicle flies its mission's end action by itself, lands and disarms. That is the mission's end, not a
+    pilot takeover: the companion finishes it (state done, log closed) instead of waiting passive for good."""
+    during = _uploads_blocked_after_three_images(monkeypatch, {})
     summary, service = mission(tmp_path, flavour, sensing="simulated", budget_s=200.0, during=during)
     assert summary["state"] == "done", summary
     assert summary["upload_failures"] >= 1
@@ -298,13 +304,8 @@ def test_a_disarm_seen_after_the_landing_still_ends_the_run_in_done(tmp_path, mo
 
     blocked: dict[str, bool] = {}
     held: list[tuple[float, object]] = []
-    send, poll = Link.send, Link.poll
-
-    def lossy(self, msg) -> bool:  # as in the test above: the vehicle ends the mission by itself
-        if self.component_id == 191 and blocked.get("on") \
-                and msg.get_type() in ("MISSION_ITEM_INT", "MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"):
-            return True
-        return send(self, msg)
+    poll = Link.poll
+    during = _uploads_blocked_after_three_images(monkeypatch, blocked)
 
     def late_disarm(self, timeout_s: float) -> list:
         msgs = poll(self, timeout_s)
@@ -322,13 +323,6 @@ def test_a_disarm_seen_after_the_landing_still_ends_the_run_in_done(tmp_path, mo
             out.append(held.pop(0)[1])
         return out
 
-    def during(service, sim, operator) -> None:
-        if "on" not in blocked and service.state == "active" and service.record.measurements >= 3:
-            blocked["on"] = True
-        elif blocked.get("on") and service.state != "active":
-            blocked["on"] = False
-
-    monkeypatch.setattr(Link, "send", lossy)
     monkeypatch.setattr(Link, "poll", late_disarm)
     summary, service = mission(tmp_path, "ardupilot", sensing="simulated", budget_s=200.0, during=during)
     assert summary["state"] == "done" and summary["measurements"] >= 3, summary
