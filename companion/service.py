@@ -124,11 +124,11 @@ class Service:
         self.housekeeping = Housekeeping(self)
         self.files = MissionFiles(self)
         self._stay_done = False
+        """``run(until_landed=True)``: after the end action, wait in done for the landing instead of the next
+        flight."""
         self._passes = 0
         """Loop passes so far; ``_state_pass``: the pass in which the state was last entered."""
         self._state_pass = 0
-        """``run(until_landed=True)``: after the end action, wait in done for the landing instead of the next
-        flight."""
         self.landed = False
         """The vehicle was seen down and disarmed after this mission was done."""
 

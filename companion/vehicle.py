@@ -203,9 +203,8 @@ class VehicleState:
         timeout) ends with a HEARTBEAT 5–6 s old, so "not lost" would hold until the next one is due, and lapse
         (no HEARTBEAT for 6 s) if it came a moment late or was lost: a second loss in the middle of the resync.
         The link's own loss needs silence or a HEARTBEAT older than ``timeout_s``, so a HEARTBEAT this fresh
-        was heard after it."""
-        return self.known and self.silence_s(local_now_s) <= timeout_s and \
-            self.heartbeat_age_s(local_now_s) <= timeout_s
+        was heard after it (and the silence is no longer than its age: a HEARTBEAT is heard too)."""
+        return self.known and self.heartbeat_age_s(local_now_s) <= timeout_s
 
     def airborne(self, min_altitude_m: float) -> bool:
         if self.landed_state != MAV_LANDED_STATE_UNDEFINED:
