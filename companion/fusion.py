@@ -149,6 +149,8 @@ class Fusion:
         svc, r = self.svc, self.svc.record
         event = svc.event
         if svc.state not in ("active", "ending") or r.budget_start_s is None:
+            if self._reconnecting(now):
+                return False  # held: fused if the companion has the vehicle again once the reconnect settles
             event("capture_ignored", image_index=capture.image_index, state=svc.state)
             return True
         pose = svc.area.to_local(capture.lat_deg, capture.lon_deg, capture.relative_alt_m)
@@ -187,6 +189,20 @@ class Fusion:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusion")
         self._inflight = (self._executor.submit(self._fuse, r.belief, m.model, m.z), record)
         return True
+
+    def _reconnecting(self, now: float) -> bool:
+        """The link to a vehicle flying this mission was lost and is coming back: connecting or syncing again, or
+        passive for at most ``link.heartbeat_timeout_s`` after the resync (the hand-over check of the next passes
+        makes it active again when the vehicle still flies the companion's mission in the hand-over mode). An
+        image the vehicle took meanwhile (its camera event heard as the link returned) is held until then, not
+        lost; a takeover during the outage leaves the companion passive, and the image is ignored as before."""
+        svc, r = self.svc, self.svc.record
+        if r.budget_start_s is None or r.finished:
+            return False
+        if svc.state in ("connecting", "syncing"):
+            return True
+        return svc.state == "passive" and svc.previous_state == "syncing" and \
+            now - svc.state_since_s <= svc.config.link.heartbeat_timeout_s
 
     def roi_trace(self, belief: Belief) -> float:
         """Uncertainty over the ROI: the ground truth's (≥ 0.4) when known, else the belief's planning ROI."""

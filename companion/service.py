@@ -129,6 +129,9 @@ class Service:
         self._passes = 0
         """Loop passes so far; ``_state_pass``: the pass in which the state was last entered."""
         self._state_pass = 0
+        self.previous_state = "connecting"
+        """The state before this one; ``state_since_s``: when (local clock) this one was entered."""
+        self.state_since_s = 0.0
         self.landed = False
         """The vehicle was seen down and disarmed after this mission was done."""
 
@@ -237,6 +240,7 @@ class Service:
             return
         previous, self.state = self.state, state
         self._state_pass = self._passes
+        self.previous_state, self.state_since_s = previous, self.clock()
         self.event("state", previous=previous, state=state, reason=reason)
         self.announce(f"{state}: {reason}", "warning" if previous == "active" and state != "ending" else "notice")
         self.notifier.status(f"{state}: {reason}")

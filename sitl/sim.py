@@ -4,7 +4,9 @@ Clock. The simulation advances in fixed steps of ``step_s`` (default 20 ms) on i
 faster than the wall clock. The loop sleeps (``select`` on the socket) until the next step is due or a message
 arrives, so it does not spin. Received messages are handled at the simulation time of the step they arrive
 after; events inside a step (a waypoint reached) carry their exact times. If the machine cannot keep up, the
-simulation runs as fast as it can (the achieved real-time factor is then below ``speedup``).
+simulation runs as fast as it can (the achieved real-time factor is then below ``speedup``). If the process is
+not run at all for more than ``_MAX_LAG_S`` (a stalled machine), the simulated world waits for it, as the real
+SITLs' lock-stepped physics does: the missed time is not flown in one burst.
 
 Determinism. Ground truth, camera noise and fault decisions come from one ``seed`` (independent streams), and
 nothing in the simulation reads the wall clock except to pace the steps: for the same sequence of received
@@ -41,8 +43,10 @@ log = logging.getLogger("sitl")
 
 _MIN_SLEEP_S = 0.002
 """Shortest wait between loop iterations: at high speed-ups several steps run per wake-up."""
-_MAX_LAG_S = 0.5
-"""Wall-clock lag after which the pacing is re-anchored instead of catching up."""
+_MAX_LAG_S = 0.25
+"""Wall-clock lag after which the pacing is re-anchored instead of catching up: a shorter stall is caught up (the
+pace stays ``speedup``), a longer one pauses the simulation (below the 0.3 s a 10x dry run's heartbeat timeout is
+in wall time, so a stall that loses the link never also flies the vehicle on while it is lost)."""
 _SIGNING_EPOCH_UNIX_S = 1420070400.0
 
 
@@ -242,6 +246,11 @@ class Sitl:
         while not self._stop.is_set():
             with self._lock:
                 now = time.monotonic()
+                if (now - wall0) - (self.autopilot.t_s - sim0) / speedup > _MAX_LAG_S:
+                    # This process was not run for a while (a stalled machine): the vehicle's world waited with
+                    # it, as a real SITL's lock-stepped physics does, instead of flying the missed time at once
+                    # with its link deaf (at 10x a 1 s stall would be 10 s of flight no client could steer).
+                    wall0, sim0 = now, self.autopilot.t_s
                 target_s = sim0 + (now - wall0) * speedup
                 while self.autopilot.t_s + step_s <= target_s + 1e-12:
                     self._step(self.autopilot.t_s + step_s)

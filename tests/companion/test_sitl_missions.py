@@ -116,6 +116,43 @@ def test_after_a_link_loss_only_a_fresh_heartbeat_brings_the_link_back(tmp_path)
     assert len(records(service, "synced")) == 2
 
 
+def test_an_image_heard_while_the_link_comes_back_is_fused_after_the_resync(tmp_path) -> None:
+    """A 3.5 s drop after the second image; the link then comes back slow (0.15 s latency each way), so the
+    resync's download lasts until the vehicle has taken its next image, whose camera event the companion hears
+    while syncing. It used to be logged ``capture_ignored`` (its waypoint then missed); it is held until the
+    hand-over check of the next passes finds the vehicle still on the companion's mission, then fused."""
+    plan: dict[str, float] = {}
+
+    def slow_comeback(service, sim, operator) -> None:
+        if "drop" not in plan:
+            if service.state == "active" and service.record.measurements >= 2:
+                sim.faults.drop_link(3.5)
+                sim.faults.set_latency(0.15)
+                plan["drop"] = sim.time_s
+        elif "images" not in plan:
+            if service.state == "syncing":
+                plan["images"] = len(sim.captures)
+        elif "image_s" not in plan:
+            if len(sim.captures) > plan["images"]:
+                plan["image_s"] = sim.time_s
+        elif "fast" not in plan and sim.time_s > plan["image_s"] + 0.3:  # heard (0.15 s later) while syncing
+            sim.faults.set_latency(0.0)
+            plan["fast"] = sim.time_s
+
+    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=40.0, during=slow_comeback, timeout_s=120.0)
+    assert "fast" in plan, plan
+    assert summary["state"] == "done", summary
+    log = records(service)
+    resync = [r for r in log if r["kind"] == "state" and r["previous"] == "connecting"][-1]
+    settled = next(r for r in log if r["kind"] == "state" and r["seq"] > resync["seq"] and r["state"] == "passive")
+    image = int(plan["images"])  # the vehicle's image index of the image taken while syncing
+    assert settled["autopilot_time_s"] > plan["image_s"] + 0.15, (settled, plan)  # it was heard before the resync
+    assert [r for r in log if r["kind"] == "capture_ignored"] == []
+    fused = [r for r in log if r["kind"] == "measurement" and r["image_index"] == image]
+    assert fused and fused[0]["seq"] > settled["seq"], fused
+    check_complete_log(service, summary)
+
+
 def test_a_mission_whose_budget_ran_out_during_a_link_loss_is_finished_after_the_reconnect(tmp_path) -> None:
     """Seen in the suite-under-load record: a heartbeat gap on a starved machine lost the link near the end of a
     mission; the budget ran out and the vehicle flew its end action (RTL, an item of the mission, in AUTO) while

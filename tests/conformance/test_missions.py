@@ -83,4 +83,11 @@ def test_a_dry_run_flies_against_the_vehicle_with_the_built_in_operator(vehicle:
     assert done.returncode == 0, done.stderr[-2000:]
     s = json.loads(out.read_text())
     assert s["state"] == "done" and s["flavour"] == vehicle.flavour and s["upload_failures"] == 0
-    assert s["measurements"] >= 20 and s["final_roi_trace"] <= 0.15 * s["initial_roi_trace"]
+    # On a shortfall, the states and losses say why (CI once saw 18 images where 34 is usual, with no log kept).
+    from companion.missionlog import read_log
+
+    log = read_log(Path(s["log_dir"]))
+    why = [(r["kind"], round(r["autopilot_time_s"] or 0.0, 2), r.get("state") or r.get("image_index") or r.get("index"),
+            r.get("reason", "")) for r in log.records
+           if r["kind"] in ("state", "capture_ignored", "capture_skipped", "waypoint_missed", "hover")]
+    assert s["measurements"] >= 20 and s["final_roi_trace"] <= 0.15 * s["initial_roi_trace"], (s, why)

@@ -97,3 +97,43 @@ def test_same_seed_same_run(tmp_path) -> None:
     assert a[0] == b[0]  # every byte sent, in order
     assert a[1] == b[1] and np.array_equal(a[2], b[2], equal_nan=True)
     assert a[0] != c[0] and not np.array_equal(a[2], c[2], equal_nan=True)
+
+
+def _boot_s(client: Client, settle_s: float) -> float:
+    """The vehicle's boot clock from the newest time-stamped message heard within ``settle_s``."""
+    stamped = [m for m in client.collect(settle_s) if hasattr(m, "time_boot_ms")]
+    assert stamped, "no time-stamped telemetry"
+    return stamped[-1].time_boot_ms / 1e3
+
+
+def test_a_stalled_stand_in_pauses_its_world_instead_of_flying_the_missed_time() -> None:
+    """A ``companion sitl`` process that the machine does not run for 1.5 s (SIGSTOP, as a starved CI machine
+    does) resumes where it stopped, as the real SITLs' lock-stepped physics do. Caught up in one burst, the vehicle
+    at 10x would fly 15 s in an instant while no client could steer it (a dry run lost half its images so)."""
+    import os
+    import signal
+    import time
+
+    speedup, stall_s = 10.0, 1.5
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "sitl", "--flavour", "px4", "--endpoint",
+                             "udpin:127.0.0.1:0", "--speedup", f"{speedup:g}", "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stdout is not None
+        client = Client(proc.stdout.readline().split()[2])
+        before_s = _boot_s(client, 0.3)
+        wall0 = time.monotonic()
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(stall_s)
+        os.kill(proc.pid, signal.SIGCONT)
+        after_s = _boot_s(client, 0.5)
+        wall_s = time.monotonic() - wall0
+        client.close()
+    finally:
+        proc.kill()
+        proc.wait(5)
+    flown_s = after_s - before_s
+    # Paused: the wall time less the stall, at the speed-up, plus at most the 0.25 s the pacing still catches up
+    # (2.5 s) and the reads' own spread. Caught up, it would be the whole wall time at the speed-up (≥ 20 s).
+    assert flown_s <= (wall_s - stall_s) * speedup + 4.0, (flown_s, wall_s)
+    assert flown_s >= 1.0, (flown_s, wall_s)  # and it did go on
