@@ -117,39 +117,40 @@ def test_after_a_link_loss_only_a_fresh_heartbeat_brings_the_link_back(tmp_path)
 
 
 def test_an_image_heard_while_the_link_comes_back_is_fused_after_the_resync(tmp_path) -> None:
-    """A 3.5 s drop after the second image; the link then comes back slow (0.15 s latency each way), so the
-    resync's download lasts until the vehicle has taken its next image, whose camera event the companion hears
-    while syncing. It used to be logged ``capture_ignored`` (its waypoint then missed); it is held until the
-    hand-over check of the next passes finds the vehicle still on the companion's mission, then fused."""
+    """Just after an image, on a leg of 5-7.5 s (read off the stand-in's flight), the link drops for 3.5 s and
+    comes back slow (0.25 s latency each way), so the resync's download is still running when the vehicle takes
+    its next image: the companion hears that camera event while connecting or syncing. It used to be logged
+    ``capture_ignored`` (its waypoint then missed); it is held until the hand-over check of the next passes
+    finds the vehicle still on the companion's mission, then fused. The latency ends once the image is heard,
+    so the uploads after the resync are quick and the vehicle never runs out of waypoints."""
     plan: dict[str, float] = {}
 
     def slow_comeback(service, sim, operator) -> None:
+        now = sim.time_s
         if "drop" not in plan:
-            if service.state == "active" and service.record.measurements >= 2:
-                sim.faults.drop_link(3.5)
-                sim.faults.set_latency(0.15)
-                plan["drop"] = sim.time_s
-        elif "images" not in plan:
-            if service.state == "syncing":
-                plan["images"] = len(sim.captures)
-        elif "image_s" not in plan:
-            if len(sim.captures) > plan["images"]:
-                plan["image_s"] = sim.time_s
-        elif "fast" not in plan and sim.time_s > plan["image_s"] + 0.3:  # heard (0.15 s later) while syncing
+            images = len(sim.captures)
+            if images != plan.get("images") and service.state == "active" and service.record.measurements >= 1:
+                leg_s = sim.autopilot.segment.t_end_s - now  # to the next waypoint, whose image comes on arrival
+                if 5.0 <= leg_s <= 7.5:
+                    sim.faults.drop_link(3.5)
+                    sim.faults.set_latency(0.25)
+                    plan.update(drop=now, image_s=now + leg_s)
+            plan["images"] = images
+        elif "fast" not in plan and len(sim.captures) > plan["images"] and now > plan["image_s"] + 0.5:
             sim.faults.set_latency(0.0)
-            plan["fast"] = sim.time_s
+            plan["fast"] = now
 
-    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=40.0, during=slow_comeback, timeout_s=120.0)
-    assert "fast" in plan, plan
+    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=80.0, during=slow_comeback, timeout_s=150.0)
+    assert "fast" in plan, ("no leg of 5-7.5 s after the first image", plan)
     assert summary["state"] == "done", summary
     log = records(service)
-    resync = [r for r in log if r["kind"] == "state" and r["previous"] == "connecting"][-1]
-    settled = next(r for r in log if r["kind"] == "state" and r["seq"] > resync["seq"] and r["state"] == "passive")
-    image = int(plan["images"])  # the vehicle's image index of the image taken while syncing
-    assert settled["autopilot_time_s"] > plan["image_s"] + 0.15, (settled, plan)  # it was heard before the resync
+    image = int(plan["images"])  # the vehicle's index of the image taken on arrival
+    lost = next(r for r in log if r["kind"] == "state" and r["state"] == "connecting" and "link lost" in r["reason"])
+    settled = next(r for r in log if r["kind"] == "state" and r["seq"] > lost["seq"] and r["state"] == "passive")
+    assert settled["autopilot_time_s"] > plan["image_s"] + 0.25, (settled, plan)  # heard before the resync ended
     assert [r for r in log if r["kind"] == "capture_ignored"] == []
     fused = [r for r in log if r["kind"] == "measurement" and r["image_index"] == image]
-    assert fused and fused[0]["seq"] > settled["seq"], fused
+    assert fused and fused[0]["seq"] > settled["seq"], (fused, plan)
     check_complete_log(service, summary)
 
 
