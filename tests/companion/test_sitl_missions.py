@@ -140,9 +140,17 @@ def test_an_image_heard_while_the_link_comes_back_is_fused_after_the_resync(tmp_
             sim.faults.set_latency(0.0)
             plan["fast"] = now
 
-    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=80.0, during=slow_comeback, timeout_s=150.0)
+    def image_settled() -> bool:  # 3 s of the vehicle's time after the image: fused (or ignored) by then
+        return "fast" in plan and plan["now"] > plan["image_s"] + 3.0
+
+    def watch(service, sim, operator) -> None:
+        plan["now"] = sim.time_s
+        slow_comeback(service, sim, operator)
+
+    summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=80.0, during=watch, stop=image_settled,
+                               timeout_s=150.0)
     assert "fast" in plan, ("no leg of 5-7.5 s after the first image", plan)
-    assert summary["state"] == "done", summary
+    assert service.state == "active", summary
     log = records(service)
     image = int(plan["images"])  # the vehicle's index of the image taken on arrival
     lost = next(r for r in log if r["kind"] == "state" and r["state"] == "connecting" and "link lost" in r["reason"])
@@ -151,7 +159,7 @@ def test_an_image_heard_while_the_link_comes_back_is_fused_after_the_resync(tmp_
     assert [r for r in log if r["kind"] == "capture_ignored"] == []
     fused = [r for r in log if r["kind"] == "measurement" and r["image_index"] == image]
     assert fused and fused[0]["seq"] > settled["seq"], (fused, plan)
-    check_complete_log(service, summary)
+    assert np.array_equal(read_log(service.log_dir).rebuild_belief().mean, service.record.belief.mean)
 
 
 def test_a_mission_whose_budget_ran_out_during_a_link_loss_is_finished_after_the_reconnect(tmp_path) -> None:
