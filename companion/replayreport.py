@@ -25,6 +25,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import ScalarFormatter
 
 from companion.replay import SUMMARY_KEYS, Replay, mission_start, percentile_ms, summary, summary_mismatch
+from companion.state import is_replan
 from mapping.grid import FloatArray
 
 FIGURES = ("map.png", "path.png", "metrics.png", "replanning.png", "budget.png")
@@ -165,7 +166,7 @@ def replanning_figure(rebuilt: Replay) -> Figure:
     """Wall-clock of every replanning call."""
     fig = Figure(figsize=(7.0, 3.8), layout="constrained")
     ax = fig.subplots()
-    ms = np.array([float(p["planning_ms"]) for p in rebuilt.log.of_kind("plan")])
+    ms = np.array([float(p["planning_ms"]) for p in rebuilt.log.of_kind("plan") if is_replan(p)])
     if ms.size:
         steps = np.arange(1, ms.size + 1)
         ax.bar(steps, ms, color="#1f77b4", width=0.8)

@@ -99,6 +99,13 @@ def _pos(v: Any) -> Position | None:
     return None if v is None else (float(v[0]), float(v[1]), float(v[2]))
 
 
+def is_replan(rec: dict[str, Any]) -> bool:
+    """A ``plan`` record of a planner's answer (a waypoint, or "done", with its latency), not the end of planning
+    that the budget's end or a planner failure logs (``planning_ms`` 0, no latency): only answers are the
+    mission's replanning times, live (``MissionRecord.replan_ms``) as in a replay."""
+    return rec.get("chosen_m") is not None or "latency_ms" in rec
+
+
 def restore(log: MissionLog) -> MissionRecord:
     """The record as it was when the log's last valid record was written."""
     r = MissionRecord(log.rebuild_belief())
@@ -109,7 +116,8 @@ def restore(log: MissionLog) -> MissionRecord:
         elif kind == "handover" and r.start_m is None:
             r.start_m = _pos(rec.get("start_m"))
         elif kind == "plan":
-            r.replan_ms.append(float(rec["planning_ms"]))
+            if is_replan(rec):
+                r.replan_ms.append(float(rec["planning_ms"]))
             if rec.get("chosen_m") is None:
                 r.planning_done = True
             else:

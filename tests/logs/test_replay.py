@@ -47,6 +47,25 @@ def test_replayed_summary_equals_the_live_summary(missions: list[Flown]) -> None
         assert figures["state"] == "done" and summary_mismatch(rebuilt, figures) == {}
 
 
+def test_the_end_of_planning_at_the_budgets_end_is_not_a_replanning_time(missions: list[Flown], tmp_path: Path) -> None:
+    """CI once saw a replayed p50 of 12.3 ms against the live 12.57: the budget ran out while the planner was
+    still wanted, and ``EndAction`` logged the end of planning as a ``plan`` record with ``planning_ms`` 0 (no
+    latency). Live, that is no replanning time; the replay counted it. Here such a record is appended to a
+    flown mission's log: the replayed times and their read-out stay the live ones."""
+    from companion.missionlog import MissionLogWriter
+    from companion.state import restore
+
+    flown = missions[0]
+    directory = tmp_path / "mission"
+    shutil.copytree(flown.directory, directory)
+    live = restore(read_log(directory)).replan_ms
+    writer = MissionLogWriter(directory, fsync=False)
+    writer.append("plan", {"autopilot_time_s": 99.0, "chosen_m": None, "planning_ms": 0.0, "budget_left_s": 0.0})
+    writer.close()
+    assert restore(read_log(directory)).replan_ms == live
+    assert summary(load(directory))["replan_ms_p50"] == flown.summary["replan_ms_p50"]
+
+
 def test_replay_command_writes_figures_json_and_markdown(missions: list[Flown], tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]) -> None:
     flown = missions[0]
