@@ -243,10 +243,14 @@ class Sitl:
         assert link is not None
         step_s, speedup = self.config.step_s, self.config.speedup
         wall0, sim0 = time.monotonic(), self.autopilot.t_s
+
+        def lag_s(now: float) -> float:  # wall seconds the simulation is behind its pace
+            return (now - wall0) - (self.autopilot.t_s - sim0) / speedup
+
         while not self._stop.is_set():
             with self._lock:
                 now = time.monotonic()
-                if (now - wall0) - (self.autopilot.t_s - sim0) / speedup > _MAX_LAG_S:
+                if lag_s(now) > _MAX_LAG_S:
                     # This process was not run for a while (a stalled machine): the vehicle's world waited with
                     # it, as a real SITL's lock-stepped physics does, instead of flying the missed time at once
                     # with its link deaf (at 10x a 1 s stall would be 10 s of flight no client could steer).
@@ -256,7 +260,7 @@ class Sitl:
                     self._step(self.autopilot.t_s + step_s)
                     if time.monotonic() - now > _MAX_LAG_S:
                         break
-                if (time.monotonic() - wall0) - (self.autopilot.t_s - sim0) / speedup > _MAX_LAG_S:
+                if lag_s(time.monotonic()) > _MAX_LAG_S:
                     wall0, sim0 = time.monotonic(), self.autopilot.t_s
                 next_wall = wall0 + (self.autopilot.t_s + step_s - sim0) / speedup
             messages = link.poll(max(next_wall - time.monotonic(), _MIN_SLEEP_S))
