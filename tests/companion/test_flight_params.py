@@ -39,8 +39,10 @@ def _fly(tmp_path: Path, flavour: str, *, faults: tuple[str, ...] = (),
     return fly(replace(sitl_config, **VEHICLE), config, timeout_s=90.0)
 
 
-@pytest.mark.parametrize(("flavour", "names"), [("ardupilot", ("WP_SPD", "WP_ACC", "WP_JERK")),
-                                                ("px4", ("MPC_XY_CRUISE", "MPC_ACC_HOR", "MPC_JERK_AUTO"))])
+@pytest.mark.parametrize(("flavour", "names"), [
+    ("ardupilot", ("WP_SPD", "WP_ACC", "WP_JERK")),
+    pytest.param("px4", ("MPC_XY_CRUISE", "MPC_ACC_HOR", "MPC_JERK_AUTO"), marks=pytest.mark.slow),  # ~8 s
+])
 def test_the_vehicles_limits_are_read_and_the_legs_are_planned_with_them(tmp_path, flavour, names) -> None:
     summary, service = _fly(tmp_path, flavour)
     assert summary["state"] == "done" and summary["measurements"] >= 5, summary

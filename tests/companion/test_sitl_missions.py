@@ -86,6 +86,7 @@ def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
     assert measured_after and summary["upload_failures"] == 0
 
 
+@pytest.mark.slow  # ~10 s: a whole stand-in mission; CI runs it in its slow step
 def test_after_a_link_loss_only_a_fresh_heartbeat_brings_the_link_back(tmp_path) -> None:
     """CI (and the suite under load, once) saw connecting, syncing, connecting, syncing after a 5 s drop: the
     outage ended with the last HEARTBEAT 5-6 s old, positions alone began the resync, and when the next
@@ -162,6 +163,7 @@ def test_an_image_heard_while_the_link_comes_back_is_fused_after_the_resync(tmp_
     assert np.array_equal(read_log(service.log_dir).rebuild_belief().mean, service.record.belief.mean)
 
 
+@pytest.mark.slow  # ~8 s: a whole stand-in mission; CI runs it in its slow step
 def test_a_mission_whose_budget_ran_out_during_a_link_loss_is_finished_after_the_reconnect(tmp_path) -> None:
     """Seen in the suite-under-load record: a heartbeat gap on a starved machine lost the link near the end of a
     mission; the budget ran out and the vehicle flew its end action (RTL, an item of the mission, in AUTO) while
@@ -204,6 +206,7 @@ def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
     assert summary["upload_retries"] > 0 or any(u["items_sent"] > n for u, n in zip(ups, in_ranges, strict=True))
 
 
+@pytest.mark.slow  # ~9 s: a whole stand-in mission; CI runs it in its slow step
 def test_a_lost_handover_download_is_tried_again(tmp_path) -> None:
     """CI once saw a 20 %-loss mission stay passive: the download that checks the vehicle's mission at the
     hand-over was lost, and the hand-over was refused for good. A lost download is no answer; it is retried."""
@@ -252,6 +255,7 @@ def test_the_operator_presses_again_when_a_command_goes_unanswered(tmp_path) -> 
     assert state.mode == "POSCTL", state.mode
 
 
+@pytest.mark.slow  # ~8 s: a whole stand-in mission; CI runs it in its slow step
 def test_the_operator_rearms_a_vehicle_that_disarmed_while_its_auto_was_lost(tmp_path) -> None:
     """The other way CI's 20 %-loss mission could stay passive: GUIDED and arm went through, every try of AUTO was
     lost, and ArduPilot disarmed itself on the ground (10 s idle). The operator starts again from what the
@@ -273,6 +277,7 @@ def test_the_operator_rearms_a_vehicle_that_disarmed_while_its_auto_was_lost(tmp
     assert summary["measurements"] >= 2
 
 
+@pytest.mark.slow  # ~7 s: a whole stand-in mission; CI runs it in its slow step
 def test_an_unanswered_rate_request_is_sent_again(tmp_path, monkeypatch) -> None:
     """ArduPilot streams nothing on a fresh companion port: if every try of the GLOBAL_POSITION_INT rate request
     is lost, the position never comes and the companion would wait in syncing for good (seen at 20 % loss)."""
@@ -320,7 +325,7 @@ def _uploads_blocked_after_three_images(monkeypatch, blocked: dict[str, bool]) -
     return during
 
 
-@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+@pytest.mark.parametrize("flavour", [pytest.param("ardupilot", marks=pytest.mark.slow), "px4"])  # ardupilot ~10 s
 def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(tmp_path, monkeypatch,
                                                                              flavour) -> None:
     """Uploads that do not land for longer than the hold (a slow, lossy link; seen as a rare 20 %-loss failure):
@@ -338,6 +343,7 @@ def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(t
     assert not [r for r in records(service, "state") if r["state"] == "passive" and r["previous"] == "active"]
 
 
+@pytest.mark.slow  # ~11 s: a whole stand-in mission; CI runs it in its slow step
 def test_a_disarm_seen_after_the_landing_still_ends_the_run_in_done(tmp_path, monkeypatch) -> None:
     """The suite under load once saw ``run(until_done=True)`` return a fresh mission's summary (state passive, 0
     images): ArduPilot flies the RTL item in AUTO, so its own end is seen only at the disarm, in the HEARTBEATs a
@@ -495,6 +501,7 @@ def test_problem_gp_fit_refits_the_prior_onboard_and_the_log_rebuilds_the_live_m
     assert np.array_equal(again.final.cov, service.record.belief.cov)
 
 
+@pytest.mark.slow  # ~12 s: a whole stand-in mission; CI runs it in its slow step
 def test_images_after_a_run_of_lost_camera_events_are_still_fused(tmp_path) -> None:
     """Found by the suite-under-load record (a 20 %-loss mission made 1 image in 120 s): the hand-over came late,
     the first waypoints' images were ignored while passive and two CAMERA_FEEDBACKs were lost, so every later

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
 from pymavlink import mavutil
 
 from tests.companion.sitl_helpers import mission
@@ -27,6 +28,7 @@ def _mode_commands_after_loiter(tlog_path: Any) -> tuple[bool, list[float]]:
     return switched, sent
 
 
+@pytest.mark.slow  # ~10 s: a whole stand-in mission; CI runs it in its slow step
 def test_a_takeover_during_the_end_action_cancels_the_rtl_being_resent(tmp_path) -> None:
     state: dict[str, Any] = {"taken": False, "ignored": 0}
 
