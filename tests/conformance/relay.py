@@ -1,4 +1,4 @@
-"""A loopback TCP relay that a test can cut: the companion connects to it, it connects on to the vehicle.
+"""Loopback relays that a test can cut: TCP (the companion connects to it, it connects on to the vehicle) and UDP.
 
 :meth:`TcpRelay.sever` closes both sides of every relayed connection and the listening socket, so that for
 ``refuse_s`` seconds the companion's reconnection attempts are refused (as when a radio or a network goes away);
@@ -182,3 +182,148 @@ class TcpRelay:
             self._close_pairs()
             if self._listener is not None:
                 self._listener.close()
+
+
+class UdpRelay:
+    """A loopback UDP relay that a test can silence, for vehicles whose companion link is UDP (PX4's onboard link).
+
+    UDP has no connection to lose: a cut is silence. The relay stands where the companion would: with
+    ``listen_port`` it binds the port the vehicle streams to (PX4's onboard link streams to 14540+N and fixes its
+    partner from the first datagram it receives, which then comes from this port, as from a companion listening
+    there); with ``server`` it sends to a vehicle that answers every peer (the stand-in's ``udpin`` server). What
+    the vehicle sends goes on to the companion's ``udpin`` port (:attr:`connection`) and its replies come back.
+
+    :meth:`sever` drops every datagram both ways for ``refuse_s`` seconds; :meth:`sever_at_next_upload` lets the
+    companion's next MISSION_COUNT / MISSION_WRITE_PARTIAL_LIST through (the rest of its datagram is dropped) and
+    then does the same. :attr:`events` notes "upload started: cutting", "severed" and "restored".
+    """
+
+    def __init__(self, host: str = "127.0.0.1", listen_port: int | None = None,
+                 server: tuple[str, int] | None = None) -> None:
+        if (listen_port is None) == (server is None):
+            raise ValueError("UdpRelay: give listen_port or server")
+        self.host = host
+        self._vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._vehicle_sock.bind((host, listen_port if listen_port is not None else 0))
+        self._vehicle_addr: tuple[str, int] | None = server
+        self._server = server
+        self._heard_vehicle = False
+        self._next_prime = 0.0
+        self._companion_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._companion_sock.bind((host, 0))
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind((host, 0))
+        self.port: int = probe.getsockname()[1]
+        """The companion's port (it listens there with ``udpin``)."""
+        probe.close()
+        self._lock = threading.Lock()
+        self._sever_for: float | None = None
+        self._sever_at_upload: float | None = None
+        self._silent_until: float | None = None
+        self._cut_at: float | None = None
+        self._stop = threading.Event()
+        self.events: list[tuple[float, str]] = []
+        self.severed_wall_s: float | None = None
+        self.dropped = 0
+        """Datagrams dropped while silent (both ways)."""
+        self._thread = threading.Thread(target=self._run, name="udp-relay", daemon=True)
+        self._thread.start()
+
+    @property
+    def connection(self) -> str:
+        return f"udpin:{self.host}:{self.port}"
+
+    def sever(self, refuse_s: float) -> None:
+        with self._lock:
+            self._sever_for = refuse_s
+
+    def sever_at_next_upload(self, refuse_s: float) -> None:
+        with self._lock:
+            self._sever_at_upload = refuse_s
+
+    def times(self, what: str) -> list[float]:
+        return [t for t, e in self.events if e.startswith(what)]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def _note(self, what: str) -> None:
+        self.events.append((time.monotonic(), what))
+
+    def _upload_start_end(self, data: bytes) -> int | None:
+        """Where the first upload opening in a datagram ends, or ``None``."""
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+        for msg in parser.parse_buffer(data) or []:
+            if msg.get_type() in _UPLOAD_STARTS:
+                buf = bytes(msg.get_msgbuf())
+                at = data.find(buf)
+                return at + len(buf) if at >= 0 else len(data)
+        return None
+
+    def _silent(self, now: float) -> bool:
+        if self._silent_until is None:
+            return False
+        if now < self._silent_until:
+            return True
+        self._silent_until = None
+        self._note("restored")
+        return False
+
+    def _from_companion(self, data: bytes, addr: tuple[str, int]) -> None:
+        now = time.monotonic()
+        if self._cut_at is not None or self._silent(now):
+            self.dropped += 1
+            return
+        with self._lock:
+            armed = self._sever_at_upload
+        if armed is not None:
+            end = self._upload_start_end(data)
+            if end is not None:
+                data = data[:end]
+                self._cut_at = now + _CUT_DELAY_S
+                self._note("upload started: cutting")
+        if self._vehicle_addr is not None:
+            self._vehicle_sock.sendto(data, self._vehicle_addr)
+
+    def _from_vehicle(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._vehicle_addr = addr
+        self._heard_vehicle = True
+        if self._silent(time.monotonic()):
+            self.dropped += 1
+            return
+        self._companion_sock.sendto(data, (self.host, self.port))
+
+    def _run(self) -> None:
+        socks = [self._vehicle_sock, self._companion_sock]
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                with self._lock:
+                    sever_for, self._sever_for = self._sever_for, None
+                    if self._cut_at is not None and now >= self._cut_at:
+                        sever_for, self._sever_at_upload = self._sever_at_upload, None
+                        self._cut_at = None
+                if sever_for is not None:
+                    self._silent_until = now + sever_for
+                    self.severed_wall_s = time.time()
+                    self._note("severed")
+                self._silent(now)
+                if self._server is not None and not self._heard_vehicle and now >= self._next_prime:
+                    # A server answers the peers it has heard: an empty datagram makes the relay one.
+                    self._next_prime = now + 0.5
+                    self._vehicle_sock.sendto(b"", self._server)
+                readable, _, _ = select.select(socks, [], [], 0.02)
+                for sock in readable:
+                    try:
+                        data, addr = sock.recvfrom(65536)
+                    except OSError:
+                        continue  # ICMP port unreachable from an end not listening yet
+                    if sock is self._vehicle_sock:
+                        self._from_vehicle(data, addr)
+                    else:
+                        self._from_companion(data, addr)
+        finally:
+            for s in socks:
+                s.close()

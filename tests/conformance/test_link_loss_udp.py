@@ -1,0 +1,153 @@
+"""Link loss mid-mission on a UDP companion link, on the built-in PX4 stand-in and the real PX4 SITL.
+
+PX4's onboard link is UDP: there is no connection to lose, so a cut is silence. The companion listens on the
+relay's port (:class:`tests.conformance.relay.UdpRelay`); the relay stands where a companion would (for the real
+PX4 it binds 14540+N, the port the onboard link streams to). Once a few images are fused, the relay lets the
+companion's next in-flight upload start (its MISSION_COUNT reaches the vehicle, its items do not), then drops
+every datagram both ways for ``SILENT_S`` wall seconds. The operator has its own link (PX4's GCS link on 14550,
+or the stand-in's endpoint), so the vehicle is never without a ground station. The companion must count the
+link as lost after its heartbeat timeout, learn the vehicle's mission again by download once it hears it, take
+the mission back and fly it to the end.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companion.commands.dryrun import vehicle_home
+from companion.fieldtest import FieldTest
+from tests.conformance.conftest import SPEEDUP, Vehicle, _builtin
+from tests.conformance.relay import UdpRelay
+
+pytestmark = pytest.mark.real_autopilot
+
+SILENT_S = 4.0
+"""Wall seconds the relay drops everything: longer than ``link.heartbeat_timeout_s`` (3 s), so the companion
+counts the link as lost, not just slow."""
+CUT_AFTER_IMAGES = 4
+
+
+@pytest.fixture(params=("builtin-px4", "px4"))
+def udp_vehicle(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[Vehicle, UdpRelay]]:
+    """A PX4 vehicle whose companion link is UDP, and the relay the companion reaches it through."""
+    name: str = request.param
+    if name.startswith("builtin-"):
+        proc, endpoint = _builtin("px4", tmp_path)
+        found = re.fullmatch(r"udpout:([^:]+):(\d+)", endpoint)
+        assert found, endpoint
+        relay = UdpRelay(server=(found.group(1), int(found.group(2))))
+        try:
+            yield (Vehicle(name, "px4", relay.connection, endpoint, SPEEDUP[name], vehicle_home(endpoint, 30.0)),
+                   relay)
+        finally:
+            relay.close()
+            proc.terminate()
+            proc.wait(10)
+        return
+    script = os.environ.get("PX4_SITL")
+    if not script:
+        pytest.skip("PX4_SITL is not set: no real px4 SITL to fly against (set it to its start-sitl script)")
+    if not Path(script).is_file():
+        pytest.skip(f"PX4_SITL={script} is not a file")
+    from sitl.real import start
+
+    instance = int(os.environ.get("REAL_SITL_INSTANCE", "0"))
+    real = start("px4", script, instance, tmp_path / "autopilot", SPEEDUP[name])
+    # The relay takes the port the onboard link streams to, before anything else sends PX4 a datagram from
+    # elsewhere (PX4 keeps the first sender as its partner).
+    relay = UdpRelay(listen_port=14540 + instance)
+    try:
+        time.sleep(1.0)
+        yield (Vehicle(name, "px4", relay.connection, real.operator, SPEEDUP[name],
+                       vehicle_home(relay.connection, 90.0)), relay)
+    finally:
+        relay.close()
+        real.stop()
+
+
+def _tlog_after(tlog: Path, wall_s: float) -> list[Any]:
+    from pymavlink import mavutil
+
+    out = []
+    reader = mavutil.mavlink_connection(str(tlog))
+    while (m := reader.recv_match()) is not None:
+        if getattr(m, "_timestamp", 0.0) >= wall_s:
+            out.append(m)
+    return out
+
+
+def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_mission_back(
+        udp_vehicle: tuple[Vehicle, UdpRelay], tmp_path: Path) -> None:
+    vehicle, relay = udp_vehicle
+    # The end hold covers the silence in the vehicle's time, as the default 10 s does a 4 s outage at 1×: at 10×
+    # the 4 wall seconds are 40 s of flight, and the stand-in flew the whole queue it held and began its RTL.
+    hold_s = max(10.0, (SILENT_S + 1.0) * vehicle.speedup + 10.0)
+    test = FieldTest(vehicle.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
+                     overrides={"mission": {"hold_s": hold_s}})
+    cut: dict[str, Any] = {}
+
+    def during(log: Any) -> None:
+        if cut or len(log.of_kind("measurement")) < CUT_AFTER_IMAGES:
+            return
+        if not any(r["state"] == "active" for r in log.of_kind("state")):
+            return
+        cut.update(armed=time.monotonic(), images=len(log.of_kind("measurement")))
+        relay.sever_at_next_upload(SILENT_S)
+
+    result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + SILENT_S, during=during)
+    assert cut, "the mission never reached the cut"
+    assert relay.times("upload started: cutting"), relay.events
+    assert relay.times("severed") and relay.times("restored"), relay.events
+    cut_wall = relay.severed_wall_s
+    assert cut_wall is not None
+    s, log = result.summary, result.log
+    assert not result.timed_out and result.returncode == 0, (result.operator_log, result.stderr[-2000:])
+    assert s["state"] == "done", s
+
+    records = log.records
+    lost = next(r for r in records if r["kind"] == "state" and r["state"] == "connecting"
+                and r["previous"] == "active")
+    assert "link lost" in lost["reason"], lost
+    # Lost after the heartbeat timeout (3 s) of silence, not before the silence began.
+    assert lost["wall_time_s"] >= cut_wall, (lost["wall_time_s"], cut_wall)
+    after_lost = [r for r in records if r["seq"] > lost["seq"]]
+    found = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "syncing")
+    synced = next(r for r in after_lost if r["kind"] == "synced")
+    assert synced["seq"] > found["seq"]
+    back = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "active")
+    assert back["seq"] > synced["seq"] and back["reason"] == "handed over in AUTO", back
+    before = [r for r in records if r["kind"] == "measurement" and r["seq"] < lost["seq"]]
+    after = [r for r in records if r["kind"] == "measurement" and r["seq"] > back["seq"]]
+    assert len(after) >= 3, (len(before), len(after))
+    assert s["upload_failures"] == 0, s
+    ups_after = [u for u in log.of_kind("upload") if u["seq"] > back["seq"] and u["ok"]]
+    assert ups_after, "no upload after the link came back"
+    assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    assert relay.dropped > 0
+
+    # From the .tlog: after the silence the companion asked for the vehicle's mission and was answered, and
+    # heard MISSION_CURRENT again; what the vehicle said about the cut upload is printed.
+    assert result.tlog is not None
+    later = _tlog_after(result.tlog, cut_wall)
+    sent = [m.get_type() for m in later if m.get_srcComponent() == 191]
+    heard = [m for m in later if m.get_srcComponent() == 1]
+    assert "MISSION_REQUEST_LIST" in sent
+    assert any(m.get_type() == "MISSION_COUNT" for m in heard)
+    assert any(m.get_type() == "MISSION_CURRENT" for m in heard)
+    acks = [int(m.type) for m in heard if m.get_type() == "MISSION_ACK"]
+    texts = [r["text"] for r in after_lost if r["kind"] == "autopilot_statustext"]
+    print(f"\nUDP silence [{vehicle.name}]: images {len(before)} before the cut, {len(after)} after the companion "
+          f"was active again ({s['measurements']} in all); relay silent {SILENT_S:g} s, dropped {relay.dropped} "
+          f"datagrams; link lost logged {lost['wall_time_s'] - cut_wall:.2f} s after the silence began, syncing "
+          f"{found['wall_time_s'] - cut_wall:.2f} s, active again {back['wall_time_s'] - cut_wall:.2f} s; synced "
+          f"{synced['items']} items, companion_mission={synced['companion_mission']}; MISSION_ACK types from the "
+          f"vehicle after the cut {acks}; vehicle texts {texts}; uploads {s['uploads']} ({len(ups_after)} after), "
+          f"failures {s['upload_failures']}; state {s['state']}; ROI trace {s['initial_roi_trace']:.1f} -> "
+          f"{s['final_roi_trace']:.1f}; relay {[e for _, e in relay.events]}")
