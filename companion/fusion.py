@@ -20,6 +20,14 @@ A capture (CAMERA_FEEDBACK on ArduPilot, CAMERA_TRIGGER then CAMERA_IMAGE_CAPTUR
 
 Waypoints passed without an image are logged as ``waypoint_missed``; the leg into the measured waypoint is timed
 (:meth:`companion.budget.Budget.time_leg`).
+
+An image whose camera event was never heard (the link was down, or the message was lost) shows as a gap in the
+image indices. When the next heard image has passed waypoints, each index of the gap is offered to the sensing
+source (:meth:`companion.sensing.SensingSource.recover`): a geotagged frame on disk is measured at its own pose,
+associated with the nearest of the waypoints passed (within ``mission.max_pose_error_m``) and fused first, logged
+as a ``measurement`` with ``recovered: true``; an index it cannot give is logged once as ``image_lost``. A gap is
+looked for from the highest index dealt with this mission (a resumed one: from its log), at most
+:data:`MAX_RECOVER_GAP` indices back.
 """
 
 from __future__ import annotations
@@ -43,6 +51,9 @@ POSE_WAIT = 0.1
 first announced without one (PX4 sends CAMERA_TRIGGER, then CAMERA_IMAGE_CAPTURED)."""
 ASSOCIATE_AHEAD = 4
 """Images are matched to one of this many committed waypoints from the first one not measured yet."""
+MAX_RECOVER_GAP = 64
+"""At most this many image indices before a heard image are looked for as lost (a counter that restarted, or a
+vehicle's image count far ahead of the mission's, is not searched from its start)."""
 
 
 class Fusion:
@@ -57,6 +68,8 @@ class Fusion:
         self._inflight: tuple[Future[tuple[Belief, float, Refit | None]], dict[str, Any]] | None = None
         self.refit: PriorRefit | None = None
         """``problem.gp.fit``: the onboard refit of σ² and ℓ (:mod:`mapping.refit`), run on the fusion thread."""
+        self.last_image: int | None = None
+        """The highest image index this mission has dealt with (fused, skipped, ignored, recovered or lost)."""
 
     def start_mission(self, record_log: MissionLog | None = None) -> None:
         """A new (or resumed, with its log) mission: the refit starts from the configured prior or, resuming,
@@ -64,6 +77,12 @@ class Fusion:
         svc = self.svc
         gp = svc.config.problem.gp
         self.refit = None
+        self.last_image = None
+        if record_log is not None:
+            seen = [int(r["image_index"]) for kind in ("measurement", "capture_skipped", "capture_ignored",
+                                                       "image_lost")
+                    for r in record_log.of_kind(kind) if r.get("image_index") is not None]
+            self.last_image = max(seen, default=None)
         if gp.fit is None:
             return
         prior = GPParams(gp.variance, gp.lengthscale_m, gp.mean)
@@ -142,6 +161,8 @@ class Fusion:
             if self.busy or (not best.pose_measured and now - seen < pose_wait_s) or \
                     not self._measure(best, now, seen, flying_to):
                 keep.append((capture, seen, flying_to))
+            elif self.last_image is None or best.image_index > self.last_image:
+                self.last_image = best.image_index
         self.pending = keep
 
     def _measure(self, capture: Capture, now: float, seen: float, flying_to: int) -> bool:
@@ -167,6 +188,8 @@ class Fusion:
                   reason="no queued waypoint within mission.max_pose_error_m")
             svc.announce(f"image {capture.image_index} off its waypoint: skipped", "warning")
             return True
+        if k > r.next_waypoint and self._recover(capture, k):
+            return False  # an image lost before this one is being fused first; this one comes next
         m = svc.sensing.measure(capture.image_index, pose, capture.yaw_deg, capture.time_s)
         if m is None and now - seen < svc.config.sensing.frame_timeout_s:
             return False
@@ -185,10 +208,61 @@ class Fusion:
                   "lat_deg": capture.lat_deg, "lon_deg": capture.lon_deg, "relative_alt_m": capture.relative_alt_m,
                   "cells": m.model.cells, "h": m.model.h, "z": m.z, "noise_variance": m.model.noise_variance,
                   "altitude_m": m.model.altitude_m}
+        self._submit(m, record)
+        return True
+
+    def _recover(self, capture: Capture, k: int) -> bool:
+        """Look for the images between the last one dealt with and ``capture`` (associated with waypoint ``k``,
+        past waypoints not measured): the first the sensing source can give at a waypoint passed is submitted for
+        fusion (``True``); the others are logged as lost."""
+        svc, r = self.svc, self.svc.record
+        heard = capture.image_index
+        if self.last_image is None or heard <= self.last_image + 1:
+            return False
+        waiting = {c.image_index for c, _, _ in self.pending}
+        for i in range(max(self.last_image + 1, heard - MAX_RECOVER_GAP), heard):
+            if i in waiting:
+                continue  # heard, still waiting for its pose or frame: not lost
+            self.last_image = i
+            got = svc.sensing.recover(i)
+            if got is None:
+                svc.event("image_lost", image_index=i, reason="camera event not heard; no geotagged frame for it")
+                r.lost_images += 1
+                continue
+            m = got.measurement
+            passed = range(r.next_waypoint, k)
+            j = min(passed, key=lambda w: math.dist(m.pose_m, r.waypoints[w]))
+            distance = math.dist(m.pose_m, r.waypoints[j])
+            if distance > svc.config.mission.max_pose_error_m:
+                svc.event("image_lost", image_index=i, pose_m=list(m.pose_m), distance_m=distance,
+                          reason="its frame is off the waypoints passed")
+                r.lost_images += 1
+                continue
+            for missed in range(r.next_waypoint, j):
+                svc.event("waypoint_missed", index=missed)
+            earliest = svc.budget.last_capture_s
+            if got.time_s is not None and math.isfinite(got.time_s) and got.time_s <= capture.time_s and \
+                    (earliest is None or got.time_s >= earliest):
+                svc.budget.time_leg(j, got.time_s)
+            else:  # no time on the vehicle's clock: the waypoint is measured, the legs either side are not timed
+                r.next_waypoint = j + 1
+                svc.budget.last_capture_s = None
+            r.recovered_images += 1
+            lat, lon, alt = svc.area.to_geodetic(m.pose_m)
+            record = {"index": j, "image_index": i, "capture_time_s": got.time_s, "pose_m": list(m.pose_m),
+                      "pose_measured": True, "message": "frame", "recovered": True,
+                      "lat_deg": lat, "lon_deg": lon, "relative_alt_m": alt,
+                      "cells": m.model.cells, "h": m.model.h, "z": m.z, "noise_variance": m.model.noise_variance,
+                      "altitude_m": m.model.altitude_m}
+            svc.announce(f"image {i}: its camera event was lost; fused from its frame at waypoint {j}")
+            self._submit(m, record)
+            return True
+        return False
+
+    def _submit(self, m: Any, record: dict[str, Any]) -> None:
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusion")
-        self._inflight = (self._executor.submit(self._fuse, r.belief, m.model, m.z), record)
-        return True
+        self._inflight = (self._executor.submit(self._fuse, self.svc.record.belief, m.model, m.z), record)
 
     def _reconnecting(self, now: float) -> bool:
         """The link to a vehicle flying this mission was lost and is coming back: connecting or syncing again, or

@@ -45,6 +45,8 @@ def summary(svc: Service) -> dict[str, Any]:
         "upload_retries": r.upload_retries,
         "upload_failures": r.upload_failures,
         "skipped_captures": r.skipped_captures,
+        "recovered_images": r.recovered_images,
+        "lost_images": r.lost_images,
         "mission_restarts": r.mission_restarts,
         "leg_overhead_s": round(r.leg_overhead_s, 3),
         "leg_profile_overhead_s": round(r.leg_profile_overhead_s, 3),

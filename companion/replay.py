@@ -233,6 +233,8 @@ def summary(rebuilt: Replay) -> dict[str, Any]:
         "upload_failures": record.upload_failures,
         "log_dir": str(rebuilt.directory),
         "skipped_captures": record.skipped_captures,
+        "recovered_images": record.recovered_images,
+        "lost_images": record.lost_images,
         "state": "done" if log.finished else (states[-1]["state"] if states else "connecting"),
     }
 

@@ -251,7 +251,9 @@ def report_markdown(rebuilt: Replay, figures: dict[str, Any]) -> str:
             ("replanning", f"p50 {_fmt(s['replan_ms_p50'], ' ms')}, p95 {_fmt(s['replan_ms_p95'], ' ms')}"),
             ("uploads", f"{s['uploads']} ({s['upload_retries']} retries, {s['upload_failures']} failed)"),
             ("hover wait", _fmt(s["hover_wait_s"], " s")),
-            ("skipped images", str(s["skipped_captures"]))]
+            ("skipped images", str(s["skipped_captures"])),
+            ("images without a camera event", f"{s['recovered_images']} fused from their frames, "
+                                              f"{s['lost_images']} lost")]
     lines = [f"# Mission {name}", "",
              f"**{s['planner']}** on **{s['flavour'] or 'unknown autopilot'}**, state **{s['state']}**; {check}.",
              ""]
@@ -281,6 +283,7 @@ def write_report(rebuilt: Replay, out: Path) -> dict[str, Any]:
     log = rebuilt.log
     report = {
         **{k: figures[k] for k in SUMMARY_KEYS}, "skipped_captures": figures["skipped_captures"],
+        "recovered_images": figures["recovered_images"], "lost_images": figures["lost_images"],
         "state": figures["state"],
         "replay": {
             "log": str(log.path), "format_version": log.header.get("version"), "finished": log.finished,

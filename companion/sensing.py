@@ -48,11 +48,25 @@ class Measurement:
     """Pose used for the model, map frame."""
 
 
+@dataclass(frozen=True)
+class Recovered:
+    """An image whose camera event was never heard, measured from what the source alone knows of it."""
+
+    measurement: Measurement
+    time_s: float | None
+    """When it was taken (the vehicle's boot clock, seconds), ``None`` when the source does not say."""
+
+
 class SensingSource(Protocol):
     truth: FloatArray | None
 
     def measure(self, image_index: int, pose_m: Position, yaw_deg: float | None,
                 time_s: float | None = None) -> Measurement | None: ...
+
+    def recover(self, image_index: int) -> Recovered | None:
+        """Image ``image_index`` measured at the pose the source itself recorded for it, ``None`` when the source
+        has no such image or no pose of its own for it (a lost camera event gives no pose to measure at)."""
+        ...
 
 
 class SimulatedSource:
@@ -81,6 +95,9 @@ class SimulatedSource:
         assert self.truth is not None
         z = model.simulate(self.truth, np.random.default_rng([self.noise_seed, image_index]))
         return Measurement(model, z, pose_m)
+
+    def recover(self, image_index: int) -> Recovered | None:
+        return None  # the field is sampled where the vehicle says an image was taken: no event, no pose
 
 
 def _read_pixels(path: Path) -> NDArray[np.float64]:
@@ -192,6 +209,26 @@ class FramesSource:
         entry = self.find(image_index, time_s)
         if entry is None:
             return None
+        return self._measure(entry, pose_m, yaw_deg)
+
+    def recover(self, image_index: int) -> Recovered | None:
+        """A frame whose metadata has its pose (``lat_deg``, ``lon_deg``, ``alt_rel_m``): a camera driver that
+        geotags its images keeps them through a link outage, when the vehicle's camera event is lost."""
+        entry = self.find(image_index)
+        if entry is None or not {"lat_deg", "lon_deg", "alt_rel_m"} <= entry[1].keys():
+            return None
+        m = self._measure(entry, (0.0, 0.0, 0.0), None)
+        if m is None:
+            return None
+        stamp = entry[1].get("time_usec")
+        try:
+            time_s = float(stamp) / 1e6 if stamp is not None else None
+        except (TypeError, ValueError):
+            time_s = None
+        return Recovered(m, time_s)
+
+    def _measure(self, entry: tuple[Path, dict[str, Any]], pose_m: Position,
+                 yaw_deg: float | None) -> Measurement | None:
         meta_path, meta = entry
         pixel_path = meta_path.parent / str(meta.get("image", meta_path.with_suffix(".npy").name))
         try:

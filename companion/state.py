@@ -72,6 +72,10 @@ class MissionRecord:
     upload_failures: int = 0
     items_sent: int = 0
     skipped_captures: int = 0
+    recovered_images: int = 0
+    """Images whose camera event was never heard, fused from their geotagged frames (:mod:`companion.fusion`)."""
+    lost_images: int = 0
+    """Gaps in the image indices that no frame filled (``image_lost`` records)."""
     gate_refusals: int = 0
     mission_restarts: int = 0
     """ArduCopter's "Auto mission changed, restarted command" STATUSTEXTs (its current waypoint restarted because
@@ -124,6 +128,7 @@ def restore(log: MissionLog) -> MissionRecord:
                 r.waypoints.append(_pos(rec["chosen_m"]))  # type: ignore[arg-type]
         elif kind == "measurement":
             r.measurements += 1
+            r.recovered_images += bool(rec.get("recovered"))
             r.leg_overhead_s = float(rec.get("leg_overhead_s", r.leg_overhead_s))
             r.leg_profile_overhead_s = float(rec.get("leg_profile_overhead_s", r.leg_profile_overhead_s))
             r.legs_timed = int(rec.get("legs_timed", r.legs_timed))
@@ -137,6 +142,8 @@ def restore(log: MissionLog) -> MissionRecord:
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)
         elif kind == "capture_skipped":
             r.skipped_captures += 1
+        elif kind == "image_lost":
+            r.lost_images += 1
         elif kind == "gate_refused":
             r.gate_refusals += 1
         elif kind == "autopilot_statustext" and r.budget_start_s is not None \

@@ -142,6 +142,13 @@ def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_missio
     assert any(m.get_type() == "MISSION_COUNT" for m in heard)
     assert any(m.get_type() == "MISSION_CURRENT" for m in heard)
     acks = [int(m.type) for m in heard if m.get_type() == "MISSION_ACK"]
+    # Images whose camera event fell into the silence are counted as lost (this test's source is simulated: no
+    # frames to recover them from), one per gap in the indices heard.
+    indices = sorted({int(m.image_index) for m in _tlog_after(result.tlog, 0.0)
+                      if m.get_type() == "CAMERA_IMAGE_CAPTURED"})
+    gaps = sorted(set(range(indices[0], indices[-1] + 1)) - set(indices)) if indices else []
+    assert s["lost_images"] == len(gaps), (s["lost_images"], gaps)
+    assert [r["image_index"] for r in log.of_kind("image_lost")] == gaps
     texts = [r["text"] for r in after_lost if r["kind"] == "autopilot_statustext"]
     print(f"\nUDP silence [{vehicle.name}]: images {len(before)} before the cut, {len(after)} after the companion "
           f"was active again ({s['measurements']} in all); relay silent {SILENT_S:g} s, dropped {relay.dropped} "
@@ -149,5 +156,5 @@ def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_missio
           f"{found['wall_time_s'] - cut_wall:.2f} s, active again {back['wall_time_s'] - cut_wall:.2f} s; synced "
           f"{synced['items']} items, companion_mission={synced['companion_mission']}; MISSION_ACK types from the "
           f"vehicle after the cut {acks}; vehicle texts {texts}; uploads {s['uploads']} ({len(ups_after)} after), "
-          f"failures {s['upload_failures']}; state {s['state']}; ROI trace {s['initial_roi_trace']:.1f} -> "
-          f"{s['final_roi_trace']:.1f}; relay {[e for _, e in relay.events]}")
+          f"failures {s['upload_failures']}; images lost {gaps}; state {s['state']}; ROI trace "
+          f"{s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}; relay {[e for _, e in relay.events]}")
