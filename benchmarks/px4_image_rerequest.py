@@ -75,16 +75,8 @@ def main() -> int:
         hold_s = (args.silent_s + 1.0) * args.speed + 10.0
         test = FieldTest(relay.connection, real.operator, work / "mission", home, seed=3,
                          overrides={"mission": {"hold_s": hold_s}})
-        armed: list[bool] = []
-
-        def during(log: Any) -> None:
-            if armed or len(log.of_kind("measurement")) < 4:
-                return
-            if any(r["state"] == "active" for r in log.of_kind("state")):
-                armed.append(True)
-                relay.sever_at_next_upload(args.silent_s)
-
-        result = test.fly(timeout_s=150.0 * 3 / args.speed + 120.0 + args.silent_s, during=during)
+        result = test.fly(timeout_s=150.0 * 3 / args.speed + 120.0 + args.silent_s,
+                          during=relay.cut_after(4, args.silent_s))
         s = result.summary
         print(f"mission: state {s.get('state')}, {s.get('measurements')} images fused; relay "
               f"{[e for _, e in relay.events]}, {relay.dropped} datagrams dropped")

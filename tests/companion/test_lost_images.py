@@ -33,12 +33,17 @@ def _silence_a_few_images(flavour: str, phase: dict[str, Any]) -> Any:
     return during
 
 
-def test_images_whose_camera_events_were_lost_are_fused_from_their_geotagged_frames(tmp_path) -> None:
+def _fly(tmp_path: Any, flavour: str, sensing: str) -> tuple[dict[str, Any], Any, dict[str, Any]]:
     phase: dict[str, Any] = {"from": None, "released": None}
-    summary, service = mission(tmp_path, "px4", sensing="frames", budget_s=60.0,
-                               during=_silence_a_few_images("px4", phase), timeout_s=90.0)
+    summary, service = mission(tmp_path, flavour, sensing=sensing, budget_s=60.0,
+                               during=_silence_a_few_images(flavour, phase), timeout_s=90.0)
     assert summary["state"] == "done", summary
     assert phase["released"] is not None, phase
+    return summary, service, phase
+
+
+def test_images_whose_camera_events_were_lost_are_fused_from_their_geotagged_frames(tmp_path) -> None:
+    summary, service, phase = _fly(tmp_path, "px4", "frames")
     measured = records(service, "measurement")
     recovered = [m for m in measured if m.get("recovered")]
     assert len(recovered) >= 2, (phase, [(m["index"], m["image_index"]) for m in measured])
@@ -63,11 +68,7 @@ def test_images_whose_camera_events_were_lost_are_fused_from_their_geotagged_fra
 
 @pytest.mark.slow  # ~8 s: a whole stand-in mission; CI runs it in its slow step
 def test_without_frames_the_images_of_lost_camera_events_are_counted_as_lost(tmp_path) -> None:
-    phase: dict[str, Any] = {"from": None, "released": None}
-    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", budget_s=60.0,
-                               during=_silence_a_few_images("ardupilot", phase), timeout_s=90.0)
-    assert summary["state"] == "done", summary
-    assert phase["released"] is not None, phase
+    summary, service, phase = _fly(tmp_path, "ardupilot", "simulated")
     lost = records(service, "image_lost")
     assert len(lost) >= 2, phase
     assert summary["lost_images"] == len(lost) and summary["recovered_images"] == 0

@@ -16,6 +16,8 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Callable
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -23,28 +25,76 @@ _UPLOAD_STARTS = frozenset({"MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"})
 _CUT_DELAY_S = 0.2
 
 
-class TcpRelay:
+class _Relay:
+    """What both relays share: the cut commands, the event list and the relay thread's lifetime."""
+
+    def __init__(self) -> None:
+        self._sever_for: float | None = None
+        self._sever_at_upload: float | None = None
+        self._cut_at: float | None = None
+        """After an upload's start went through: nothing more from the companion, and the cut at this time."""
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.events: list[tuple[float, str]] = []
+        """``(monotonic s, what)``."""
+        self.severed_wall_s: float | None = None
+        """Unix time of the last cut (for the .tlog, whose stamps are Unix times)."""
+        self.armed: dict[str, Any] = {}
+        self._thread = threading.Thread(target=self._run, name=type(self).__name__, daemon=True)
+
+    def sever(self, refuse_s: float) -> None:
+        """Cut the link now, for ``refuse_s`` seconds."""
+        with self._lock:
+            self._sever_for = refuse_s
+
+    def sever_at_next_upload(self, refuse_s: float) -> None:
+        """Let the companion's next MISSION_COUNT / MISSION_WRITE_PARTIAL_LIST through, then cut as
+        :meth:`sever` does (the upload's items are dropped)."""
+        with self._lock:
+            self._sever_at_upload = refuse_s
+
+    def cut_after(self, images: int, refuse_s: float) -> Callable[[Any], None]:
+        """A :meth:`companion.fieldtest.FieldTest.fly` ``during`` that arms :meth:`sever_at_next_upload` once
+        ``images`` images are fused and the companion has been active; :attr:`armed` then says when and after
+        how many images."""
+
+        def during(log: Any) -> None:
+            if self.armed or len(log.of_kind("measurement")) < images:
+                return
+            if not any(r["state"] == "active" for r in log.of_kind("state")):
+                return
+            self.armed.update(at=time.monotonic(), images=len(log.of_kind("measurement")))
+            self.sever_at_next_upload(refuse_s)
+
+        return during
+
+    def times(self, what: str) -> list[float]:
+        return [t for t, e in self.events if e.startswith(what)]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def _note(self, what: str) -> None:
+        self.events.append((time.monotonic(), what))
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+
+class TcpRelay(_Relay):
     def __init__(self, upstream: tuple[str, int], host: str = "127.0.0.1") -> None:
+        super().__init__()
         self.upstream = upstream
         self.host = host
         self._listener: socket.socket | None = self._listen(0)
         self.port: int = self._listener.getsockname()[1]
         self._pairs: dict[socket.socket, socket.socket] = {}
-        self._sever_for: float | None = None
-        self._sever_at_upload: float | None = None
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
         self._clients: set[socket.socket] = set()
-        self._cut_at: float | None = None
-        """After an upload's start went through: nothing more from the companion, and the cut at this time."""
         self._listen_at: float | None = None
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self.events: list[tuple[float, str]] = []
-        """``(monotonic s, what)``: "accepted", "upstream refused: ...", "severed", "listening"."""
-        self.severed_wall_s: float | None = None
-        """Unix time of the last cut (for the .tlog, whose stamps are Unix times)."""
-        self._thread = threading.Thread(target=self._run, name="tcp-relay", daemon=True)
+        # events: "accepted", "upstream refused: ...", "upload started: cutting", "severed", "listening"
         self._thread.start()
 
     @property
@@ -59,28 +109,7 @@ class TcpRelay:
         sock.listen(4)
         return sock
 
-    def sever(self, refuse_s: float) -> None:
-        """Cut every relayed connection now and refuse new ones for ``refuse_s`` seconds."""
-        with self._lock:
-            self._sever_for = refuse_s
-
-    def sever_at_next_upload(self, refuse_s: float) -> None:
-        """Let the companion's next MISSION_COUNT / MISSION_WRITE_PARTIAL_LIST through, then cut as
-        :meth:`sever` does (the upload's items are dropped)."""
-        with self._lock:
-            self._sever_at_upload = refuse_s
-
-    def times(self, what: str) -> list[float]:
-        return [t for t, e in self.events if e.startswith(what)]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-
     # --- the relay thread ---------------------------------------------------------------------------------------
-    def _note(self, what: str) -> None:
-        self.events.append((time.monotonic(), what))
-
     def _close_pairs(self) -> None:
         for sock in list(self._pairs):
             try:
@@ -184,7 +213,7 @@ class TcpRelay:
                 self._listener.close()
 
 
-class UdpRelay:
+class UdpRelay(_Relay):
     """A loopback UDP relay that a test can silence, for vehicles whose companion link is UDP (PX4's onboard link).
 
     UDP has no connection to lose: a cut is silence. The relay stands where the companion would: with
@@ -202,6 +231,7 @@ class UdpRelay:
                  server: tuple[str, int] | None = None) -> None:
         if (listen_port is None) == (server is None):
             raise ValueError("UdpRelay: give listen_port or server")
+        super().__init__()
         self.host = host
         self._vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._vehicle_sock.bind((host, listen_port if listen_port is not None else 0))
@@ -216,40 +246,14 @@ class UdpRelay:
         self.port: int = probe.getsockname()[1]
         """The companion's port (it listens there with ``udpin``)."""
         probe.close()
-        self._lock = threading.Lock()
-        self._sever_for: float | None = None
-        self._sever_at_upload: float | None = None
         self._silent_until: float | None = None
-        self._cut_at: float | None = None
-        self._stop = threading.Event()
-        self.events: list[tuple[float, str]] = []
-        self.severed_wall_s: float | None = None
         self.dropped = 0
         """Datagrams dropped while silent (both ways)."""
-        self._thread = threading.Thread(target=self._run, name="udp-relay", daemon=True)
         self._thread.start()
 
     @property
     def connection(self) -> str:
         return f"udpin:{self.host}:{self.port}"
-
-    def sever(self, refuse_s: float) -> None:
-        with self._lock:
-            self._sever_for = refuse_s
-
-    def sever_at_next_upload(self, refuse_s: float) -> None:
-        with self._lock:
-            self._sever_at_upload = refuse_s
-
-    def times(self, what: str) -> list[float]:
-        return [t for t, e in self.events if e.startswith(what)]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-
-    def _note(self, what: str) -> None:
-        self.events.append((time.monotonic(), what))
 
     def _upload_start_end(self, data: bytes) -> int | None:
         """Where the first upload opening in a datagram ends, or ``None``."""

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import os
 import re
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -103,27 +102,38 @@ def _set_current_outcomes(msgs: list[Any]) -> list[tuple[int, int | None, int | 
     return out
 
 
+def loss_and_return(records: list[dict[str, Any]]) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any],
+                                                             dict[str, Any], dict[str, Any]]:
+    """The companion's side of a link loss in its log: active → connecting ("link lost") → syncing → synced →
+    active ("handed over in AUTO"). Returns those records (and every record after the loss)."""
+    lost = next(r for r in records if r["kind"] == "state" and r["state"] == "connecting"
+                and r["previous"] == "active")
+    assert "link lost" in lost["reason"], lost
+    after_lost = [r for r in records if r["seq"] > lost["seq"]]
+    found = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "syncing")
+    # It asked for the vehicle's mission again after the reconnect (the vehicle may refuse while it still waits
+    # for the cut upload), and took the mission back only on a download that showed its own mission ("handed
+    # over in AUTO" follows only that).
+    synced = next(r for r in after_lost if r["kind"] == "synced")
+    assert synced["seq"] > found["seq"]
+    back = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "active")
+    assert back["seq"] > synced["seq"] and back["reason"] == "handed over in AUTO", back
+    return lost, after_lost, found, synced, back
+
+
 def _fly_with_a_cut(vehicle: Vehicle, tmp_path: Path, refuse_s: float,
                     overrides: dict[str, Any] | None = None) -> tuple[Any, TcpRelay, dict[str, Any]]:
     """The mission through the relay, cut at the first upload after ``CUT_AFTER_IMAGES`` images."""
     relay = TcpRelay(_upstream(vehicle.connection))
     test = FieldTest(relay.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
                      overrides=overrides or {})
-    cut: dict[str, Any] = {}
-
-    def during(log: Any) -> None:
-        if cut or len(log.of_kind("measurement")) < CUT_AFTER_IMAGES:
-            return
-        if not any(r["state"] == "active" for r in log.of_kind("state")):
-            return
-        cut.update(armed=time.monotonic(), images=len(log.of_kind("measurement")))
-        relay.sever_at_next_upload(refuse_s)
-
     try:
-        result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + refuse_s, during=during)
+        result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + refuse_s,
+                          during=relay.cut_after(CUT_AFTER_IMAGES, refuse_s))
     finally:
         relay.close()
-    assert cut, "the mission never reached the cut"
+    assert relay.armed, "the mission never reached the cut"
+    cut: dict[str, Any] = dict(relay.armed)
     assert relay.times("upload started: cutting"), relay.events
     cut["at"], cut["wall"] = relay.times("severed")[0], relay.severed_wall_s
     s = result.summary
@@ -145,18 +155,7 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
 
     # The cut, seen by the companion: active → connecting (link lost) → syncing → passive → active again.
     records = log.records
-    lost = next(r for r in records if r["kind"] == "state" and r["state"] == "connecting"
-                and r["previous"] == "active")
-    assert "link lost" in lost["reason"], lost
-    after_lost = [r for r in records if r["seq"] > lost["seq"]]
-    found = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "syncing")
-    # It asked for the vehicle's mission again after the reconnect (the vehicle may refuse while it still waits
-    # for the cut upload), and took the mission back only on a download that showed its own mission ("handed
-    # over in AUTO" follows only that).
-    synced = next(r for r in after_lost if r["kind"] == "synced")
-    assert synced["seq"] > found["seq"]
-    back = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "active")
-    assert back["seq"] > synced["seq"] and back["reason"] == "handed over in AUTO", back
+    lost, after_lost, found, synced, back = loss_and_return(records)
     # Refused downloads are asked again a few times a second, not in a loop (it was ~150 a second).
     failed_checks = [r for r in after_lost if r["kind"] == "handover_check_failed" and r["seq"] < back["seq"]]
     refused_s = (back["wall_time_s"] - found["wall_time_s"])

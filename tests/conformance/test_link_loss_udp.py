@@ -17,7 +17,6 @@ import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -25,6 +24,7 @@ from companion.commands.dryrun import vehicle_home
 from companion.fieldtest import FieldTest
 from tests.conformance.conftest import SPEEDUP, Vehicle, _builtin
 from tests.conformance.relay import UdpRelay
+from tests.conformance.test_link_loss import _tlog_after, loss_and_return
 
 pytestmark = pytest.mark.real_autopilot
 
@@ -72,17 +72,6 @@ def udp_vehicle(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tupl
         real.stop()
 
 
-def _tlog_after(tlog: Path, wall_s: float) -> list[Any]:
-    from pymavlink import mavutil
-
-    out = []
-    reader = mavutil.mavlink_connection(str(tlog))
-    while (m := reader.recv_match()) is not None:
-        if getattr(m, "_timestamp", 0.0) >= wall_s:
-            out.append(m)
-    return out
-
-
 def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_mission_back(
         udp_vehicle: tuple[Vehicle, UdpRelay], tmp_path: Path) -> None:
     vehicle, relay = udp_vehicle
@@ -91,18 +80,9 @@ def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_missio
     hold_s = max(10.0, (SILENT_S + 1.0) * vehicle.speedup + 10.0)
     test = FieldTest(vehicle.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
                      overrides={"mission": {"hold_s": hold_s}})
-    cut: dict[str, Any] = {}
-
-    def during(log: Any) -> None:
-        if cut or len(log.of_kind("measurement")) < CUT_AFTER_IMAGES:
-            return
-        if not any(r["state"] == "active" for r in log.of_kind("state")):
-            return
-        cut.update(armed=time.monotonic(), images=len(log.of_kind("measurement")))
-        relay.sever_at_next_upload(SILENT_S)
-
-    result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + SILENT_S, during=during)
-    assert cut, "the mission never reached the cut"
+    result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + SILENT_S,
+                      during=relay.cut_after(CUT_AFTER_IMAGES, SILENT_S))
+    assert relay.armed, "the mission never reached the cut"
     assert relay.times("upload started: cutting"), relay.events
     assert relay.times("severed") and relay.times("restored"), relay.events
     cut_wall = relay.severed_wall_s
@@ -112,17 +92,9 @@ def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_missio
     assert s["state"] == "done", s
 
     records = log.records
-    lost = next(r for r in records if r["kind"] == "state" and r["state"] == "connecting"
-                and r["previous"] == "active")
-    assert "link lost" in lost["reason"], lost
+    lost, after_lost, found, synced, back = loss_and_return(records)
     # Lost after the heartbeat timeout (3 s) of silence, not before the silence began.
     assert lost["wall_time_s"] >= cut_wall, (lost["wall_time_s"], cut_wall)
-    after_lost = [r for r in records if r["seq"] > lost["seq"]]
-    found = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "syncing")
-    synced = next(r for r in after_lost if r["kind"] == "synced")
-    assert synced["seq"] > found["seq"]
-    back = next(r for r in after_lost if r["kind"] == "state" and r["state"] == "active")
-    assert back["seq"] > synced["seq"] and back["reason"] == "handed over in AUTO", back
     before = [r for r in records if r["kind"] == "measurement" and r["seq"] < lost["seq"]]
     after = [r for r in records if r["kind"] == "measurement" and r["seq"] > back["seq"]]
     assert len(after) >= 3, (len(before), len(after))
