@@ -51,20 +51,22 @@ def _wait(condition, operator: Operator, timeout_s: float) -> bool:
 
 
 @pytest.mark.slow  # ~25 s: a whole mission, killed and restarted (CI's slow step runs it)
-def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path) -> None:
+@pytest.mark.parametrize("sensing", ["simulated", "frames"])
+def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path, sensing: str) -> None:
     # The vehicle flies on while the companion is dead and restarting, and its planner worker starting (10 s and
     # more on a loaded 2-core machine, ×10 here): it holds at its last queued waypoint for up to 200 s, and the
     # budget leaves room after that, so the resumed companion finds the mission still going.
-    sitl_config, config = build("ardupilot", "benchmark", "greedy", 10.0, 4, None, "simulated", tmp_path, [],
+    sitl_config, config = build("ardupilot", "benchmark", "greedy", 10.0, 4, None, sensing, tmp_path, [],
                                 {"problem": {"budget_s": 200.0}, "mission": {"hold_s": 200.0}})
     sim = Sitl(sitl_config)
     endpoint = sim.start()
-    field = tmp_path / "field.npy"
-    np.save(field, np.asarray(sim.truth)[::-1])  # rasters are stored north-up
     state = tmp_path / "state"
     config["link"]["connection"] = endpoint
     config["log"].update({"state_dir": str(state), "resume": True})
-    config["sensing"]["field"] = str(field)
+    if sensing == "simulated":
+        field = tmp_path / "field.npy"
+        np.save(field, np.asarray(sim.truth)[::-1])  # rasters are stored north-up
+        config["sensing"]["field"] = str(field)
     path = tmp_path / "companion.yaml"
     path.write_text(yaml.safe_dump(config))
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
@@ -103,6 +105,19 @@ def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path)
     end = log.of_kind("end")[0]
     assert end["summary"]["state"] == "done"
     assert end["summary"]["mission_time_s"] <= 200.0 + 1.0  # the budget, dead time included
+    # The images the vehicle took while the companion was down (the waypoints it had queued) have no camera
+    # event the resumed companion could hear: with geotagged frames on disk they are fused from those, the gap
+    # looked for from the last image index in the log; without, they are counted as lost.
+    last_before = max(m["image_index"] for m in before.of_kind("measurement"))
+    during_down = [m for m in log.of_kind("measurement")[n_before:] if m.get("recovered")]
+    lost = log.of_kind("image_lost")
+    if sensing == "frames":
+        assert during_down and end["summary"]["recovered_images"] == len(during_down), end["summary"]
+        assert all(m["image_index"] > last_before for m in during_down)
+        assert not lost
+    else:
+        assert not during_down and lost and all(r["image_index"] > last_before for r in lost)
+        assert end["summary"]["lost_images"] == len(lost)
 
 
 def _check(tmp_path: Path, config: dict) -> subprocess.CompletedProcess:
