@@ -48,7 +48,7 @@ from planning.backends import make_executor
 from planning.config import to_mapping
 from planning.evaluation import Comparison, EvaluationSettings, calibrated_prior
 from planning.planner import make_planner
-from planning.problem import PlanningProblem, ProblemConfig
+from planning.problem import FlightModel, PlanningProblem, ProblemConfig
 
 BEFORE, AFTER = "before", "after"
 
@@ -64,6 +64,31 @@ class Mission:
     log: MissionLog
     data: LoggedMission
     problem: ProblemConfig
+    """The problem it was flown with, its ``flight`` the one the companion costed legs with at its end
+    (:func:`flown_flight`)."""
+    flight_source: str = "configured"
+    """Where ``problem.flight`` comes from: ``vehicle`` (the ``flight_model`` record), ``vehicle+legs`` (and
+    the leg correction learnt in flight), ``configured`` (``problem.flight``), ``configured+legs``."""
+
+
+def flown_flight(log: MissionLog, problem: ProblemConfig) -> tuple[FlightModel, str]:
+    """What the companion costed legs with when the mission ended, as live (:attr:`FlightSource.planning`): the
+    vehicle's profile from its own limits (the ``flight_model`` record; ``problem.flight`` when the log has none)
+    plus the correction ``c0 + c1·d`` learnt from the legs flown (``leg`` records; not with
+    ``mission.learn_leg_time: false``). Also which of them it is."""
+    from companion.flightparams import planning_model, profile_of
+    from companion.legtime import LegTimeModel
+
+    profiles = [profile_of(r) for r in log.of_kind("flight_model")]
+    profile = next((p for p in reversed(profiles) if p is not None), None)
+    source = "vehicle" if profile is not None else "configured"
+    learn = (log.header.get("config", {}).get("mission", {}) or {}).get("learn_leg_time", True) is not False
+    legs = LegTimeModel()
+    if learn:
+        for leg in log.of_kind("leg"):  # as companion.state.restore rebuilds the live one
+            legs.add(float(leg["distance_m"]), float(leg["flown_s"]) - float(leg["model_s"]))
+    flight = planning_model(profile if profile is not None else problem.flight, legs)
+    return flight, source + ("+legs" if legs.legs else "")
 
 
 def _geometry(p: ProblemConfig) -> str:
@@ -84,6 +109,8 @@ def read_missions(paths: Sequence[str | Path]) -> tuple[list[Mission], list[str]
                 raise LogError(f"mission log {log.path}: format version {version!r} is not the one this reader "
                                f"knows ({VERSION})")
             problem = problem_of(log)
+            flight, flight_source = flown_flight(log, problem)
+            problem = replace(problem, flight=flight)
             measured = list(log.measurements())
             if len(measured) < 2:
                 raise LogError(f"mission log {log.path}: {len(measured)} measurement(s), retraining needs ≥ 2")
@@ -97,13 +124,14 @@ def read_missions(paths: Sequence[str | Path]) -> tuple[list[Mission], list[str]
                                        f"map geometry at a time")
                 ours = _comparable(problem)
                 theirs = _comparable(first.problem)
-                differ = sorted(k for k in ours if ours[k] != theirs.get(k))
+                # Every mission learns its own leg correction: a flight that differs is reported, not warned of.
+                differ = sorted(k for k in ours if ours[k] != theirs.get(k) and k != "flight")
                 if differ:
                     warnings.append(f"mission log {log.path}: {', '.join(differ)} differ(s) from mission log "
                                     f"{first.log.path}; retraining uses the first log's problem")
             missions.append(Mission(log, LoggedMission(str(directory), tuple(m for m, _, _ in measured),
                                                        tuple(z for _, z, _ in measured),
-                                                       log.rebuild_belief().mean), problem))
+                                                       log.rebuild_belief().mean), problem, flight_source))
     return missions, warnings
 
 
@@ -185,6 +213,11 @@ def retrain(paths: Sequence[str | Path], out: Path, *, model_path: str | Path | 
         log(f"{m.data.name}: {len(m.data.models)} images, ML-II fit σ² {f.variance:.3g}, ℓ {f.lengthscale_m:.3g} m, "
             f"noise {f.noise_variance:.3g}, mean {f.mean:.3g} (logged prior σ² {m.problem.gp.variance:g}, "
             f"ℓ {m.problem.gp.lengthscale_m:g} m)")
+        fl = m.problem.flight
+        log(f"{m.data.name}: legs costed as flown ({m.flight_source}): v {fl.max_speed_m_s:g} m/s, a "
+            f"{fl.acceleration_m_s2:g} m/s², jerk {fl.jerk_m_s3 if fl.jerk_m_s3 is not None else 'none'}, "
+            f"overhead {fl.overhead_s:+.3f} s {fl.overhead_s_per_m:+.4f} s/m"
+            + (" (training uses the first log's)" if k else ""))
         worlds.append(w)
     try:
         site = site_worlds(grid, [m.data for m in missions], logged_prior, world_config, recipe.seed,
@@ -342,8 +375,11 @@ def _report(missions: Sequence[Mission], worlds: Sequence[MissionWorlds], logged
                     "noise_variance": w.fitted.noise_variance, "mean": w.fitted.mean,
                     "log_marginal_likelihood": w.fitted.log_marginal_likelihood,
                     "n_observations": w.fitted.n_observations},
-            "train_worlds": len(w.train), "holdout_worlds": len(w.holdout)}
+            "train_worlds": len(w.train), "holdout_worlds": len(w.holdout),
+            "flight": to_mapping(m.problem.flight), "flight_source": m.flight_source}
             for m, w in zip(missions, worlds, strict=True)],
+        "flight_used": {"flight": to_mapping(missions[0].problem.flight), "from": missions[0].data.name,
+                        "source": missions[0].flight_source},
         "prior_used_for_planning": to_mapping(logged_prior),
         "model_in": str(source), "model_out": None if target is None else str(target), "decision": decision,
         "finetune": {**to_mapping(finetune), "worlds": to_mapping(world_config), "iterations_log": rows},

@@ -216,6 +216,39 @@ def _fail(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     return err
 
 
+def test_retraining_costs_legs_as_the_mission_flew_them_not_as_configured(missions: list[Flown],
+                                                                          tmp_path: Path) -> None:
+    """The problem retraining plans with has the flight model the companion had at the mission's end: the
+    vehicle's profile from its own limits (``flight_model``) plus the leg correction fitted to the ``leg``
+    records, as the live planner costed legs; a log with neither keeps the configured ``problem.flight``."""
+    from companion.flightparams import profile_of
+    from companion.legtime import LegTimeModel
+    from planning.problem import FlightModel
+
+    [mission], _ = read_missions([missions[0].directory])
+    log = read_log(missions[0].directory)
+    [record] = log.of_kind("flight_model")
+    profile = profile_of(record)
+    assert profile is not None
+    legs = LegTimeModel()
+    for leg in log.of_kind("leg"):
+        legs.add(leg["distance_m"], leg["flown_s"] - leg["model_s"])
+    assert legs.legs >= 3
+    c0, c1 = legs.coefficients()
+    flight = mission.problem.flight
+    assert mission.flight_source == "vehicle+legs"
+    assert (flight.max_speed_m_s, flight.acceleration_m_s2, flight.jerk_m_s3) == \
+        (profile.max_speed_m_s, profile.acceleration_m_s2, profile.jerk_m_s3)
+    assert flight.overhead_s == pytest.approx(profile.overhead_s + c0, abs=1e-12)
+    assert flight.overhead_s_per_m == pytest.approx(profile.overhead_s_per_m + c1, abs=1e-12)
+    assert flight != FlightModel()  # the configured default: not what the mission flew
+    rng = np.random.default_rng(0)
+    poses = [(3.0, 3.0, 8.0), (6.0, 7.0, 8.0), (4.0, 9.0, 8.0)]
+    bare = write_log(tmp_path / "bare", Grid(10, 10, 4.0), rng.random(100), poses, rng)
+    [plain], _ = read_missions([bare])
+    assert plain.flight_source == "configured" and plain.problem.flight == FlightModel()
+
+
 def test_wrong_geometry_and_version_are_one_line_errors_naming_the_log(
         missions: list[Flown], tiny_model_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rng = np.random.default_rng(0)
