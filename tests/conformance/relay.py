@@ -228,10 +228,12 @@ class UdpRelay(_Relay):
     """
 
     def __init__(self, host: str = "127.0.0.1", listen_port: int | None = None,
-                 server: tuple[str, int] | None = None) -> None:
+                 server: tuple[str, int] | None = None, tap: Callable[[bytes], None] | None = None) -> None:
         if (listen_port is None) == (server is None):
             raise ValueError("UdpRelay: give listen_port or server")
         super().__init__()
+        self.tap = tap
+        """Called with every datagram from the vehicle, silent or not (a camera on its own link sees them)."""
         self.host = host
         self._vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._vehicle_sock.bind((host, listen_port if listen_port is not None else 0))
@@ -294,6 +296,8 @@ class UdpRelay(_Relay):
     def _from_vehicle(self, data: bytes, addr: tuple[str, int]) -> None:
         self._vehicle_addr = addr
         self._heard_vehicle = True
+        if self.tap is not None:
+            self.tap(data)
         if self._silent(time.monotonic()):
             self.dropped += 1
             return

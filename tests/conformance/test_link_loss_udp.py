@@ -7,7 +7,9 @@ companion's next in-flight upload start (its MISSION_COUNT reaches the vehicle, 
 every datagram both ways for ``SILENT_S`` wall seconds. The operator has its own link (PX4's GCS link on 14550,
 or the stand-in's endpoint), so the vehicle is never without a ground station. The companion must count the
 link as lost after its heartbeat timeout, learn the vehicle's mission again by download once it hears it, take
-the mission back and fly it to the end.
+the mission back and fly it to the end. The image whose camera event fell into the silence is counted as lost
+(simulated source) or, with a geotagging camera beside the companion (:mod:`tests.conformance.camera`) and the
+``frames`` source, fused from its frame.
 """
 
 from __future__ import annotations
@@ -17,11 +19,14 @@ import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from companion.commands.dryrun import vehicle_home
 from companion.fieldtest import FieldTest
+from mapping import GeoFrame, Grid
+from tests.conformance.camera import GeotaggingCamera
 from tests.conformance.conftest import SPEEDUP, Vehicle, _builtin
 from tests.conformance.relay import UdpRelay
 from tests.conformance.test_link_loss import _tlog_after, loss_and_return
@@ -72,14 +77,17 @@ def udp_vehicle(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tupl
         real.stop()
 
 
-def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_mission_back(
-        udp_vehicle: tuple[Vehicle, UdpRelay], tmp_path: Path) -> None:
-    vehicle, relay = udp_vehicle
+def _field_test(vehicle: Vehicle, tmp_path: Path, overrides: dict[str, Any] | None = None) -> FieldTest:
     # The end hold covers the silence in the vehicle's time, as the default 10 s does a 4 s outage at 1×: at 10×
     # the 4 wall seconds are 40 s of flight, and the stand-in flew the whole queue it held and began its RTL.
     hold_s = max(10.0, (SILENT_S + 1.0) * vehicle.speedup + 10.0)
-    test = FieldTest(vehicle.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
-                     overrides={"mission": {"hold_s": hold_s}})
+    return FieldTest(vehicle.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
+                     overrides={"mission": {"hold_s": hold_s}, **(overrides or {})})
+
+
+def _fly_silenced(vehicle: Vehicle, relay: UdpRelay, test: FieldTest) -> tuple[Any, float]:
+    """The mission, silenced at the first upload after ``CUT_AFTER_IMAGES`` images; also when the silence began
+    (Unix seconds)."""
     result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + SILENT_S,
                       during=relay.cut_after(CUT_AFTER_IMAGES, SILENT_S))
     assert relay.armed, "the mission never reached the cut"
@@ -87,10 +95,23 @@ def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_missio
     assert relay.times("severed") and relay.times("restored"), relay.events
     cut_wall = relay.severed_wall_s
     assert cut_wall is not None
-    s, log = result.summary, result.log
     assert not result.timed_out and result.returncode == 0, (result.operator_log, result.stderr[-2000:])
-    assert s["state"] == "done", s
+    assert result.summary["state"] == "done", result.summary
+    assert result.tlog is not None
+    return result, cut_wall
 
+
+def _gaps(tlog: Path) -> list[int]:
+    """Image indices missing from the CAMERA_IMAGE_CAPTURED the companion heard."""
+    indices = sorted({int(m.image_index) for m in _tlog_after(tlog, 0.0) if m.get_type() == "CAMERA_IMAGE_CAPTURED"})
+    return sorted(set(range(indices[0], indices[-1] + 1)) - set(indices)) if indices else []
+
+
+def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_mission_back(
+        udp_vehicle: tuple[Vehicle, UdpRelay], tmp_path: Path) -> None:
+    vehicle, relay = udp_vehicle
+    result, cut_wall = _fly_silenced(vehicle, relay, _field_test(vehicle, tmp_path))
+    s, log = result.summary, result.log
     records = log.records
     lost, after_lost, found, synced, back = loss_and_return(records)
     # Lost after the heartbeat timeout (3 s) of silence, not before the silence began.
@@ -106,7 +127,6 @@ def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_missio
 
     # From the .tlog: after the silence the companion asked for the vehicle's mission and was answered, and
     # heard MISSION_CURRENT again; what the vehicle said about the cut upload is printed.
-    assert result.tlog is not None
     later = _tlog_after(result.tlog, cut_wall)
     sent = [m.get_type() for m in later if m.get_srcComponent() == 191]
     heard = [m for m in later if m.get_srcComponent() == 1]
@@ -116,9 +136,7 @@ def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_missio
     acks = [int(m.type) for m in heard if m.get_type() == "MISSION_ACK"]
     # Images whose camera event fell into the silence are counted as lost (this test's source is simulated: no
     # frames to recover them from), one per gap in the indices heard.
-    indices = sorted({int(m.image_index) for m in _tlog_after(result.tlog, 0.0)
-                      if m.get_type() == "CAMERA_IMAGE_CAPTURED"})
-    gaps = sorted(set(range(indices[0], indices[-1] + 1)) - set(indices)) if indices else []
+    gaps = _gaps(result.tlog)
     assert s["lost_images"] == len(gaps), (s["lost_images"], gaps)
     assert [r["image_index"] for r in log.of_kind("image_lost")] == gaps
     texts = [r["text"] for r in after_lost if r["kind"] == "autopilot_statustext"]
@@ -130,3 +148,35 @@ def test_the_udp_link_goes_silent_mid_mission_and_the_companion_takes_the_missio
           f"vehicle after the cut {acks}; vehicle texts {texts}; uploads {s['uploads']} ({len(ups_after)} after), "
           f"failures {s['upload_failures']}; images lost {gaps}; state {s['state']}; ROI trace "
           f"{s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}; relay {[e for _, e in relay.events]}")
+
+
+def test_an_image_taken_in_the_silence_is_fused_from_the_cameras_geotagged_frame(
+        udp_vehicle: tuple[Vehicle, UdpRelay], tmp_path: Path) -> None:
+    """A camera with its own trigger line goes on writing geotagged frames while the companion's link is silent
+    (:class:`tests.conformance.camera.GeotaggingCamera`); the companion, on the ``frames`` source, fuses the image
+    whose CAMERA_IMAGE_CAPTURED fell into the silence from its frame, at the waypoint it was taken at."""
+    vehicle, relay = udp_vehicle
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    test = _field_test(vehicle, tmp_path, {"sensing": {"source": "frames", "frames_dir": str(frames)}})
+    area = test.config()["area"]
+    camera = GeotaggingCamera(frames, Grid(area["rows"], area["cols"], area["resolution_m"]),
+                              GeoFrame(area["origin_lat_deg"], area["origin_lon_deg"], area["rotation_deg"]), seed=3)
+    relay.tap = camera.tap
+    result, _ = _fly_silenced(vehicle, relay, test)
+    s, log = result.summary, result.log
+    gaps = _gaps(result.tlog)
+    assert gaps, "no image fell into the silence"
+    recovered = [m for m in log.of_kind("measurement") if m.get("recovered")]
+    assert [m["image_index"] for m in recovered] == gaps, (gaps, recovered)
+    assert s["recovered_images"] == len(gaps) and s["lost_images"] == 0, s
+    assert set(gaps) <= set(camera.written)
+    # Every image the camera took up to the last one fused is in the map.
+    fused = sorted(m["image_index"] for m in log.of_kind("measurement"))
+    assert fused == list(range(fused[0], fused[-1] + 1)), fused
+    missed = {r["index"] for r in log.of_kind("waypoint_missed")}
+    assert not missed & {m["index"] for m in recovered}
+    print(f"\nimage recovered [{vehicle.name}]: indices {gaps} fell into the silence, fused from the camera's frames "
+          f"at waypoints {[m['index'] for m in recovered]}; {s['measurements']} images fused, "
+          f"{len(camera.written)} frames written; recovered {s['recovered_images']}, lost {s['lost_images']}; "
+          f"state {s['state']}; ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}")
