@@ -30,6 +30,9 @@ def test_a_whole_mission_is_flown_replanned_in_flight_and_ends_with_rtl(vehicle:
     assert s["measurements"] >= 20
     assert s["final_roi_trace"] <= 0.15 * s["initial_roi_trace"]
     assert s["upload_failures"] == 0
+    # Nothing is lost on a clean link: the vehicle's image indices run without gaps (a gap would be counted as a
+    # lost image, so this checks that the companion reads each firmware's index as it counts).
+    assert s["lost_images"] == 0 and s["recovered_images"] == 0, s
     assert s["hover_wait_s"] <= 0.05 * s["mission_time_s"]
     log = result.log
     # In-flight re-upload: the waypoints flown include ones that were uploaded after the budget clock started.
