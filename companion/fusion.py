@@ -254,7 +254,7 @@ class Fusion:
                       "lat_deg": lat, "lon_deg": lon, "relative_alt_m": alt,
                       "cells": m.model.cells, "h": m.model.h, "z": m.z, "noise_variance": m.model.noise_variance,
                       "altitude_m": m.model.altitude_m}
-            svc.announce(f"image {i}: its camera event was lost; fused from its frame at waypoint {j}")
+            svc.announce(f"image {i} recovered from its frame (wp {j})")  # its camera event was lost
             self._submit(m, record)
             return True
         return False

@@ -60,6 +60,15 @@ def test_images_whose_camera_events_were_lost_are_fused_from_their_geotagged_fra
     for m in recovered:
         assert m["index"] not in missed
         assert math.dist(m["pose_m"], waypoints[m["index"]]) <= limit, (m["pose_m"], waypoints[m["index"]])
+    # The operator is told, in a STATUSTEXT that fits its 50 characters.
+    from pymavlink import mavutil
+
+    tlog = mavutil.mavlink_connection(str(service.log_dir / "traffic.tlog"))
+    texts = []
+    while (t := tlog.recv_match(type="STATUSTEXT")) is not None:
+        if t.get_srcComponent() == 191 and "recovered from its frame" in t.text:
+            texts.append(t.text)
+    assert texts == [f"IPP: image {m['image_index']} recovered from its frame (wp {m['index']})" for m in recovered]
     # Fused in image order, each once, and the log rebuilds the live map bit for bit.
     assert [m["image_index"] for m in measured] == indices
     assert [m["index"] for m in measured] == sorted({m["index"] for m in measured})
