@@ -40,6 +40,9 @@ class _Relay:
         self.severed_wall_s: float | None = None
         """Unix time of the last cut (for the .tlog, whose stamps are Unix times)."""
         self.armed: dict[str, Any] = {}
+        self.tap: Callable[[bytes], None] | None = None
+        """Called with everything the vehicle sends, also while the companion is cut off (a camera on a link of
+        its own sees it)."""
         self._thread = threading.Thread(target=self._run, name=type(self).__name__, daemon=True)
 
     def sever(self, refuse_s: float) -> None:
@@ -153,6 +156,8 @@ class TcpRelay(_Relay):
                 self._pairs.pop(s, None)
                 s.close()
             return
+        if sock not in self._clients and self.tap is not None:
+            self.tap(data)
         cut = False
         if sock in self._clients and self._cut_at is not None:
             return  # the rest of the cut upload: dropped
@@ -228,12 +233,10 @@ class UdpRelay(_Relay):
     """
 
     def __init__(self, host: str = "127.0.0.1", listen_port: int | None = None,
-                 server: tuple[str, int] | None = None, tap: Callable[[bytes], None] | None = None) -> None:
+                 server: tuple[str, int] | None = None) -> None:
         if (listen_port is None) == (server is None):
             raise ValueError("UdpRelay: give listen_port or server")
         super().__init__()
-        self.tap = tap
-        """Called with every datagram from the vehicle, silent or not (a camera on its own link sees them)."""
         self.host = host
         self._vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._vehicle_sock.bind((host, listen_port if listen_port is not None else 0))

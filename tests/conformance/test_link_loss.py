@@ -25,6 +25,7 @@ import pytest
 
 from companion.commands.dryrun import vehicle_home
 from companion.fieldtest import FieldTest
+from tests.conformance.camera import GeotaggingCamera, check_recovered
 from tests.conformance.conftest import SPEEDUP, Vehicle, _builtin
 from tests.conformance.relay import TcpRelay
 
@@ -121,19 +122,28 @@ def loss_and_return(records: list[dict[str, Any]]) -> tuple[dict[str, Any], list
     return lost, after_lost, found, synced, back
 
 
-def _fly_with_a_cut(vehicle: Vehicle, tmp_path: Path, refuse_s: float,
-                    overrides: dict[str, Any] | None = None) -> tuple[Any, TcpRelay, dict[str, Any]]:
-    """The mission through the relay, cut at the first upload after ``CUT_AFTER_IMAGES`` images."""
+def _fly_with_a_cut(vehicle: Vehicle, tmp_path: Path, refuse_s: float, overrides: dict[str, Any] | None = None,
+                    frames: Path | None = None) -> tuple[Any, TcpRelay, dict[str, Any]]:
+    """The mission through the relay, cut at the first upload after ``CUT_AFTER_IMAGES`` images. With
+    ``frames``, a geotagging camera taps the operator's link (never cut) and writes its frames there
+    (``cut["camera"]``)."""
     relay = TcpRelay(_upstream(vehicle.connection))
-    test = FieldTest(relay.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
-                     overrides=overrides or {})
+    operator_relay = TcpRelay(_upstream(vehicle.operator)) if frames is not None else None
+    test = FieldTest(relay.connection, operator_relay.connection if operator_relay else vehicle.operator,
+                     tmp_path / "mission", vehicle.home, seed=3, overrides=overrides or {})
+    camera = None
+    if operator_relay is not None and frames is not None:
+        camera = GeotaggingCamera.for_area(frames, test.config()["area"], seed=3)
+        operator_relay.tap = camera.tap
     try:
         result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + refuse_s,
                           during=relay.cut_after(CUT_AFTER_IMAGES, refuse_s))
     finally:
         relay.close()
+        if operator_relay is not None:
+            operator_relay.close()
     assert relay.armed, "the mission never reached the cut"
-    cut: dict[str, Any] = dict(relay.armed)
+    cut: dict[str, Any] = dict(relay.armed, camera=camera)
     assert relay.times("upload started: cutting"), relay.events
     cut["at"], cut["wall"] = relay.times("severed")[0], relay.severed_wall_s
     s = result.summary
@@ -252,3 +262,25 @@ def test_a_short_cut_is_reconnected_and_the_cut_upload_completed(tcp_vehicle: Ve
           f"uploads {s['uploads']}, failures {s['upload_failures']}, retries {s['upload_retries']}, "
           f"mission restarts {s['mission_restarts']}; DO_SET_MISSION_CURRENT {jumps}; state {s['state']}; "
           f"ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}")
+
+
+def test_images_taken_while_the_link_is_down_are_fused_from_the_cameras_frames(tcp_vehicle: Vehicle,
+                                                                              tmp_path: Path) -> None:
+    """The 4 s cut with a geotagging camera beside the companion (:mod:`tests.conformance.camera`, on the
+    operator's link, which ArduCopter's CAMERA_FEEDBACK reaches too) and the ``frames`` source: the images
+    whose CAMERA_FEEDBACK the companion missed during the outage are fused from their frames."""
+    vehicle = tcp_vehicle
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, REFUSE_S,
+                                         {"sensing": {"source": "frames", "frames_dir": str(frames)}}, frames)
+    s, log = result.summary, result.log
+    camera = cut["camera"]
+    assert result.tlog is not None
+    heard = sorted({int(m.img_idx) for m in _tlog_after(result.tlog, 0.0) if m.get_type() == "CAMERA_FEEDBACK"})
+    gaps = sorted(set(range(heard[0], heard[-1] + 1)) - set(heard))
+    at = check_recovered(log, s, gaps, camera)
+    print(f"\nimages recovered [{vehicle.name}]: indices {gaps} fell into the {REFUSE_S:g} s outage, fused from the "
+          f"camera's frames at waypoints {at}; {s['measurements']} images fused, "
+          f"{len(camera.written)} frames written; recovered {s['recovered_images']}, lost {s['lost_images']}; "
+          f"state {s['state']}; ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}")

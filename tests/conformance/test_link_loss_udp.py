@@ -25,8 +25,7 @@ import pytest
 
 from companion.commands.dryrun import vehicle_home
 from companion.fieldtest import FieldTest
-from mapping import GeoFrame, Grid
-from tests.conformance.camera import GeotaggingCamera
+from tests.conformance.camera import GeotaggingCamera, check_recovered
 from tests.conformance.conftest import SPEEDUP, Vehicle, _builtin
 from tests.conformance.relay import UdpRelay
 from tests.conformance.test_link_loss import _tlog_after, loss_and_return
@@ -159,24 +158,13 @@ def test_an_image_taken_in_the_silence_is_fused_from_the_cameras_geotagged_frame
     frames = tmp_path / "frames"
     frames.mkdir()
     test = _field_test(vehicle, tmp_path, {"sensing": {"source": "frames", "frames_dir": str(frames)}})
-    area = test.config()["area"]
-    camera = GeotaggingCamera(frames, Grid(area["rows"], area["cols"], area["resolution_m"]),
-                              GeoFrame(area["origin_lat_deg"], area["origin_lon_deg"], area["rotation_deg"]), seed=3)
+    camera = GeotaggingCamera.for_area(frames, test.config()["area"], seed=3)
     relay.tap = camera.tap
     result, _ = _fly_silenced(vehicle, relay, test)
     s, log = result.summary, result.log
     gaps = _gaps(result.tlog)
-    assert gaps, "no image fell into the silence"
-    recovered = [m for m in log.of_kind("measurement") if m.get("recovered")]
-    assert [m["image_index"] for m in recovered] == gaps, (gaps, recovered)
-    assert s["recovered_images"] == len(gaps) and s["lost_images"] == 0, s
-    assert set(gaps) <= set(camera.written)
-    # Every image the camera took up to the last one fused is in the map.
-    fused = sorted(m["image_index"] for m in log.of_kind("measurement"))
-    assert fused == list(range(fused[0], fused[-1] + 1)), fused
-    missed = {r["index"] for r in log.of_kind("waypoint_missed")}
-    assert not missed & {m["index"] for m in recovered}
+    at = check_recovered(log, s, gaps, camera)
     print(f"\nimage recovered [{vehicle.name}]: indices {gaps} fell into the silence, fused from the camera's frames "
-          f"at waypoints {[m['index'] for m in recovered]}; {s['measurements']} images fused, "
+          f"at waypoints {at}; {s['measurements']} images fused, "
           f"{len(camera.written)} frames written; recovered {s['recovered_images']}, lost {s['lost_images']}; "
           f"state {s['state']}; ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}")
