@@ -17,6 +17,7 @@ budget share). A leg's overhead is its flown time minus what the planning model 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +43,10 @@ class LegTimeModel:
     def correction_s(self, distance_m: float) -> float:
         c0, c1 = self.coefficients()
         return c0 + c1 * distance_m
+
+    def add_logged(self, leg: dict[str, Any]) -> None:
+        """A ``leg`` log record (``distance_m``, ``flown_s``, ``model_s``: its overhead over the profile)."""
+        self.add(float(leg["distance_m"]), float(leg["flown_s"]) - float(leg["model_s"]))
 
     def add(self, distance_m: float, overhead_s: float) -> None:
         """A leg of ``distance_m`` flew ``overhead_s`` longer than the flight model."""

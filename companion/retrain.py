@@ -86,7 +86,7 @@ def flown_flight(log: MissionLog, problem: ProblemConfig) -> tuple[FlightModel, 
     legs = LegTimeModel()
     if learn:
         for leg in log.of_kind("leg"):  # as companion.state.restore rebuilds the live one
-            legs.add(float(leg["distance_m"]), float(leg["flown_s"]) - float(leg["model_s"]))
+            legs.add_logged(leg)
     flight = planning_model(profile if profile is not None else problem.flight, legs)
     return flight, source + ("+legs" if legs.legs else "")
 

@@ -162,6 +162,10 @@ def frame_measurement(camera: CameraModel, grid: Grid, pose_m: Position, cells: 
     return Measurement(MeasurementModel(kept_cells, h_kept, model.noise_variance, model.altitude_m), z, pose_m)
 
 
+_POSE_KEYS = frozenset({"lat_deg", "lon_deg", "alt_rel_m"})
+"""A frame's own pose in its metadata."""
+
+
 class FramesSource:
     """Frames and metadata that a camera driver writes to a directory."""
 
@@ -215,7 +219,7 @@ class FramesSource:
         """A frame whose metadata has its pose (``lat_deg``, ``lon_deg``, ``alt_rel_m``): a camera driver that
         geotags its images keeps them through a link outage, when the vehicle's camera event is lost."""
         entry = self.find(image_index)
-        if entry is None or not {"lat_deg", "lon_deg", "alt_rel_m"} <= entry[1].keys():
+        if entry is None or not _POSE_KEYS <= entry[1].keys():
             return None
         m = self._measure(entry, (0.0, 0.0, 0.0), None)
         if m is None:
@@ -235,7 +239,7 @@ class FramesSource:
             pixels = _read_pixels(pixel_path)
         except (OSError, ValueError):
             return None
-        if {"lat_deg", "lon_deg", "alt_rel_m"} <= meta.keys():
+        if _POSE_KEYS <= meta.keys():
             x, y = self.frame.to_local(float(meta["lat_deg"]), float(meta["lon_deg"]))
             pose_m = (x, y, float(meta["alt_rel_m"]))
         yaw = float(meta.get("yaw_deg", yaw_deg if yaw_deg is not None else 0.0))

@@ -134,7 +134,7 @@ def restore(log: MissionLog) -> MissionRecord:
             r.legs_timed = int(rec.get("legs_timed", r.legs_timed))
             r.next_waypoint = max(r.next_waypoint, int(rec["index"]) + 1)
         elif kind == "leg":
-            r.leg_model.add(float(rec["distance_m"]), float(rec["flown_s"]) - float(rec["model_s"]))
+            r.leg_model.add_logged(rec)
             r.leg_distance_sum_m += float(rec["distance_m"])
         elif kind == "flight_model":
             r.flight_profile = profile_of(rec)

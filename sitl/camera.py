@@ -27,6 +27,7 @@ import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,6 +58,21 @@ class Capture:
     vehicle_yaw_deg: float
     yaw_deg: float
     """Camera yaw (image up direction), degrees clockwise from north."""
+
+
+def write_frame(frames_dir: Path, stem: str, image: NDArray[np.float32], meta: dict[str, Any]) -> Path:
+    """``stem.npy`` and its metadata ``stem.json`` (with ``image`` naming the pixels), each written under a hidden
+    temporary name and renamed, so that a reader never sees half a file; the metadata comes last."""
+    npy = frames_dir / f"{stem}.npy"
+    tmp = frames_dir / f".{stem}.npy.tmp"
+    with open(tmp, "wb") as fh:
+        np.save(fh, image)
+    os.replace(tmp, npy)
+    js = frames_dir / f"{stem}.json"
+    tmp = frames_dir / f".{stem}.json.tmp"
+    tmp.write_text(json.dumps({**meta, "image": npy.name}, indent=1))
+    os.replace(tmp, js)
+    return npy
 
 
 def _unit_ids(rows: NDArray[np.intp], cols: NDArray[np.intp], f: int, grid: Grid) -> NDArray[np.intp]:
@@ -137,14 +153,9 @@ class Camera:
     def _write(self, cap: Capture, image: NDArray[np.float32], variance: float, f: int, flavour: Flavour) -> None:
         assert self.frames_dir is not None
         stem = f"IMG_{cap.seq:05d}"
-        npy = self.frames_dir / f"{stem}.npy"
-        tmp = self.frames_dir / f".{stem}.npy.tmp"
-        with open(tmp, "wb") as fh:
-            np.save(fh, image)
-        os.replace(tmp, npy)
         meta = {
             **asdict(cap),
-            "image": npy.name,
+            "image": f"{stem}.npy",
             "flavour": flavour.name,
             "fov_deg": self.model.fov_deg,
             "width_px": self.width_px,
@@ -168,10 +179,7 @@ class Camera:
                 "rotation_deg": self.map_frame.rotation_deg,
             },
         }
-        js = self.frames_dir / f"{stem}.json"
-        tmp = self.frames_dir / f".{stem}.json.tmp"
-        tmp.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp, js)
+        write_frame(self.frames_dir, stem, image, meta)
 
     def messages(self, mav: mavlink.MAVLink, flavour: Flavour, cap: Capture, time_boot_ms: int
                  ) -> list[mavlink.MAVLink_message]:

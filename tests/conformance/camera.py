@@ -14,8 +14,6 @@ boot clock when known), each written then renamed.
 
 from __future__ import annotations
 
-import json
-import os
 import threading
 from pathlib import Path
 from typing import Any
@@ -24,7 +22,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mapping import CameraModel, GeoFrame, Grid, gaussian_random_field
-from sitl.camera import Camera
+from sitl.camera import Camera, write_frame
 
 
 class GeotaggingCamera:
@@ -71,21 +69,11 @@ class GeotaggingCamera:
     def _write(self, index: int, lat: float, lon: float, alt_rel_m: float, boot_us: int | None) -> None:
         x, y = self.frame.to_local(lat, lon)
         image, _, _ = self._camera.render(x, y, alt_rel_m)
-        stem = f"IMG_{index:05d}"
-        npy = self.frames_dir / f"{stem}.npy"
-        tmp = self.frames_dir / f".{stem}.npy.tmp"
-        with open(tmp, "wb") as fh:
-            np.save(fh, image)
-        os.replace(tmp, npy)
-        meta: dict[str, Any] = {"image_index": index, "image": npy.name, "lat_deg": lat, "lon_deg": lon,
-                                "alt_rel_m": alt_rel_m, "yaw_deg": self._camera.yaw_deg,
-                                "fov_deg": self._camera.model.fov_deg}
+        meta: dict[str, Any] = {"image_index": index, "lat_deg": lat, "lon_deg": lon, "alt_rel_m": alt_rel_m,
+                                "yaw_deg": self._camera.yaw_deg, "fov_deg": self._camera.model.fov_deg}
         if boot_us is not None:
             meta["time_usec"] = boot_us
-        js = self.frames_dir / f"{stem}.json"
-        tmp = self.frames_dir / f".{stem}.json.tmp"
-        tmp.write_text(json.dumps(meta))
-        os.replace(tmp, js)
+        write_frame(self.frames_dir, f"IMG_{index:05d}", image, meta)
         self.written.append(index)
 
 

@@ -25,6 +25,17 @@ _UPLOAD_STARTS = frozenset({"MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"})
 _CUT_DELAY_S = 0.2
 
 
+def _upload_start_end(parser: mavlink.MAVLink, data: bytes) -> int | None:
+    """Where in ``data`` the first MISSION_COUNT / MISSION_WRITE_PARTIAL_LIST ends (all of it when its bytes are
+    not found whole in ``data``, as when a stream split it), or ``None`` when it holds none."""
+    for msg in parser.parse_buffer(data) or []:
+        if msg.get_type() in _UPLOAD_STARTS:
+            buf = bytes(msg.get_msgbuf())
+            at = data.find(buf)
+            return at + len(buf) if at >= 0 else len(data)
+    return None
+
+
 class _Relay:
     """What both relays share: the cut commands, the event list and the relay thread's lifetime."""
 
@@ -165,12 +176,9 @@ class TcpRelay(_Relay):
             with self._lock:
                 armed = self._sever_at_upload
             if armed is not None:
-                for msg in self._parser.parse_buffer(data) or []:
-                    if msg.get_type() in _UPLOAD_STARTS:
-                        at = data.find(bytes(msg.get_msgbuf()))
-                        data = data[:at + len(msg.get_msgbuf())] if at >= 0 else data
-                        cut = True
-                        break
+                end = _upload_start_end(self._parser, data)
+                if end is not None:
+                    data, cut = data[:end], True
         try:
             other.sendall(data)
         except OSError:
@@ -260,17 +268,6 @@ class UdpRelay(_Relay):
     def connection(self) -> str:
         return f"udpin:{self.host}:{self.port}"
 
-    def _upload_start_end(self, data: bytes) -> int | None:
-        """Where the first upload opening in a datagram ends, or ``None``."""
-        parser = mavlink.MAVLink(None)
-        parser.robust_parsing = True
-        for msg in parser.parse_buffer(data) or []:
-            if msg.get_type() in _UPLOAD_STARTS:
-                buf = bytes(msg.get_msgbuf())
-                at = data.find(buf)
-                return at + len(buf) if at >= 0 else len(data)
-        return None
-
     def _silent(self, now: float) -> bool:
         if self._silent_until is None:
             return False
@@ -288,7 +285,9 @@ class UdpRelay(_Relay):
         with self._lock:
             armed = self._sever_at_upload
         if armed is not None:
-            end = self._upload_start_end(data)
+            parser = mavlink.MAVLink(None)
+            parser.robust_parsing = True
+            end = _upload_start_end(parser, data)
             if end is not None:
                 data = data[:end]
                 self._cut_at = now + _CUT_DELAY_S
