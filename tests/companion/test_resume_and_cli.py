@@ -104,7 +104,10 @@ def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path,
     assert len(log.of_kind("measurement")) > n_before  # and it went on measuring
     end = log.of_kind("end")[0]
     assert end["summary"]["state"] == "done"
-    assert end["summary"]["mission_time_s"] <= 200.0 + 1.0  # the budget, dead time included
+    # The budget, dead time included (a restarted budget clock would fly ~30 s more). The end is begun on the first
+    # loop pass after the budget ran out: a pass late by 0.4 s of wall time on CI's loaded 2 cores (vehicle,
+    # companion, planner worker, operator) was 3.9 s of this 10x vehicle's time (CI, stop 31: 203.9 s).
+    assert end["summary"]["mission_time_s"] <= 200.0 + 1.0 + 0.5 * 10.0
     # The images the vehicle took while the companion was down (the waypoints it had queued) have no camera
     # event the resumed companion could hear: with geotagged frames on disk they are fused from those, the gap
     # looked for from the last image index in the log; without, they are counted as lost.
