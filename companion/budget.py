@@ -35,6 +35,20 @@ class Budget:
         self.svc = service
         self.last_capture_s: float | None = None
         """Autopilot time of the last image fused (the end of the last leg timed)."""
+        self._available_s: dict[int, float] = {}
+        """Waypoint index → autopilot time the first successful upload holding it completed."""
+        self._hovers: list[tuple[float, float]] = []
+        """Hover waits the companion saw end since the last leg was timed: ``(start, end)``, autopilot seconds."""
+        self._untimed: set[int] = set()
+        """Waypoints the vehicle was sent back to by a jump (``uploaded``): their legs did not start at the
+        waypoint before them."""
+
+    def reset(self) -> None:
+        """A new mission: no leg begun, no waypoint uploaded, no hover wait seen."""
+        self.last_capture_s = None
+        self._available_s = {}
+        self._hovers = []
+        self._untimed = set()
 
     def start_when_due(self) -> None:
         """Active, each pass: start the budget clock once the vehicle has left the take-off item of the
@@ -86,19 +100,60 @@ class Budget:
         correction (which changes the planning model for the legs ahead)."""
         svc, r = self.svc, self.svc.record
         if self.last_capture_s is not None and k >= 1 and r.next_waypoint == k:
-            distance = math.dist(r.waypoints[k - 1], r.waypoints[k])
-            planned = float(svc.flight.planning.cost_s(distance))
-            profile = float(svc.flight.profile.cost_s(distance))
-            flown = capture_time_s - self.last_capture_s
-            r.leg_model.add(distance, flown - profile)
-            r.leg_distance_sum_m += distance
-            svc.event("leg", index=k, distance_m=distance, flown_s=flown, model_s=profile, planned_s=planned,
-                      overhead_s=flown - planned)
-            r.legs_timed += 1
-            r.leg_overhead_s += (flown - planned - r.leg_overhead_s) / r.legs_timed
-            r.leg_profile_overhead_s += (flown - profile - r.leg_profile_overhead_s) / r.legs_timed
+            # The leg begins when the vehicle has both reached waypoint k - 1 and been sent waypoint k. Until the
+            # upload holding k landed (a late plan, a link loss) it held at k - 1: hover, not flight. (Timed from
+            # image to image, one 43 s wait after a link loss on the real ArduCopter taught the correction +48 s
+            # a leg, and the mission ended with 58 of its 150 s left.)
+            available = self._available_s.get(k)
+            hover = 0.0 if available is None else \
+                min(max(0.0, available - self.last_capture_s), capture_time_s - self.last_capture_s)
+            flown = capture_time_s - self.last_capture_s - hover
+            self._count_unseen_hover(self.last_capture_s, hover, k)
+            if k in self._untimed:
+                # Sent back to k from past its last waypoint (its hold ran out, its end action began): the
+                # flight to k did not start at k - 1 (the real ArduCopter came back from its landing at home).
+                svc.event("leg_not_timed", index=k, flown_s=flown, hover_s=hover,
+                          reason="the vehicle was sent back to this waypoint from past its last one")
+            else:
+                self._learn_leg(k, flown, hover)
         r.next_waypoint = k + 1
         self.last_capture_s = capture_time_s
+        self._hovers = [h for h in self._hovers if h[1] > capture_time_s]
+
+    def _learn_leg(self, k: int, flown: float, hover: float) -> None:
+        svc, r = self.svc, self.svc.record
+        distance = math.dist(r.waypoints[k - 1], r.waypoints[k])
+        planned = float(svc.flight.planning.cost_s(distance))
+        profile = float(svc.flight.profile.cost_s(distance))
+        r.leg_model.add(distance, flown - profile)
+        r.leg_distance_sum_m += distance
+        svc.event("leg", index=k, distance_m=distance, flown_s=flown, model_s=profile, planned_s=planned,
+                  overhead_s=flown - planned, hover_s=hover)
+        r.legs_timed += 1
+        r.leg_overhead_s += (flown - planned - r.leg_overhead_s) / r.legs_timed
+        r.leg_profile_overhead_s += (flown - profile - r.leg_profile_overhead_s) / r.legs_timed
+
+    def _count_unseen_hover(self, start_s: float, hover_s: float, k: int) -> None:
+        """The vehicle held from ``start_s`` for ``hover_s`` waiting for waypoint ``k``. The companion counts a
+        hover wait when it sees one begin; one that began while it did not hear the vehicle (a link loss) is
+        known only now, from the images' times: the part it did not count is added (a ``hover_unseen`` record)."""
+        seen = sum(max(0.0, min(b, start_s + hover_s) - max(a, start_s)) for a, b in self._hovers)
+        unseen = hover_s - seen
+        if unseen > 0.5:  # the autopilot clock's estimate jitters by far less
+            self.svc.record.hover_wait_s += unseen
+            self.svc.event("hover_unseen", wait_s=unseen, waypoint=k, seen_s=seen, from_s=start_s,
+                           to_s=start_s + hover_s)
+
+    def uploaded(self, n_waypoints: int, jumped_to: int | None = None) -> None:
+        """The vehicle holds the first ``n_waypoints`` waypoints now: those new to it can be flown from now.
+        ``jumped_to``: the upload set the vehicle's current item back to that waypoint."""
+        if jumped_to is not None:
+            self._untimed.add(jumped_to)
+        now = self.svc.autopilot_clock.now()
+        if now is not None:
+            for k in range(n_waypoints):
+                self._available_s.setdefault(k, now)
+        self.hover_end(now)
 
     # --- hover wait -----------------------------------------------------------------------------------------
     def hover_start(self, since_s: float | None) -> None:
@@ -108,13 +163,13 @@ class Budget:
             r.waiting_since_s = since_s
             self.svc.event("hover_start", since_s=since_s)
 
-    def hover_end(self) -> None:
-        """The vehicle holds new waypoints: a running hover wait ends."""
+    def hover_end(self, now: float | None) -> None:
+        """The vehicle holds new waypoints (at autopilot time ``now``): a running hover wait ends."""
         r = self.svc.record
-        now = self.svc.autopilot_clock.now()
         if r.waiting_since_s is not None and now is not None:
             wait = max(0.0, now - r.waiting_since_s)
             r.hover_wait_s += wait
+            self._hovers.append((r.waiting_since_s, now))
             r.waiting_since_s = None
             self.svc.event("hover", wait_s=wait)
 

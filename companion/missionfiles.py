@@ -37,7 +37,7 @@ class MissionFiles:
         svc.replanner.reset()
         svc.mission.reset()
         svc.ending.reset()
-        svc.budget.last_capture_s = None
+        svc.budget.reset()
         svc.fusion.start_mission()
         self.attach_tlog()
         svc.flight.new_mission()

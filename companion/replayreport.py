@@ -208,11 +208,13 @@ def budget_figure(rebuilt: Replay) -> Figure:
             end = h.get("autopilot_time_s")
             if end is not None:
                 ax.axvspan(end - t0 - float(h["wait_s"]), end - t0, color="#d62728", alpha=0.2, lw=0)
+        for h in log.of_kind("hover_unseen"):  # found after a link loss: the whole wait, seen part included
+            ax.axvspan(float(h["from_s"]) - t0, float(h["to_s"]) - t0, color="#d62728", alpha=0.2, lw=0)
     ax.set_xlim(0.0, budget * 1.02)
     ax.set_ylim(bottom=-0.04 * budget, top=budget * 1.05)
     ax.set_xlabel("mission time [s]")
     ax.set_ylabel("budget left [s]")
-    waits = sum(float(h["wait_s"]) for h in log.of_kind("hover"))
+    waits = sum(float(h["wait_s"]) for h in (*log.of_kind("hover"), *log.of_kind("hover_unseen")))
     ax.set_title(f"Budget use (hover waits {waits:.1f} s, shaded)")
     ax.legend(frameon=False, loc="upper right", fontsize=9)
     ax.grid(alpha=0.3)

@@ -164,6 +164,8 @@ def restore(log: MissionLog) -> MissionRecord:
         elif kind == "hover":
             r.hover_wait_s += float(rec["wait_s"])
             r.waiting_since_s = None
+        elif kind == "hover_unseen":
+            r.hover_wait_s += float(rec["wait_s"])
         elif kind == "end_action":
             r.mission_time_s = rec.get("mission_time_s")
         elif kind == "end":

@@ -74,7 +74,7 @@ class Uploads:
         up = plan_upload(profile, self.vehicle_items, items, svc.vehicle.mission_current, self.bursts)
         if up is None:
             svc.record.uploaded_waypoints = len(mission.waypoints_m)
-            svc.budget.hover_end()
+            svc.budget.uploaded(len(mission.waypoints_m))
             return
         n_waypoints = len(mission.waypoints_m)
         skip = profile.first_seq if profile.home_is_item0 else 0
@@ -132,7 +132,12 @@ class Uploads:
                 self.wanted = svc.state == "active"
                 return
             r.uploaded_waypoints = n_waypoints
-            svc.budget.hover_end()
+            # A jump back from the end action (the hold ran out): the vehicle flies to the jump's waypoint from
+            # wherever its end action took it, so that leg is not timed. (From the hold it starts at the last
+            # waypoint, where the hold is: that leg is.)
+            jumped_to = None if up.set_current is None or not svc.mission.at_end_item \
+                else mission.waypoint_of_seq(up.set_current, profile)
+            svc.budget.uploaded(n_waypoints, jumped_to)
             if up.set_current is not None and not profile.atomic_upload and svc.state == "active" \
                     and svc.safety.gate([]) is None:
                 svc.protocol.queue_command(MAV_CMD_DO_SET_MISSION_CURRENT, (float(up.set_current),))

@@ -100,6 +100,12 @@ class Flavour:
     rtl_altitude_m: float
     takeoff_altitude_m: float
     land_speed_m_s: float
+    deferred: frozenset[int] = frozenset()
+    """Message ids sent as deferred messages, a flag per channel with the latest value rather than a queue: on a
+    TCP port whose client went away the latest of each waits, and the next client gets it first (ArduPilot,
+    measured on the real ArduCopter, docs/real-autopilot.md: after a 5 s outage its first messages on the new
+    connection were the CAMERA_FEEDBACK of the last image and the MISSION_ITEM_REACHED of the last waypoint,
+    both from the outage; the images before that one were never sent)."""
 
     def mode(self, name: str) -> Mode:
         for m in self.modes:
@@ -176,6 +182,7 @@ ARDUPILOT = Flavour(
     rtl_altitude_m=15.0,
     takeoff_altitude_m=2.5,
     land_speed_m_s=0.5,
+    deferred=frozenset((mavlink.MAVLINK_MSG_ID_CAMERA_FEEDBACK, mavlink.MAVLINK_MSG_ID_MISSION_ITEM_REACHED)),
 )
 
 _AUTO_FLAGS = _AUTO | _STAB | _GUIDED

@@ -9,7 +9,8 @@ Endpoints use pymavlink's spelling, seen from the vehicle:
 - ``udpout:HOST:PORT``: send to a listening client (what ArduPilot's SITL does towards a GCS on 14550); the
   client listens with ``udpin:HOST:PORT``.
 - ``tcpin:HOST:PORT``: TCP server (like ArduPilot SITL's 5760), any number of clients, each sees all traffic.
-  Clients connect with ``tcp:HOST:PORT``.
+  Clients connect with ``tcp:HOST:PORT``. A client that connects after one went away gets the deferred messages
+  sent meanwhile first (:attr:`Link.deferred_key`).
 
 Incoming bytes are parsed per peer with pymavlink's MAVLink 2 parser (``ardupilotmega`` dialect); garbage, and
 with a signing key unsigned or badly signed messages, are skipped. Outgoing messages are packed once and written
@@ -21,6 +22,7 @@ from __future__ import annotations
 import select
 import socket
 import time
+from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -43,6 +45,15 @@ def parse_endpoint(endpoint: str) -> tuple[str, str, int]:
     return kind, host, port
 
 
+def msg_id(data: bytes) -> int | None:
+    """The message id of one packed MAVLink frame (v2 or v1); ``None`` for anything else."""
+    if len(data) >= 10 and data[0] == 0xFD:
+        return data[7] | data[8] << 8 | data[9] << 16
+    if len(data) >= 6 and data[0] == 0xFE:
+        return data[5]
+    return None
+
+
 def _parser(signing_key: bytes | None) -> mavlink.MAVLink:
     p = mavlink.MAVLink(None)
     p.robust_parsing = True
@@ -62,6 +73,12 @@ class Link:
         self._parsers: dict[object, mavlink.MAVLink] = {}
         self._udp_peers: dict[tuple[str, int], float] = {}  # peer → when it last sent (monotonic s; udpout: inf)
         self._tcp_clients: list[socket.socket] = []
+        self.deferred_key: Callable[[bytes], int | None] | None = None
+        """``tcpin``: a packed message this gives a key for is a deferred one. While a client that went away has
+        not been replaced, the latest message of each key is kept, and the next client to connect gets them
+        first (ArduPilot's deferred messages, :data:`sitl.flavours.ARDUPILOT_DEFERRED`)."""
+        self._vacant = 0
+        self._held: dict[int, bytes] = {}
         if self.kind == "tcpin":
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -101,6 +118,8 @@ class Link:
     def send(self, data: bytes) -> None:
         """Write one packed message to every peer (a peer that fails is forgotten)."""
         if self.kind == "tcpin":
+            if self._vacant and self.deferred_key is not None and (key := self.deferred_key(data)) is not None:
+                self._held[key] = data
             for client in list(self._tcp_clients):
                 try:
                     client.sendall(data)
@@ -142,8 +161,17 @@ class Link:
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._tcp_clients.append(client)
         self._parsers[client] = _parser(self._signing_key)
+        if self._vacant:  # it takes the place of one that went away, and what was held for it
+            self._vacant -= 1
+            held, self._held = list(self._held.values()), {}
+            try:
+                for data in held:
+                    client.sendall(data)
+            except OSError:
+                self._close_client(client)
 
     def _close_client(self, client: socket.socket) -> None:
+        self._vacant += 1
         self._tcp_clients.remove(client)
         self._parsers.pop(client, None)
         client.close()

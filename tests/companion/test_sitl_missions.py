@@ -527,3 +527,42 @@ def test_images_after_a_run_of_lost_camera_events_are_still_fused(tmp_path) -> N
     missed = {r["index"] for r in records(service, "waypoint_missed") if "reason" not in r}
     assert len(missed) >= 5, missed  # the waypoints passed while the events were lost
     assert fused_after >= 3, (fused_after, summary["skipped_captures"])
+
+
+@pytest.mark.slow  # ~15 s each: a whole stand-in mission with a link loss; CI runs it in its slow step
+@pytest.mark.parametrize("hold_s", [200.0, 5.0])
+def test_a_hover_wait_inside_a_leg_is_not_learnt_as_flight_time(tmp_path, hold_s: float) -> None:
+    """Seen on the real ArduCopter (4 s TCP cut at 10×): the vehicle held at its last queued waypoint for 43 s
+    of its time until the first upload after the reconnect, and that leg was timed from image to image, 52.7 s
+    for 5 m. The leg correction learnt +48 s, the planner costed every leg at ~29 s and the mission ended with
+    58 of its 150 s left. Here the stand-in's link is dropped for 40 simulated seconds (4 wall seconds at 10×,
+    longer than the 3 s heartbeat timeout) after the third image. With a long hold the vehicle waits at its last
+    waypoint and the leg from there is timed without the wait; with a 5 s hold it begins its RTL item (in AUTO)
+    and the companion sends it back (DO_SET_MISSION_CURRENT): that leg did not start at the waypoint before it
+    and is not timed at all."""
+    dropped = {"done": False}
+
+    def drop_mid_flight(service, sim, operator) -> None:
+        if not dropped["done"] and service.state == "active" and service.record.measurements >= 3:
+            sim.faults.drop_link(40.0)
+            dropped["done"] = True
+
+    summary, service = mission(tmp_path, "ardupilot", budget_s=120.0, during=drop_mid_flight, timeout_s=120.0,
+                               overrides={"mission": {"hold_s": hold_s}})
+    assert dropped["done"]
+    assert summary["state"] == "done", summary
+    legs = records(service, "leg")
+    untimed = records(service, "leg_not_timed")
+    described = [(leg["index"], leg["flown_s"], leg["model_s"], leg["hover_s"]) for leg in legs]
+    if hold_s > 40.0:
+        assert untimed == []
+        assert [leg for leg in legs if leg["hover_s"] > 10.0], described  # the wait fell inside a leg
+    else:
+        assert len(untimed) == 1 and untimed[0]["index"] not in [leg["index"] for leg in legs], untimed
+        jumps = [u["set_current"] for u in records(service, "upload") if u["set_current"] is not None]
+        assert jumps, "no jump back from the end action"
+    assert summary["hover_wait_s"] >= sum(leg["hover_s"] for leg in legs) - 1e-3  # (rounded to ms)
+    # Every leg timed as flight alone: within a few seconds of the vehicle's profile (the stand-in flies it).
+    assert all(abs(leg["flown_s"] - leg["model_s"]) < 5.0 for leg in legs), described
+    # So the planner went on costing legs as they fly, and the mission used its budget.
+    assert summary["mission_time_s"] >= 0.8 * summary["budget_s"], summary

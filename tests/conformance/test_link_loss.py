@@ -181,6 +181,12 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
     ups_after = [u for u in ups if u["seq"] > back["seq"] and u["ok"]]
     assert ups_after, "no upload after the reconnect"
     assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    # The vehicle's wait at its last queued waypoint during the outage is hover, not flight: the legs after it
+    # are costed as they fly, and the mission goes on to the end of its budget (before the hover was subtracted
+    # from the leg it fell in, the real ArduCopter ended at 103 of 150 s, every leg costed at ~29 s).
+    unseen = log.of_kind("hover_unseen")
+    assert all(abs(leg["overhead_s"]) < 10.0 for leg in log.of_kind("leg")), log.of_kind("leg")
+    assert s["mission_time_s"] >= 0.8 * s["budget_s"], s
     # From the .tlog: after the cut the companion asked for the vehicle's mission list (it re-checked), and the
     # vehicle's MISSION_CURRENT was heard again.
     assert result.tlog is not None
@@ -209,7 +215,8 @@ def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on
           f"{denied}, failed hand-over checks {len(failed_checks)} over {refused_s:.2f} s; upload timeout text "
           f"{[t for t in texts if 'timeout' in t.lower() or 'timed out' in t.lower()]}; set_current after "
           f"reconnect {set_current}, DO_SET_MISSION_CURRENT (target, ack, next MISSION_CURRENT) {jumps}; "
-          f"state {s['state']}; "
+          f"hover {s['hover_wait_s']:.1f} s (found after the reconnect {sum(h['wait_s'] for h in unseen):.1f} s), "
+          f"mission time {s['mission_time_s']:.1f} of {s['budget_s']:g} s; state {s['state']}; "
           f"ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}; relay {relay.events}")
 
 
@@ -268,19 +275,34 @@ def test_images_taken_while_the_link_is_down_are_fused_from_the_cameras_frames(t
                                                                               tmp_path: Path) -> None:
     """The 4 s cut with a geotagging camera beside the companion (:mod:`tests.conformance.camera`, on the
     operator's link, which ArduCopter's CAMERA_FEEDBACK reaches too) and the ``frames`` source: the images
-    whose CAMERA_FEEDBACK the companion missed during the outage are fused from their frames."""
+    whose CAMERA_FEEDBACK the companion missed during the outage are fused from their frames.
+
+    The real ArduCopter sends the last CAMERA_FEEDBACK it could not send on the companion's channel once a
+    client is connected again (one pending message per channel, not a queue): with one image taken in the
+    outage nothing is missed (seen once: only index 7 in the outage, heard after the reconnect). Four
+    waypoints are kept queued, so the vehicle takes three or more images while the companion is cut off and
+    all but the last are missed."""
     vehicle = tcp_vehicle
     frames = tmp_path / "frames"
     frames.mkdir()
     result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, REFUSE_S,
-                                         {"sensing": {"source": "frames", "frames_dir": str(frames)}}, frames)
+                                         {"sensing": {"source": "frames", "frames_dir": str(frames)},
+                                          "planner": {"queue_depth": 4}}, frames)
     s, log = result.summary, result.log
     camera = cut["camera"]
     assert result.tlog is not None
     heard = sorted({int(m.img_idx) for m in _tlog_after(result.tlog, 0.0) if m.get_type() == "CAMERA_FEEDBACK"})
     gaps = sorted(set(range(heard[0], heard[-1] + 1)) - set(heard))
     at = check_recovered(log, s, gaps, camera)
+    # The last image of the outage: its CAMERA_FEEDBACK came on the new connection (ArduCopter's deferred
+    # message), before the companion was active again, and was fused as heard.
+    lost, _, found, _, _ = loss_and_return(log.records)
+    late = [m for m in log.of_kind("measurement") if m["seq"] > lost["seq"] and m["message"] == "CAMERA_FEEDBACK"
+            and m["capture_time_s"] < found["autopilot_time_s"]]
+    assert [m["image_index"] for m in late] == [gaps[-1] + 1], (late, gaps)
     print(f"\nimages recovered [{vehicle.name}]: indices {gaps} fell into the {REFUSE_S:g} s outage, fused from the "
-          f"camera's frames at waypoints {at}; {s['measurements']} images fused, "
+          f"camera's frames at waypoints {at}; image {late[0]['image_index']} (captured "
+          f"{found['autopilot_time_s'] - late[0]['capture_time_s']:.1f} s before the reconnect) heard on the new "
+          f"connection; {s['measurements']} images fused, "
           f"{len(camera.written)} frames written; recovered {s['recovered_images']}, lost {s['lost_images']}; "
           f"state {s['state']}; ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}")
