@@ -75,14 +75,19 @@ class FieldTest:
 
     # ------------------------------------------------------------------------------------------------------
     def fly(self, *, timeout_s: float, take_over_after_images: int | None = None,
-            during: Callable[[Any], None] | None = None) -> FieldTestResult:
+            during: Callable[[Any], None] | None = None, kill_after_images: int | None = None,
+            dead_s: float = 0.0) -> FieldTestResult:
         """Run the mission: the companion until it exits (``--until-done``) or, after a takeover, until it has
         gone passive; the operator starts the mission once the first upload landed. ``during(log)`` is called
-        with the mission log as read every 0.2 s (a test freezes the vehicle there)."""
+        with the mission log as read every 0.2 s (a test freezes the vehicle there). ``kill_after_images``: once
+        that many images are fused the companion is killed (SIGKILL, as a crash or a power cut would) and
+        started again ``dead_s`` wall seconds later with the same config; the vehicle flies on meanwhile
+        (:attr:`FieldTestResult.killed_at` says when)."""
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         stderr = open(self.work_dir / "companion.stderr", "w")  # noqa: SIM115 - closed below
-        proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--config", str(self.config_path),
-                                 "--until-done"], stdout=subprocess.DEVNULL, stderr=stderr, env=env)
+        command = [sys.executable, "-m", "companion.cli", "run", "--config", str(self.config_path), "--until-done"]
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr, env=env)
+        killed_at: float | None = None
         operator = Operator(self.operator_connection)
         started = took_over = False
         took_over_at: float | None = None
@@ -103,6 +108,14 @@ class FieldTest:
                 if during is not None:
                     during(log)
                 images = len(log.of_kind("measurement"))
+                if kill_after_images is not None and killed_at is None and images >= kill_after_images:
+                    proc.kill()
+                    proc.wait()
+                    killed_at = time.time()
+                    restart_at = time.monotonic() + dead_s
+                    while time.monotonic() < restart_at:
+                        operator.step(0.01)
+                    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr, env=env)
                 if take_over_after_images is not None and not took_over and images >= take_over_after_images:
                     operator.take_over()
                     took_over, took_over_at = True, time.monotonic()
@@ -130,7 +143,7 @@ class FieldTest:
             stderr.close()
         log = self._log()
         return FieldTestResult(proc.returncode, timed_out, log, self._tlog_path(), took_over, operator_log,
-                               (self.work_dir / "companion.stderr").read_text())
+                               (self.work_dir / "companion.stderr").read_text(), killed_at)
 
     def _mission_dir(self) -> Path | None:
         root = self.state_dir / "missions"
@@ -160,6 +173,8 @@ class FieldTestResult:
     took_over: bool
     operator_log: list[str]
     stderr: str
+    killed_at: float | None = None
+    """Unix time the companion was killed (``fly(kill_after_images=...)``); ``None``: it was not."""
 
     @property
     def summary(self) -> dict[str, Any]:

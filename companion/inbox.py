@@ -38,6 +38,8 @@ class Inbox:
             return
         if not was_known and vehicle.known:
             self._vehicle_found()
+            for early in vehicle.pop_early():  # its camera events from before it was bound
+                self.handle(early, now)
         if vehicle.reboots != reboots:
             svc.autopilot_clock.reset()
             svc.flight.forget()

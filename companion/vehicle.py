@@ -48,6 +48,8 @@ from companion.profiles import AutopilotProfile, profile_for
 _UNIX_EPOCH_MIN_US = 10**15  # anything later than 2001-09 is a Unix time, not time since boot
 _UNIX_MAX_US = 4 * 10**15  # 2096: a later Unix time is junk
 _HISTORY_S = 120.0
+_EARLY_KINDS = frozenset(("SYSTEM_TIME", "CAMERA_FEEDBACK", "CAMERA_TRIGGER", "CAMERA_IMAGE_CAPTURED"))
+_EARLY_KEPT = 32
 _MAX_ALT_M = 1e5
 """Altitudes (above home or MSL) beyond ±100 km are junk, metres."""
 _CLOCK_AHEAD_S = 30.0
@@ -151,6 +153,8 @@ class VehicleState:
         """Unbound (``vehicle_system_id`` null): autopilot system id → local time of its first HEARTBEAT."""
         self.others: dict[int, int] = {}
         """Autopilots heard that are not the vehicle: system id → ``MAV_TYPE``."""
+        self._early: deque[tuple[Any, float]] = deque(maxlen=_EARLY_KEPT)
+        """Camera events (and the SYSTEM_TIME that dates them) heard before the vehicle was bound."""
         self.ground_stations: set[int] = set()
         """Systems whose HEARTBEAT says ``MAV_TYPE_GCS``."""
         self.dropped: Counter[str] = Counter()
@@ -244,6 +248,15 @@ class VehicleState:
         source = msg.get_srcSystem()
         return source in self.gcs_system_ids if self.gcs_system_ids else source in self.ground_stations
 
+    def pop_early(self) -> list[Any]:
+        """Once the vehicle is bound: the camera events it sent before (SYSTEM_TIME first, to date them), to be
+        handled now. ArduCopter sends the CAMERA_FEEDBACK of the last image taken while no client was on its TCP
+        port as the first message on a new connection, before the companion can know which autopilot it follows
+        (``link.vehicle_system_id`` null: the one heard alone for ``heartbeat_timeout_s``)."""
+        early, self._early = list(self._early), deque(maxlen=_EARLY_KEPT)
+        mine = [m for m, _ in early if m.get_srcSystem() == self.system_id]
+        return sorted(mine, key=lambda m: m.get_type() != "SYSTEM_TIME")
+
     def pop_notices(self) -> list[Notice]:
         """What happened on the link since the last call that the service should log (and maybe announce)."""
         notices, self._notices = self._notices, []
@@ -259,6 +272,8 @@ class VehicleState:
             self._heartbeat(msg, local_now_s)
             return None
         if not self.is_autopilot(msg):
+            if self.system_id is None and kind in _EARLY_KINDS and msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:
+                self._early.append((msg, local_now_s))
             return None
         reason = self._drop_reason(msg, kind, local_now_s)
         if reason is not None:

@@ -58,6 +58,10 @@ def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path,
     # budget leaves room after that, so the resumed companion finds the mission still going.
     sitl_config, config = build("ardupilot", "benchmark", "greedy", 10.0, 4, None, sensing, tmp_path, [],
                                 {"problem": {"budget_s": 200.0}, "mission": {"hold_s": 200.0}})
+    if sensing == "simulated":
+        # On TCP, as the real ArduCopter's SERIAL0: the last image taken while the companion was dead comes on its
+        # new connection (ArduPilot's deferred CAMERA_FEEDBACK), before it knows which autopilot it follows.
+        sitl_config = dataclasses.replace(sitl_config, endpoint="tcpin:127.0.0.1:0")
     sim = Sitl(sitl_config)
     endpoint = sim.start()
     state = tmp_path / "state"
@@ -119,8 +123,13 @@ def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path,
         assert all(m["image_index"] > last_before for m in during_down)
         assert not lost
     else:
-        assert not during_down and lost and all(r["image_index"] > last_before for r in lost)
+        assert not during_down and all(r["image_index"] > last_before for r in lost)
         assert end["summary"]["lost_images"] == len(lost)
+        # The last of them was heard on the new connection and fused (the earlier ones are lost).
+        back = next(r for r in log.of_kind("state") if r["state"] == "active" and r["seq"] > resume[0]["seq"])
+        late = [m for m in log.of_kind("measurement")[n_before:] if m["capture_time_s"] is not None
+                and m["capture_time_s"] < back["autopilot_time_s"]]
+        assert [m["image_index"] for m in late] == [last_before + len(lost) + 1], (late, lost, last_before)
 
 
 def _check(tmp_path: Path, config: dict) -> subprocess.CompletedProcess:

@@ -57,9 +57,10 @@ def vehicle(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Vehicle]
     name: str = request.param
     if name.startswith("builtin-"):
         flavour = name.removeprefix("builtin-")
-        proc, endpoint = _builtin(flavour, tmp_path)
+        tcp = flavour == "ardupilot" and request.node.get_closest_marker("builtin_tcp") is not None
+        proc, endpoint = _builtin(flavour, tmp_path, "tcpin:127.0.0.1:0" if tcp else "udpin:127.0.0.1:0")
         try:
-            # The stand-in's UDP server answers every peer: the operator shares its endpoint.
+            # The stand-in's server answers every peer (UDP) or client (TCP): the operator shares its endpoint.
             yield Vehicle(name, flavour, endpoint, endpoint, SPEEDUP[name], vehicle_home(endpoint, 30.0))
         finally:
             proc.terminate()
