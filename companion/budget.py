@@ -35,8 +35,8 @@ class Budget:
         self.svc = service
         self.last_capture_s: float | None = None
         """Autopilot time of the last image fused (the end of the last leg timed)."""
-        self._available_s: dict[int, float] = {}
-        """Waypoint index → autopilot time the first successful upload holding it completed."""
+        self._available_s: list[float] = []
+        """Per waypoint (index): autopilot time the first successful upload holding it completed."""
         self._hovers: list[tuple[float, float]] = []
         """Hover waits the companion saw end since the last leg was timed: ``(start, end)``, autopilot seconds."""
         self._untimed: set[int] = set()
@@ -46,7 +46,7 @@ class Budget:
     def reset(self) -> None:
         """A new mission: no leg begun, no waypoint uploaded, no hover wait seen."""
         self.last_capture_s = None
-        self._available_s = {}
+        self._available_s = []
         self._hovers = []
         self._untimed = set()
 
@@ -104,7 +104,7 @@ class Budget:
             # upload holding k landed (a late plan, a link loss) it held at k - 1: hover, not flight. (Timed from
             # image to image, one 43 s wait after a link loss on the real ArduCopter taught the correction +48 s
             # a leg, and the mission ended with 58 of its 150 s left.)
-            available = self._available_s.get(k)
+            available = self._available_s[k] if k < len(self._available_s) else None
             hover = 0.0 if available is None else \
                 min(max(0.0, available - self.last_capture_s), capture_time_s - self.last_capture_s)
             flown = capture_time_s - self.last_capture_s - hover
@@ -151,8 +151,7 @@ class Budget:
             self._untimed.add(jumped_to)
         now = self.svc.autopilot_clock.now()
         if now is not None:
-            for k in range(n_waypoints):
-                self._available_s.setdefault(k, now)
+            self._available_s += [now] * (n_waypoints - len(self._available_s))
         self.hover_end(now)
 
     # --- hover wait -----------------------------------------------------------------------------------------

@@ -153,7 +153,7 @@ class VehicleState:
         """Unbound (``vehicle_system_id`` null): autopilot system id → local time of its first HEARTBEAT."""
         self.others: dict[int, int] = {}
         """Autopilots heard that are not the vehicle: system id → ``MAV_TYPE``."""
-        self._early: deque[tuple[Any, float]] = deque(maxlen=_EARLY_KEPT)
+        self._early: deque[Any] = deque(maxlen=_EARLY_KEPT)
         """Camera events (and the SYSTEM_TIME that dates them) heard before the vehicle was bound."""
         self.ground_stations: set[int] = set()
         """Systems whose HEARTBEAT says ``MAV_TYPE_GCS``."""
@@ -254,7 +254,7 @@ class VehicleState:
         port as the first message on a new connection, before the companion can know which autopilot it follows
         (``link.vehicle_system_id`` null: the one heard alone for ``heartbeat_timeout_s``)."""
         early, self._early = list(self._early), deque(maxlen=_EARLY_KEPT)
-        mine = [m for m, _ in early if m.get_srcSystem() == self.system_id]
+        mine = [m for m in early if m.get_srcSystem() == self.system_id]
         return sorted(mine, key=lambda m: m.get_type() != "SYSTEM_TIME")
 
     def pop_notices(self) -> list[Notice]:
@@ -273,7 +273,7 @@ class VehicleState:
             return None
         if not self.is_autopilot(msg):
             if self.system_id is None and kind in _EARLY_KINDS and msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:
-                self._early.append((msg, local_now_s))
+                self._early.append(msg)
             return None
         reason = self._drop_reason(msg, kind, local_now_s)
         if reason is not None:

@@ -10,7 +10,7 @@ Endpoints use pymavlink's spelling, seen from the vehicle:
   client listens with ``udpin:HOST:PORT``.
 - ``tcpin:HOST:PORT``: TCP server (like ArduPilot SITL's 5760), any number of clients, each sees all traffic.
   Clients connect with ``tcp:HOST:PORT``. A client that connects after one went away gets the deferred messages
-  sent meanwhile first (:attr:`Link.deferred_key`).
+  sent meanwhile first (:attr:`Link.deferred_ids`).
 
 Incoming bytes are parsed per peer with pymavlink's MAVLink 2 parser (``ardupilotmega`` dialect); garbage, and
 with a signing key unsigned or badly signed messages, are skipped. Outgoing messages are packed once and written
@@ -22,7 +22,6 @@ from __future__ import annotations
 import select
 import socket
 import time
-from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -45,7 +44,7 @@ def parse_endpoint(endpoint: str) -> tuple[str, str, int]:
     return kind, host, port
 
 
-def msg_id(data: bytes) -> int | None:
+def _msg_id(data: bytes) -> int | None:
     """The message id of one packed MAVLink frame (v2 or v1); ``None`` for anything else."""
     if len(data) >= 10 and data[0] == 0xFD:
         return data[7] | data[8] << 8 | data[9] << 16
@@ -73,10 +72,10 @@ class Link:
         self._parsers: dict[object, mavlink.MAVLink] = {}
         self._udp_peers: dict[tuple[str, int], float] = {}  # peer → when it last sent (monotonic s; udpout: inf)
         self._tcp_clients: list[socket.socket] = []
-        self.deferred_key: Callable[[bytes], int | None] | None = None
-        """``tcpin``: a packed message this gives a key for is a deferred one. While a client that went away has
-        not been replaced, the latest message of each key is kept, and the next client to connect gets them
-        first (ArduPilot's deferred messages, :data:`sitl.flavours.ARDUPILOT_DEFERRED`)."""
+        self.deferred_ids: frozenset[int] = frozenset()
+        """``tcpin``: message ids sent as deferred messages. While a client that went away has not been replaced,
+        the latest message of each is kept, and the next client to connect gets them first (ArduPilot's,
+        :attr:`sitl.flavours.Flavour.deferred`)."""
         self._vacant = 0
         self._held: dict[int, bytes] = {}
         if self.kind == "tcpin":
@@ -118,7 +117,7 @@ class Link:
     def send(self, data: bytes) -> None:
         """Write one packed message to every peer (a peer that fails is forgotten)."""
         if self.kind == "tcpin":
-            if self._vacant and self.deferred_key is not None and (key := self.deferred_key(data)) is not None:
+            if self._vacant and (key := _msg_id(data)) in self.deferred_ids:
                 self._held[key] = data
             for client in list(self._tcp_clients):
                 try:

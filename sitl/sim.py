@@ -36,7 +36,7 @@ from sitl.camera import Camera, Capture
 from sitl.commands import COMPONENT_ID, SYSTEM_ID, Dispatcher
 from sitl.faults import FaultConfig, Faults
 from sitl.flavours import flavour as flavour_named
-from sitl.link import Link, msg_id, parse_endpoint
+from sitl.link import Link, parse_endpoint
 from sitl.telemetry import Streams, VehicleState
 
 log = logging.getLogger("sitl")
@@ -190,9 +190,7 @@ class Sitl:
         """Bind the link (once) and return the connection string a client uses."""
         if self._link is None:
             self._link = Link(self.config.endpoint, self.config.signing_key)
-            if self.flavour.deferred:
-                deferred = self.flavour.deferred
-                self._link.deferred_key = lambda data: i if (i := msg_id(data)) in deferred else None
+            self._link.deferred_ids = self.flavour.deferred
             log.info("sitl: %s vehicle on %s (clients: %s), speed-up %g", self.flavour.name, self.config.endpoint,
                      self._link.client_endpoint, self.config.speedup)
         return self._link.client_endpoint
