@@ -56,7 +56,8 @@ class FieldTest:
         self.config_path.write_text(yaml.safe_dump(self.config()))
 
     def config(self) -> dict[str, Any]:
-        """The example config's defaults with the vehicle, the map at its home, and simulated sensing."""
+        """The example config's defaults with the vehicle, the map at its home, simulated sensing, and the status page
+        on any free loopback port."""
         from mapping import GeoFrame
 
         config = yaml.safe_load(EXAMPLE_CONFIG.read_text())
@@ -69,6 +70,9 @@ class FieldTest:
                                  frames_dir=None)
         config["planner"].update(seed=self.seed)
         config["log"].update(state_dir=str(self.state_dir), fsync=False)
+        # Any free loopback port: the example's fixed one would clash with a second field test (or a companion)
+        # running beside this one.
+        config.setdefault("status", {})["listen"] = "127.0.0.1:0"
         for section, values in self.overrides.items():
             config.setdefault(section, {}).update(values)
         return config
