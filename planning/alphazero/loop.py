@@ -36,7 +36,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from planning.alphazero.train import TrainConfig
+from planning.alphazero.train import TrainConfig, training_problem
 
 EPISODE_KEYS = ("features", "valid", "policy", "value")
 TIMING_KEYS = ("selfplay_s", "train_s", "episodes_per_s", "wall_s", "backend", "workers")
@@ -184,11 +184,13 @@ def run_settings(out: Path, preset_name: str, config_file: Path | None, override
     if stored.is_file():
         raise ValueError(f"{out} already holds a training run; pass --resume to continue it or choose "
                          f"another --out")
-    get_preset(preset_name)
+    problem = get_preset(preset_name)
     data = _load_yaml(config_file) if config_file is not None else {}
     if not isinstance(data, dict):
         raise ValueError(f"config file {config_file}: must be a mapping of TrainConfig keys")
-    return preset_name, replace_from_mapping(TrainConfig(), {**data, **overrides}, path="train")
+    config = replace_from_mapping(TrainConfig(), {**data, **overrides}, path="train")
+    training_problem(problem, config)  # a lattice the problem refuses stops the run before it starts
+    return preset_name, config
 
 
 def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, command: str, *,
@@ -216,7 +218,7 @@ def train(out: Path, preset_name: str, config: TrainConfig, iterations: int, com
     from planning.problem import PlanningProblem, preset
 
     run_dir = RunDir(out)
-    problem = PlanningProblem(preset(preset_name))
+    problem = PlanningProblem(training_problem(preset(preset_name), config))
     _write_text(out / "run.yaml", yaml.safe_dump({"preset": preset_name, "config": to_mapping(config)},
                                                  sort_keys=False))
     last = run_dir.last_checkpoint()

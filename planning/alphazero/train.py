@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -36,6 +36,7 @@ from planning.alphazero.network import Architecture, PolicyValueNet, masked_log_
 from planning.alphazero.search import RootRule, SearchConfig
 from planning.alphazero.selfplay import EpisodeConfig
 from planning.config import ConfigError, check_fields, setting
+from planning.problem import ProblemConfig
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,12 @@ class TrainConfig:
     """The network architecture."""
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     """How episodes are drawn and played."""
+    altitudes_m: tuple[float, ...] = ()
+    """The lattice's altitudes to train on instead of the preset's (m; empty: the preset's, 8 and 14 m). The
+    network has one policy plane per level, so a model flies missions with as many levels as it was trained on.
+    On the short-length-scale DEMs a lower level at the camera's highest full-resolution altitude (10 m) is what
+    the 8 m lattice lacks (docs/evaluation.md, "The short-length-scale DEMs without the lattice and without the
+    clock"): ``[10, 14]``."""
     init_model: str = ""
     """Start iteration 0 from this model file's weights instead of a random initialisation: every tensor of
     the same shape is copied; the first convolution's weights for input planes the old network lacks (e.g.
@@ -106,6 +113,19 @@ class TrainConfig:
             raise ConfigError("episode.mix", f"draws maps of {mix.cells[0]}-{mix.cells[1]} cells a side; that "
                                              "needs a network with 'summary: true' and a 'window' (e.g. 15), or "
                                              "one map size (cells: [n, n])")
+
+
+def training_problem(preset: ProblemConfig, config: TrainConfig) -> ProblemConfig:
+    """The problem the episodes are drawn from: the preset's, on ``config.altitudes_m`` when given. Raises
+    :class:`ConfigError` naming ``train.altitudes_m`` for levels the problem does not accept."""
+    if not config.altitudes_m:
+        return preset
+    try:
+        return replace(preset, altitudes_m=tuple(float(h) for h in config.altitudes_m))
+    except ConfigError as exc:  # the problem's own check: ``altitudes_m ...``
+        raise exc.within("train") from None
+    except ValueError as exc:
+        raise ConfigError("train.altitudes_m", str(exc)) from None
 
 
 def c1_at(config: TrainConfig, iteration: int) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import subprocess
@@ -196,6 +197,41 @@ def test_bad_training_config_is_a_one_line_error(tmp_path: Path) -> None:
     result = _companion("train", "--iterations", "1", "--out", str(tmp_path / "r"), "--config", str(config))
     assert result.returncode == 2
     assert result.stderr.strip() == "companion train: config: train.simulations must be ≥ 1, got 0"
+
+
+def test_a_run_trains_on_the_lattice_its_config_names(tmp_path: Path) -> None:
+    """``altitudes_m`` replaces the preset's lattice (8 / 14 m): the model's geometry is that of the problem its
+    episodes were played on, and its provenance holds the recipe."""
+    import argparse
+
+    from companion.commands.train import run as train_run
+    from planning.alphazero.planner import AlphaZeroPlanner
+    from planning.problem import preset
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(TINY_YAML.replace("episodes: 3", "episodes: 1") + "altitudes_m: [10.0, 14.0]\n")
+    args = argparse.Namespace(preset="ablation", iterations=1, out=tmp_path / "r", resume=False, config=config,
+                              workers=None, seed=None, no_progress=True, backend="local", address=None)
+    assert train_run(args) == 0
+    model = load_model(tmp_path / "r" / "model.pt")
+    assert model.geometry.altitudes_m == (10.0, 14.0)
+    assert model.provenance["train"]["altitudes_m"] == [10.0, 14.0]
+    # It plans on a problem with that lattice (and any other of two levels, as every spatial model does).
+    problem = PlanningProblem(preset("ablation")).variant(
+        dataclasses.replace(preset("ablation"), altitudes_m=(10.0, 14.0)))
+    planner = AlphaZeroPlanner(problem, AlphaZeroPlanner.Config(model=str(tmp_path / "r" / "model.pt"),
+                                                                simulations=2))
+    plan = planner.plan(problem.initial_state(), np.random.default_rng(0))
+    assert plan.waypoints_m[0][2] in (10.0, 14.0)
+
+
+def test_a_lattice_the_problem_refuses_stops_training_before_it_starts(tmp_path: Path) -> None:
+    config = tmp_path / "bad.yaml"
+    config.write_text("altitudes_m: [10.0, 10.0]\n")
+    result = _companion("train", "--iterations", "1", "--out", str(tmp_path / "r"), "--config", str(config))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip() == "companion train: config: train.altitudes_m must be distinct, got [10.0, 10.0]"
+    assert not (tmp_path / "r" / "run.yaml").exists()
 
 
 def test_same_seed_same_trained_weights(tmp_path: Path) -> None:
