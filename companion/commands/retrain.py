@@ -76,7 +76,7 @@ def _recipe(args: argparse.Namespace) -> Any:
     import yaml
 
     from planning.alphazero.train import TrainConfig
-    from planning.config import replace_from_mapping
+    from planning.config import ConfigError, replace_from_mapping
 
     data: Any = {}
     if args.config is not None:
@@ -91,7 +91,11 @@ def _recipe(args: argparse.Namespace) -> Any:
     overrides = {k: v for k, v in (("workers", args.workers), ("seed", args.seed)) if v is not None}
     episode = {**RECIPE["episode"], **(data.get("episode") or {})} if isinstance(data.get("episode") or {}, dict) \
         else data.get("episode")
-    return replace_from_mapping(TrainConfig(), {**RECIPE, **data, "episode": episode, **overrides}, path="train")
+    recipe = replace_from_mapping(TrainConfig(), {**RECIPE, **data, "episode": episode, **overrides}, path="train")
+    if recipe.altitudes_m:
+        raise ConfigError("train.altitudes_m", f"is {list(recipe.altitudes_m)}, but retraining plays each logged "
+                                               "mission on its own lattice; accepted: no altitudes_m key")
+    return recipe
 
 
 RECIPE: dict[str, Any] = {"root": "gumbel", "episode": {"prior_perturbation": 0.5, "empty_roi": "policy"}}

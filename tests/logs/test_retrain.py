@@ -267,6 +267,10 @@ def test_wrong_geometry_and_version_are_one_line_errors_naming_the_log(
     err = _fail([*base, str(tmp_path / "nowhere")], capsys)
     assert "does not exist" in err
     assert "--mix must be ≤ 1" in _fail([*base, str(older), "--mix", "1.5"], capsys)
+    lattice = tmp_path / "lattice.yaml"
+    lattice.write_text("altitudes_m: [10.0, 14.0]\n")  # a `companion train` key: the logs fix the lattice here
+    assert "train.altitudes_m is [10.0, 14.0], but retraining plays each logged mission on its own lattice" \
+        in _fail([*base, str(missions[0].directory), "--config", str(lattice)], capsys)
     assert not (tmp_path / "out" / "model.pt").exists()
 
 
