@@ -121,11 +121,9 @@ def training_problem(preset: ProblemConfig, config: TrainConfig) -> ProblemConfi
     if not config.altitudes_m:
         return preset
     try:
-        return replace(preset, altitudes_m=tuple(float(h) for h in config.altitudes_m))
+        return replace(preset, altitudes_m=config.altitudes_m)
     except ConfigError as exc:  # the problem's own check: ``altitudes_m ...``
         raise exc.within("train") from None
-    except ValueError as exc:
-        raise ConfigError("train.altitudes_m", str(exc)) from None
 
 
 def c1_at(config: TrainConfig, iteration: int) -> float:
