@@ -129,7 +129,12 @@ def test_kill_9_and_restart_resumes_the_same_mission_with_the_same_map(tmp_path,
         back = next(r for r in log.of_kind("state") if r["state"] == "active" and r["seq"] > resume[0]["seq"])
         late = [m for m in log.of_kind("measurement")[n_before:] if m["capture_time_s"] is not None
                 and m["capture_time_s"] < back["autopilot_time_s"]]
-        assert [m["image_index"] for m in late] == [last_before + len(lost) + 1], (late, lost, last_before)
+        # (A waypoint reached after the restart but before the hand-over may add the next index: its event is heard
+        # live and held; CI once had [5, 6] with none lost.)
+        indices = [m["image_index"] for m in late]
+        first = last_before + len(lost) + 1
+        assert indices[:1] == [first] and indices == list(range(first, first + len(indices))), \
+            (late, lost, last_before)
 
 
 def _check(tmp_path: Path, config: dict) -> subprocess.CompletedProcess:
