@@ -215,6 +215,12 @@ class MissionConfig:
     """Every mission ends with a NAV_LOITER_TIME of this long at its last waypoint before the end action: a
     vehicle whose next waypoint is late waits there instead of starting the end action; a vehicle whose
     companion is gone longer carries on with the end action by itself. 0: no hold (seconds)."""
+    resume_after_end_action: bool = False
+    """Off (the default): once the vehicle has begun its mission's end-action item by itself (the hold ran out
+    before the next upload landed, or while the link was down), the mission is over and the vehicle is left to
+    fly it home: on ArduPilot, which flies a mission's RTL item in AUTO, as on PX4, which switches to AUTO.RTL
+    for it. On: a late upload, or the hand-over after a reconnect, sends an ArduPilot vehicle back to the
+    mission from its end action while budget is left (PX4 still ends the mission)."""
     reserve_s: float = setting(0.0, ge=0.0)
     """Seconds of ``problem.budget_s`` held back from planning (e.g. to fly home when the budget is the
     vehicle's whole endurance)."""

@@ -4,7 +4,9 @@ The end begins when nothing affordable is left and the queue is flown, when the 
 waypoints are dropped), or when the vehicle began its end action by itself (its hold ran out before the next
 upload landed). In ``ending`` the end action (``mission.end_action``) is sent as ``DO_SET_MODE`` through the
 safety gate, again every ``mission.end_timeout_s``, until COMMAND_ACK accepts it or the mode changes; a takeover
-meanwhile also finishes the mission.
+meanwhile also finishes the mission. A vehicle that began its end-action item in the mission mode (ArduPilot
+flies a mission's RTL item in AUTO) is commanded nothing: with ``mission.resume_after_end_action`` off (the
+default) the mission is finished there and the vehicle left to fly its end action, as PX4 does in AUTO.RTL.
 """
 
 from __future__ import annotations
@@ -16,6 +18,10 @@ from companion.mission import CommandLong, Outcome
 
 if TYPE_CHECKING:
     from companion.service import Service
+
+
+FLYING_ITS_END_ITEM = "the vehicle flies its mission's end-action item"
+"""Why a mission ends when the vehicle began its end-action item in the mission mode."""
 
 
 class EndAction:
@@ -61,6 +67,26 @@ class EndAction:
         v = svc.vehicle
         return svc.mission.at_end_item and (not v.armed or v.mode == svc.config.mission.end_action)
 
+    def _flying_own_end_item(self) -> bool:
+        """The vehicle flies its mission's end-action item in the mission mode (ArduPilot's RTL item runs in
+        AUTO), and ``mission.resume_after_end_action`` is off, so that is the mission's end."""
+        svc = self.svc
+        v = svc.vehicle
+        return not svc.config.mission.resume_after_end_action and svc.mission.at_end_item and v.armed \
+            and v.mode == svc.config.handover.mode
+
+    def left_to_its_end_item(self) -> bool:
+        """Active, each pass: has the vehicle begun its mission's end-action item by itself, in the mission mode
+        (the hold ran out before the next upload landed)? Then the mission is over and the vehicle is left to fly
+        it (``mission.resume_after_end_action`` off): ``True``, the service done."""
+        svc = self.svc
+        if svc.record.budget_start_s is None or not self._flying_own_end_item():
+            return False
+        self.begin(f"the vehicle began the end action by itself (hold of {svc.config.mission.hold_s:g} s over "
+                   f"before the next upload landed)")
+        svc.finish(FLYING_ITS_END_ITEM)
+        return True
+
     def began_while_away(self) -> bool:
         """After a link loss, once the vehicle's state is learnt again: is this mission over? It is when its
         budget ran out while the link was down, or when the vehicle began the mission's end action by itself
@@ -74,6 +100,10 @@ class EndAction:
             self._end_of_budget("budget spent while the link was lost", svc.config.problem.budget_s)
         elif self._at_own_end():
             self.begin("the vehicle began the end action by itself while the link was lost")
+        elif self._flying_own_end_item():
+            self.begin("the vehicle began the end action by itself while the link was lost")
+            svc.finish(FLYING_ITS_END_ITEM)
+            return True
         else:
             return False
         if not v.armed:

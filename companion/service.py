@@ -328,6 +328,8 @@ class Service:
         if self._let_go_if_taken_over():
             return
         self.mission.note_end_item()
+        if self.ending.left_to_its_end_item():
+            return
         self.budget.start_when_due()
         busy = self.protocol.transfer is not None
         self.safety.switch_mode_when_uploaded()

@@ -74,6 +74,7 @@ planner:
 mission:
   end_action: RTL                 # RTL, LAND or LOITER: the last item of every mission and the command at budget end
   hold_s: 10.0                    # loiter this long at the last queued waypoint before the end action (0: no hold)
+  resume_after_end_action: false  # true: an ArduPilot vehicle that began its RTL item (hold over) is sent back to work
   reserve_s: 0.0                  # seconds of budget_s kept back from planning
   takeoff: true                   # missions uploaded on the ground start with NAV_TAKEOFF (needed to start AUTO there)
   set_speed: true                 # DO_CHANGE_SPEED to problem.flight.max_speed_m_s before the first waypoint, so the

@@ -325,21 +325,36 @@ def _uploads_blocked_after_three_images(monkeypatch, blocked: dict[str, bool]) -
     return during
 
 
-@pytest.mark.parametrize("flavour", [pytest.param("ardupilot", marks=pytest.mark.slow), "px4"])  # ardupilot ~10 s
+@pytest.mark.parametrize(("flavour", "resume"), [pytest.param("ardupilot", False, marks=pytest.mark.slow),
+                                                pytest.param("ardupilot", True, marks=pytest.mark.slow),
+                                                ("px4", False)])  # ardupilot ~10 s each
 def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(tmp_path, monkeypatch,
-                                                                             flavour) -> None:
+                                                                             flavour, resume) -> None:
     """Uploads that do not land for longer than the hold (a slow, lossy link; seen as a rare 20 %-loss failure):
-    the vehicle flies its mission's end action by itself, lands and disarms. That is the mission's end, not a
-    pilot takeover: the companion finishes it (state done, log closed) instead of waiting passive for good."""
+    the vehicle flies its mission's end action by itself. That is the mission's end, not a pilot takeover: the
+    companion finishes it (state done, log closed) instead of waiting passive for good. PX4 switches to AUTO.RTL
+    for its RTL item. ArduPilot flies it in AUTO: the mission ends when MISSION_CURRENT reaches it, and the
+    vehicle, already on its way home, is commanded nothing (with ``mission.resume_after_end_action`` on, the
+    companion waits to take it back until it has landed)."""
+    from companion.ending import FLYING_ITS_END_ITEM
+    from companion.mav import MAV_CMD_DO_SET_MODE
+
     during = _uploads_blocked_after_three_images(monkeypatch, {})
-    summary, service = mission(tmp_path, flavour, sensing="simulated", budget_s=200.0, during=during)
+    summary, service = mission(tmp_path, flavour, sensing="simulated", budget_s=200.0, during=during,
+                               overrides={"mission": {"resume_after_end_action": resume}})
     assert summary["state"] == "done", summary
     assert summary["upload_failures"] >= 1
-    ending = [r for r in records(service, "state") if r["state"] == "ending"]
-    assert "the vehicle began the end action by itself" in ending[0]["reason"]
-    # ArduPilot flies a mission's RTL item in AUTO (seen when it lands); PX4 switches to AUTO.RTL for it.
-    assert records(service, "end")[-1]["reason"] == {"ardupilot": "the vehicle landed after its own end action",
-                                                     "px4": "end action confirmed by the mode change"}[flavour]
+    log = records(service)
+    ending = next(i for i, r in enumerate(log) if r["kind"] == "state" and r["state"] == "ending")
+    assert "the vehicle began the end action by itself" in log[ending]["reason"]
+    # (PX4 reports the RTL item in MISSION_CURRENT, then AUTO.RTL: whichever the companion reads first ends it.)
+    assert records(service, "end")[-1]["reason"] in {
+        ("ardupilot", False): {FLYING_ITS_END_ITEM},
+        ("ardupilot", True): {"the vehicle landed after its own end action"},
+        ("px4", False): {"end action confirmed by the mode change", FLYING_ITS_END_ITEM}}[flavour, resume]
+    if flavour == "ardupilot":
+        # No mode command: the vehicle flies its RTL item as it is.
+        assert not [r for r in log[ending:] if r["kind"] == "command" and r["command"] == MAV_CMD_DO_SET_MODE]
     assert not [r for r in records(service, "state") if r["state"] == "passive" and r["previous"] == "active"]
 
 
@@ -538,8 +553,9 @@ def test_a_hover_wait_inside_a_leg_is_not_learnt_as_flight_time(tmp_path, hold_s
     58 of its 150 s left. Here the stand-in's link is dropped for 40 simulated seconds (4 wall seconds at 10×,
     longer than the 3 s heartbeat timeout) after the third image. With a long hold the vehicle waits at its last
     waypoint and the leg from there is timed without the wait; with a 5 s hold it begins its RTL item (in AUTO)
-    and the companion sends it back (DO_SET_MISSION_CURRENT): that leg did not start at the waypoint before it
-    and is not timed at all."""
+    and the companion, with ``mission.resume_after_end_action`` on, sends it back (DO_SET_MISSION_CURRENT): that
+    leg did not start at the waypoint before it and is not timed at all. (By default the mission ends there:
+    the next test.)"""
     dropped = {"done": False}
 
     def drop_mid_flight(service, sim, operator) -> None:
@@ -548,7 +564,7 @@ def test_a_hover_wait_inside_a_leg_is_not_learnt_as_flight_time(tmp_path, hold_s
             dropped["done"] = True
 
     summary, service = mission(tmp_path, "ardupilot", budget_s=120.0, during=drop_mid_flight, timeout_s=120.0,
-                               overrides={"mission": {"hold_s": hold_s}})
+                               overrides={"mission": {"hold_s": hold_s, "resume_after_end_action": True}})
     assert dropped["done"]
     assert summary["state"] == "done", summary
     legs = records(service, "leg")
@@ -566,3 +582,38 @@ def test_a_hover_wait_inside_a_leg_is_not_learnt_as_flight_time(tmp_path, hold_s
     assert all(abs(leg["flown_s"] - leg["model_s"]) < 5.0 for leg in legs), described
     # So the planner went on costing legs as they fly, and the mission used its budget.
     assert summary["mission_time_s"] >= 0.8 * summary["budget_s"], summary
+
+
+@pytest.mark.slow  # ~15 s: a whole stand-in mission with a link loss; CI runs it in its slow step
+def test_a_vehicle_that_began_its_rtl_item_during_a_link_loss_is_not_sent_back_out(tmp_path) -> None:
+    """The same 40 s outage with a 5 s hold and the default ``mission.resume_after_end_action: false``: the
+    vehicle begins its RTL item (ArduPilot: in AUTO) while the link is down. At the reconnect the mission is over
+    and the vehicle is left to fly home: no upload, no DO_SET_MISSION_CURRENT, no mode command after the loss,
+    and the companion, done, waits for the landing before the next mission."""
+    from companion.ending import FLYING_ITS_END_ITEM
+    from companion.mav import MAV_CMD_DO_SET_MISSION_CURRENT, MAV_CMD_DO_SET_MODE
+
+    dropped: dict[str, Any] = {"done": False}
+
+    def drop_mid_flight(service, sim, operator) -> None:
+        if not dropped["done"] and service.state == "active" and service.record.measurements >= 3:
+            sim.faults.drop_link(40.0)
+            dropped["done"] = True
+
+    summary, service = mission(tmp_path, "ardupilot", budget_s=120.0, during=drop_mid_flight, timeout_s=120.0,
+                               overrides={"mission": {"hold_s": 5.0}})
+    assert dropped["done"]
+    assert summary["state"] == "done", summary
+    log = records(service)
+    lost = next(i for i, r in enumerate(log) if r["kind"] == "state" and r["state"] == "connecting"
+                and r["previous"] == "active")
+    after = log[lost + 1:]
+    states = [(r["previous"], r["state"]) for r in after if r["kind"] == "state"]
+    assert states[:3] == [("connecting", "syncing"), ("syncing", "ending"), ("ending", "done")], states
+    ending = next(r for r in after if r["kind"] == "state" and r["state"] == "ending")
+    assert ending["reason"] == "the vehicle began the end action by itself while the link was lost", ending
+    assert records(service, "end")[-1]["reason"] == FLYING_ITS_END_ITEM
+    steering = (MAV_CMD_DO_SET_MODE, MAV_CMD_DO_SET_MISSION_CURRENT)
+    sent = [r for r in after if r["kind"] in ("upload", "plan") or r["kind"] == "command" and r["command"] in steering]
+    assert not sent, sent
+    assert summary["mission_time_s"] < summary["budget_s"], summary  # budget was left: not why it ended

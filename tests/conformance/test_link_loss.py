@@ -35,6 +35,15 @@ REFUSE_S = 4.0
 """Wall seconds the relay refuses the companion: longer than ``link.heartbeat_timeout_s`` (3 s), so the
 companion counts the link as lost, not just slow."""
 CUT_AFTER_IMAGES = 4
+HOLD_WALL_S = 10.0
+"""The missions' end hold in wall seconds, where the vehicle is to wait out the outage: at 10× the default
+10 s hold is 1 s of wall time, so the 4 s cut would let it begin its RTL item, and by default
+(``mission.resume_after_end_action`` off) that ends the mission. Scaled with the speedup, the hold covers the
+outage as the default covers a 4 s outage in the field. The last test here flies the default hold."""
+
+
+def _long_hold(vehicle: Vehicle) -> dict[str, Any]:
+    return {"mission": {"hold_s": max(10.0, HOLD_WALL_S * vehicle.speedup)}}
 
 
 @pytest.fixture(params=("builtin-ardupilot", "ardupilot"))
@@ -160,7 +169,7 @@ def _fly_with_a_cut(vehicle: Vehicle, tmp_path: Path, refuse_s: float, overrides
 def test_the_link_is_cut_mid_mission_and_the_companion_reconnects_and_carries_on(
         tcp_vehicle: Vehicle, tmp_path: Path) -> None:
     vehicle = tcp_vehicle
-    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, REFUSE_S)
+    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, REFUSE_S, _long_hold(vehicle))
     s, log = result.summary, result.log
 
     # The cut, seen by the companion: active → connecting (link lost) → syncing → passive → active again.
@@ -287,7 +296,7 @@ def test_images_taken_while_the_link_is_down_are_fused_from_the_cameras_frames(t
     frames.mkdir()
     result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, REFUSE_S,
                                          {"sensing": {"source": "frames", "frames_dir": str(frames)},
-                                          "planner": {"queue_depth": 4}}, frames)
+                                          "planner": {"queue_depth": 4}, **_long_hold(vehicle)}, frames)
     s, log = result.summary, result.log
     camera = cut["camera"]
     assert result.tlog is not None
@@ -306,3 +315,43 @@ def test_images_taken_while_the_link_is_down_are_fused_from_the_cameras_frames(t
           f"connection; {s['measurements']} images fused, "
           f"{len(camera.written)} frames written; recovered {s['recovered_images']}, lost {s['lost_images']}; "
           f"state {s['state']}; ROI trace {s['initial_roi_trace']:.1f} -> {s['final_roi_trace']:.1f}")
+
+
+def test_a_vehicle_that_began_its_rtl_item_in_the_outage_is_left_to_fly_home(tcp_vehicle: Vehicle,
+                                                                            tmp_path: Path) -> None:
+    """The 4 s cut with the default 10 s hold: at 10× the vehicle flies what it holds, waits out its hold and
+    begins its RTL item, which ArduCopter flies in AUTO (seen on the real one in session 22: at the reconnect it
+    was at item 18, over home, descending through 5.8 m). With ``mission.resume_after_end_action`` off (the
+    default) that is the mission's end: after the reconnect the companion sends no upload, no
+    DO_SET_MISSION_CURRENT and no mode command, and the vehicle lands in AUTO from its RTL item."""
+    from companion.ending import FLYING_ITS_END_ITEM
+
+    vehicle = tcp_vehicle
+    result, relay, cut = _fly_with_a_cut(vehicle, tmp_path, REFUSE_S)
+    s, log = result.summary, result.log
+    records = log.records
+    lost = next(r for r in records if r["kind"] == "state" and r["state"] == "connecting"
+                and r["previous"] == "active")
+    after_lost = [r for r in records if r["seq"] > lost["seq"]]
+    states = [(r["previous"], r["state"], r["reason"]) for r in after_lost if r["kind"] == "state"]
+    assert [st[:2] for st in states[:3]] == [("connecting", "syncing"), ("syncing", "ending"),
+                                             ("ending", "done")], states
+    assert states[1][2] == "the vehicle began the end action by itself while the link was lost", states
+    assert log.of_kind("end")[-1]["reason"] == FLYING_ITS_END_ITEM
+    assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    assert not [r for r in after_lost if r["kind"] in ("upload", "plan")]
+    assert result.tlog is not None
+    later = _tlog_after(result.tlog, cut["wall"])
+    steering = [m for m in later if m.get_srcComponent() == 191 and m.get_type() == "COMMAND_LONG"
+                and m.command in (176, 224)]  # DO_SET_MODE, DO_SET_MISSION_CURRENT
+    assert not steering, steering
+    # The vehicle never left AUTO (ArduCopter custom mode 3) while armed after the cut: it flew its RTL item.
+    modes = {int(m.custom_mode) for m in later if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
+             and m.base_mode & 128}
+    assert modes == {3}, modes
+    current = [int(m.seq) for m in later if m.get_type() == "MISSION_CURRENT" and m.get_srcComponent() == 1]
+    print(f"\nRTL item in the outage [{vehicle.name}]: states after the loss {[st[:2] for st in states]}; "
+          f"ending: {states[1][2]!r}; end: {log.of_kind('end')[-1]['reason']!r}; images {s['measurements']}, "
+          f"mission time {s['mission_time_s']:.1f} of {s['budget_s']:g} s; MISSION_CURRENT after the cut "
+          f"{sorted(set(current))}; armed modes after the cut {sorted(modes)}; steering commands after the cut "
+          f"{len(steering)}; landed {bool(log.of_kind('landed'))}")
