@@ -214,7 +214,8 @@ class MissionConfig:
     hold_s: float = setting(10.0, ge=0.0, le=600.0)
     """Every mission ends with a NAV_LOITER_TIME of this long at its last waypoint before the end action: a
     vehicle whose next waypoint is late waits there instead of starting the end action; a vehicle whose
-    companion is gone longer carries on with the end action by itself. 0: no hold (seconds)."""
+    companion is gone longer carries on with the end action by itself, and that ends the mission (unless
+    ``resume_after_end_action``). 0: no hold, so the first upload to come late ends it (seconds)."""
     resume_after_end_action: bool = False
     """Off (the default): once the vehicle has begun its mission's end-action item by itself (the hold ran out
     before the next upload landed, or while the link was down), the mission is over and the vehicle is left to
