@@ -391,7 +391,9 @@ def test_a_disarm_seen_after_the_landing_still_ends_the_run_in_done(tmp_path, mo
         return out
 
     monkeypatch.setattr(Link, "poll", late_disarm)
-    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", budget_s=200.0, during=during)
+    # With resume_after_end_action on, the mission's end is seen only at the disarm (off, at the RTL item).
+    summary, service = mission(tmp_path, "ardupilot", sensing="simulated", budget_s=200.0, during=during,
+                               overrides={"mission": {"resume_after_end_action": True}})
     assert summary["state"] == "done" and summary["measurements"] >= 3, summary
     assert records(service, "end")[-1]["reason"] == "the vehicle landed after its own end action"
     assert service.vehicle.landed_state == 1  # MAV_LANDED_STATE_ON_GROUND was known before the disarm
