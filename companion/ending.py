@@ -31,11 +31,14 @@ class EndAction:
         self.svc = service
         self._sent_s: float | None = None
         self._passed_end_s: float | None = None
+        self._flying_it = False
+        """The vehicle flies its mission's end-action item by itself: nothing to command."""
 
     def reset(self) -> None:
         """A new mission: nothing sent, the last waypoint not passed."""
         self._sent_s = None
         self._passed_end_s = None
+        self._flying_it = False
 
     def begin(self, reason: str, at_last_image: bool = True, mission_time_s: float | None = None) -> None:
         svc = self.svc
@@ -43,6 +46,7 @@ class EndAction:
             else mission_time_s
         svc.event("end_action", action=svc.config.mission.end_action, mission_time_s=svc.record.mission_time_s)
         self._sent_s = None
+        self._flying_it = False
         svc.safety.requested_modes.add(svc.config.mission.end_action)
         svc.set_state("ending", reason)
 
@@ -78,14 +82,19 @@ class EndAction:
     def left_to_its_end_item(self) -> bool:
         """Active, each pass: has the vehicle begun its mission's end-action item by itself, in the mission mode
         (the hold ran out before the next upload landed)? Then the mission is over and the vehicle is left to fly
-        it (``mission.resume_after_end_action`` off): ``True``, the service done."""
+        it (``mission.resume_after_end_action`` off): ``True``, the service ending (:meth:`poll` finishes it)."""
         svc = self.svc
         if svc.record.budget_start_s is None or not self._flying_own_end_item():
             return False
-        self.begin(f"the vehicle began the end action by itself (hold of {svc.config.mission.hold_s:g} s over "
-                   f"before the next upload landed)")
-        svc.finish(FLYING_ITS_END_ITEM)
+        self._left_to_fly_it(f"the vehicle began the end action by itself (hold of {svc.config.mission.hold_s:g} s "
+                             f"over before the next upload landed)")
         return True
+
+    def _left_to_fly_it(self, why: str) -> None:
+        """The mission is over where the vehicle flies its end-action item: ``ending`` with nothing to command,
+        until the images already heard are fused (:meth:`poll`)."""
+        self.begin(why)
+        self._flying_it = True
 
     def began_while_away(self) -> bool:
         """After a link loss, once the vehicle's state is learnt again: is this mission over? It is when its
@@ -101,8 +110,7 @@ class EndAction:
         elif self._at_own_end():
             self.begin("the vehicle began the end action by itself while the link was lost")
         elif self._flying_own_end_item():
-            self.begin("the vehicle began the end action by itself while the link was lost")
-            svc.finish(FLYING_ITS_END_ITEM)
+            self._left_to_fly_it("the vehicle began the end action by itself while the link was lost")
             return True
         else:
             return False
@@ -147,6 +155,13 @@ class EndAction:
         """``ending``, each pass: done once the vehicle is in the end mode, else (re)send it through the gate."""
         svc = self.svc
         end_mode = svc.config.mission.end_action
+        if self._flying_it:
+            # The vehicle flies its end-action item by itself: the images heard before it (or held through a
+            # reconnect) are fused, then the waypoints it will not fly are missed and the mission finished.
+            if not svc.fusion.pending and not svc.fusion.busy:
+                svc.mission.give_up_waypoints("the vehicle began its end action")
+                svc.finish(FLYING_ITS_END_ITEM)
+            return
         if svc.vehicle.mode == end_mode:
             svc.finish("end action confirmed by the mode change")
             return

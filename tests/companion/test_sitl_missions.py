@@ -619,3 +619,4 @@ def test_a_vehicle_that_began_its_rtl_item_during_a_link_loss_is_not_sent_back_o
     sent = [r for r in after if r["kind"] in ("upload", "plan") or r["kind"] == "command" and r["command"] in steering]
     assert not sent, sent
     assert summary["mission_time_s"] < summary["budget_s"], summary  # budget was left: not why it ended
+    check_complete_log(service, summary)

@@ -340,6 +340,10 @@ def test_a_vehicle_that_began_its_rtl_item_in_the_outage_is_left_to_fly_home(tcp
     assert log.of_kind("end")[-1]["reason"] == FLYING_ITS_END_ITEM
     assert log.of_kind("landed"), "the companion exited before the vehicle landed"
     assert not [r for r in after_lost if r["kind"] in ("upload", "plan")]
+    # The last image of the outage, whose CAMERA_FEEDBACK ArduCopter sends on the new connection (deferred), is
+    # held through the resync and fused before the mission is finished.
+    fused_after = [r["image_index"] for r in after_lost if r["kind"] == "measurement"]
+    assert len(fused_after) == 1, fused_after
     assert result.tlog is not None
     later = _tlog_after(result.tlog, cut["wall"])
     steering = [m for m in later if m.get_srcComponent() == 191 and m.get_type() == "COMMAND_LONG"
@@ -351,7 +355,8 @@ def test_a_vehicle_that_began_its_rtl_item_in_the_outage_is_left_to_fly_home(tcp
     assert modes == {3}, modes
     current = [int(m.seq) for m in later if m.get_type() == "MISSION_CURRENT" and m.get_srcComponent() == 1]
     print(f"\nRTL item in the outage [{vehicle.name}]: states after the loss {[st[:2] for st in states]}; "
-          f"ending: {states[1][2]!r}; end: {log.of_kind('end')[-1]['reason']!r}; images {s['measurements']}, "
+          f"ending: {states[1][2]!r}; end: {log.of_kind('end')[-1]['reason']!r}; images {s['measurements']} "
+          f"({fused_after} fused after the loss), "
           f"mission time {s['mission_time_s']:.1f} of {s['budget_s']:g} s; MISSION_CURRENT after the cut "
           f"{sorted(set(current))}; armed modes after the cut {sorted(modes)}; steering commands after the cut "
           f"{len(steering)}; landed {bool(log.of_kind('landed'))}")
