@@ -6,7 +6,8 @@ upload landed). In ``ending`` the end action (``mission.end_action``) is sent as
 safety gate, again every ``mission.end_timeout_s``, until COMMAND_ACK accepts it or the mode changes; a takeover
 meanwhile also finishes the mission. A vehicle that began its end-action item in the mission mode (ArduPilot
 flies a mission's RTL item in AUTO) is commanded nothing: with ``mission.resume_after_end_action`` off (the
-default) the mission is finished there and the vehicle left to fly its end action, as PX4 does in AUTO.RTL.
+default) the mission ends there (``ending`` until the images already heard are fused, then ``done``) and the
+vehicle is left to fly its end action, as PX4 does in AUTO.RTL.
 """
 
 from __future__ import annotations
@@ -99,7 +100,8 @@ class EndAction:
     def began_while_away(self) -> bool:
         """After a link loss, once the vehicle's state is learnt again: is this mission over? It is when its
         budget ran out while the link was down, or when the vehicle began the mission's end action by itself
-        (its hold ran out; in the end mode, or down already). Then the end is begun (and the mission finished
+        (its hold ran out; in the end mode, down already, or flying the end-action item in the mission mode with
+        ``mission.resume_after_end_action`` off). Then the end is begun (and the mission finished
         at once if the vehicle has landed) and ``True`` returned; ``False``: the companion goes on as after any
         reconnect (passive, then the hand-over check)."""
         svc = self.svc
