@@ -432,11 +432,19 @@ def _check_dir(key: str, path: str, what: str) -> None:
 
 
 def config_warnings(config: CompanionConfig) -> list[str]:
-    """One line per key that is valid but has no effect (``check-config`` and ``companion run`` print them)."""
+    """One line per key that is valid but has no effect, or that makes the mission end on any outage
+    (``check-config`` and ``companion run`` print them)."""
     s = config.sensing
-    return [f"config: warning: sensing.{key} = {getattr(s, key)!r} has no effect with sensing.source "
-            f"{s.source!r} (it applies to {' / '.join(repr(x) for x in _SOURCE_KEYS[key])}); ignored"
-            for key in s.unused_keys()]
+    out = [f"config: warning: sensing.{key} = {getattr(s, key)!r} has no effect with sensing.source "
+           f"{s.source!r} (it applies to {' / '.join(repr(x) for x in _SOURCE_KEYS[key])}); ignored"
+           for key in s.unused_keys()]
+    m, link = config.mission, config.link
+    if m.hold_s < link.heartbeat_timeout_s and not m.resume_after_end_action:
+        out.append(f"config: warning: mission.hold_s = {m.hold_s:g} is shorter than link.heartbeat_timeout_s "
+                   f"({link.heartbeat_timeout_s:g} s): a link outage, or one late upload, lets the vehicle begin "
+                   f"its end action, and that ends the mission (mission.resume_after_end_action is off); a hold of "
+                   f"10 s or more rides them out")
+    return out
 
 
 def _planner_key(exc: ConfigError, name: str) -> ConfigError:

@@ -89,6 +89,20 @@ def test_keys_of_the_other_source_are_warned_about_not_rejected(tmp_path) -> Non
     assert config_warnings(plain) == []
 
 
+def test_a_hold_shorter_than_the_heartbeat_timeout_is_warned_about() -> None:
+    """With ``resume_after_end_action`` off, the vehicle's own end action ends the mission: a hold shorter than
+    the time the companion takes to count the link lost cannot ride out an outage."""
+    short = config_from_mapping({"area": AREA, "mission": {"hold_s": 0.0}}, build_planner=False)
+    assert config_warnings(short) == [
+        "config: warning: mission.hold_s = 0 is shorter than link.heartbeat_timeout_s (3 s): a link outage, or one "
+        "late upload, lets the vehicle begin its end action, and that ends the mission "
+        "(mission.resume_after_end_action is off); a hold of 10 s or more rides them out"]
+    resumed = config_from_mapping({"area": AREA, "mission": {"hold_s": 0.0, "resume_after_end_action": True}},
+                                  build_planner=False)
+    assert config_warnings(resumed) == []
+    assert config_warnings(config_from_mapping({"area": AREA}, build_planner=False)) == []  # the 10 s default
+
+
 def test_check_config_prints_the_warnings_and_accepts_the_file(tmp_path) -> None:
     path = tmp_path / "c.yaml"
     path.write_text(yaml.safe_dump({"area": AREA, "planner": {"name": "greedy"},
