@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from companion.service import Service
 
 
+BEGAN_WHILE_AWAY = "the vehicle began the end action by itself while the link was lost"
 FLYING_ITS_END_ITEM = "the vehicle flies its mission's end-action item"
 """Why a mission ends when the vehicle began its end-action item in the mission mode."""
 
@@ -110,9 +111,9 @@ class EndAction:
         if svc.budget.left_s() <= 0:
             self._end_of_budget("budget spent while the link was lost", svc.config.problem.budget_s)
         elif self._at_own_end():
-            self.begin("the vehicle began the end action by itself while the link was lost")
+            self.begin(BEGAN_WHILE_AWAY)
         elif self._flying_own_end_item():
-            self._left_to_fly_it("the vehicle began the end action by itself while the link was lost")
+            self._left_to_fly_it(BEGAN_WHILE_AWAY)
             return True
         else:
             return False
