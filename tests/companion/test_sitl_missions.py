@@ -15,6 +15,17 @@ from companion.missionlog import read_log
 from tests.companion.sitl_helpers import check_complete_log, mission, records, uploaded_missions
 
 
+def _drop_link_after(images: int, seconds: float, dropped: dict[str, bool]) -> Any:
+    """A ``during`` hook: once the companion is active with ``images`` fused, the stand-in's link is dropped for
+    ``seconds`` simulated seconds, once (``dropped["done"]`` then)."""
+    def during(service, sim, operator) -> None:
+        if not dropped["done"] and service.state == "active" and service.record.measurements >= images:
+            sim.faults.drop_link(seconds)
+            dropped["done"] = True
+
+    return during
+
+
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_full_mission_reduces_roi_uncertainty_within_budget(tmp_path, flavour) -> None:
     summary, service = mission(tmp_path, flavour)
@@ -65,12 +76,8 @@ def test_pilot_takeover_makes_the_companion_passive_and_silent(tmp_path) -> None
 def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
     # 5 simulated seconds of silence mid-flight (after the second image, however long the planner took to start
     # on a busy machine); speed-up 5 so the drop lasts a wall second.
-    dropped = {"done": False}
-
-    def drop_mid_flight(service, sim, operator) -> None:
-        if not dropped["done"] and service.state == "active" and service.record.measurements >= 2:
-            sim.faults.drop_link(5.0)
-            dropped["done"] = True
+    dropped: dict[str, bool] = {"done": False}
+    drop_mid_flight = _drop_link_after(2, 5.0, dropped)
 
     summary, service = mission(tmp_path, "px4", speedup=5.0, budget_s=40.0, during=drop_mid_flight,
                                timeout_s=120.0)
@@ -170,12 +177,8 @@ def test_a_mission_whose_budget_ran_out_during_a_link_loss_is_finished_after_the
     the link was down. After the reconnect the companion learnt the vehicle's state and stayed passive: the
     mission never finished, and ``--until-done`` would never have exited. Here the link drops for 45 simulated
     seconds after the second image of a 40 s mission."""
-    dropped = {"done": False}
-
-    def drop_mid_flight(service, sim, operator) -> None:
-        if not dropped["done"] and service.state == "active" and service.record.measurements >= 2:
-            sim.faults.drop_link(45.0)
-            dropped["done"] = True
+    dropped: dict[str, bool] = {"done": False}
+    drop_mid_flight = _drop_link_after(2, 45.0, dropped)
 
     summary, service = mission(tmp_path, "ardupilot", budget_s=40.0, during=drop_mid_flight, timeout_s=60.0)
     assert dropped["done"]
@@ -558,12 +561,8 @@ def test_a_hover_wait_inside_a_leg_is_not_learnt_as_flight_time(tmp_path, hold_s
     and the companion, with ``mission.resume_after_end_action`` on, sends it back (DO_SET_MISSION_CURRENT): that
     leg did not start at the waypoint before it and is not timed at all. (By default the mission ends there:
     the next test.)"""
-    dropped = {"done": False}
-
-    def drop_mid_flight(service, sim, operator) -> None:
-        if not dropped["done"] and service.state == "active" and service.record.measurements >= 3:
-            sim.faults.drop_link(40.0)
-            dropped["done"] = True
+    dropped: dict[str, bool] = {"done": False}
+    drop_mid_flight = _drop_link_after(3, 40.0, dropped)
 
     summary, service = mission(tmp_path, "ardupilot", budget_s=120.0, during=drop_mid_flight, timeout_s=120.0,
                                overrides={"mission": {"hold_s": hold_s, "resume_after_end_action": True}})
@@ -595,12 +594,8 @@ def test_a_vehicle_that_began_its_rtl_item_during_a_link_loss_is_not_sent_back_o
     from companion.ending import FLYING_ITS_END_ITEM
     from companion.mav import MAV_CMD_DO_SET_MISSION_CURRENT, MAV_CMD_DO_SET_MODE
 
-    dropped: dict[str, Any] = {"done": False}
-
-    def drop_mid_flight(service, sim, operator) -> None:
-        if not dropped["done"] and service.state == "active" and service.record.measurements >= 3:
-            sim.faults.drop_link(40.0)
-            dropped["done"] = True
+    dropped: dict[str, bool] = {"done": False}
+    drop_mid_flight = _drop_link_after(3, 40.0, dropped)
 
     summary, service = mission(tmp_path, "ardupilot", budget_s=120.0, during=drop_mid_flight, timeout_s=120.0,
                                overrides={"mission": {"hold_s": 5.0}})
