@@ -197,8 +197,10 @@ def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
     # 120 s, not 40: at 20 % loss each way an upload takes 5-40 simulated seconds, so hover eats 20-65 % of the
     # budget and a 40 s mission made 1-6 images (measured over 30 seeds); 80 s made 3-11 (docs/companion.md) on a
     # quiet machine, but 0-9 when two missions ran at once (CI once saw 1); 120 s made 10-15 with two at once.
+    # A hold of 60 s covers those uploads: with the default 10 s one the vehicle begins its RTL item while one is
+    # still in flight, and (mission.resume_after_end_action off) the mission ends there (seen: 1 image of 120 s).
     summary, service = mission(tmp_path, "ardupilot", faults=("loss=20",), sensing="simulated", budget_s=120.0,
-                               timeout_s=150.0)
+                               timeout_s=150.0, overrides={"mission": {"hold_s": 60.0}})
     assert summary["state"] == "done", summary
     assert summary["measurements"] >= 2
     assert summary["final_roi_trace"] < summary["initial_roi_trace"]
