@@ -14,13 +14,20 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from companion.mav import MAV_CMD_DO_SET_MODE
+from companion.mav import (
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_LOITER_UNLIM,
+    MAV_CMD_NAV_RETURN_TO_LAUNCH,
+)
 from companion.mission import CommandLong, Outcome
 
 if TYPE_CHECKING:
     from companion.service import Service
 
 
+END_COMMANDS = {"RTL": MAV_CMD_NAV_RETURN_TO_LAUNCH, "LAND": MAV_CMD_NAV_LAND, "LOITER": MAV_CMD_NAV_LOITER_UNLIM}
+"""The mission item of each end action (:func:`companion.geo.end_item`)."""
 BEGAN_WHILE_AWAY = "the vehicle began the end action by itself while the link was lost"
 FLYING_ITS_END_ITEM = "the vehicle flies its mission's end-action item"
 """Why a mission ends when the vehicle began its end-action item in the mission mode."""
@@ -78,8 +85,16 @@ class EndAction:
         AUTO), and ``mission.resume_after_end_action`` is off, so that is the mission's end."""
         svc = self.svc
         v = svc.vehicle
-        return not svc.config.mission.resume_after_end_action and svc.mission.at_end_item and v.armed \
-            and v.mode == svc.config.handover.mode
+        if svc.config.mission.resume_after_end_action or not svc.mission.at_end_item or not v.armed \
+                or v.mode != svc.config.handover.mode:
+            return False
+        # ``at_end_item`` is reckoned from the waypoints the companion counts as on board, which can lag the
+        # vehicle's mission after a resume: where the vehicle's items are known, its item at MISSION_CURRENT must
+        # be the end action's own command.
+        items, current = svc.uploads.vehicle_items, v.mission_current
+        if items is None or current is None or not 0 <= current < len(items):
+            return True
+        return items[current].command == END_COMMANDS[svc.config.mission.end_action]
 
     def left_to_its_end_item(self) -> bool:
         """Active, each pass: has the vehicle begun its mission's end-action item by itself, in the mission mode
