@@ -154,7 +154,11 @@ class VehicleState:
         self.others: dict[int, int] = {}
         """Autopilots heard that are not the vehicle: system id → ``MAV_TYPE``."""
         self._early: deque[Any] = deque(maxlen=_EARLY_KEPT)
-        """Camera events (and the SYSTEM_TIME that dates them) heard before the vehicle was bound."""
+        """Camera events heard before the vehicle was bound."""
+        self._early_time: dict[int, Any] = {}
+        """System id → its latest SYSTEM_TIME heard before the vehicle was bound (it dates the camera events). Kept
+        apart from them: SYSTEM_TIME comes with every HEARTBEAT (10 a second from a SITL at 10×), and in one queue
+        the ``heartbeat_timeout_s`` spent finding the vehicle pushed the camera event out."""
         self.ground_stations: set[int] = set()
         """Systems whose HEARTBEAT says ``MAV_TYPE_GCS``."""
         self.dropped: Counter[str] = Counter()
@@ -254,8 +258,10 @@ class VehicleState:
         port as the first message on a new connection, before the companion can know which autopilot it follows
         (``link.vehicle_system_id`` null: the one heard alone for ``heartbeat_timeout_s``)."""
         early, self._early = list(self._early), deque(maxlen=_EARLY_KEPT)
+        times, self._early_time = self._early_time, {}
         mine = [m for m in early if m.get_srcSystem() == self.system_id]
-        return sorted(mine, key=lambda m: m.get_type() != "SYSTEM_TIME")
+        time = times.get(self.system_id) if self.system_id is not None else None
+        return ([time] if time is not None and mine else []) + mine
 
     def pop_notices(self) -> list[Notice]:
         """What happened on the link since the last call that the service should log (and maybe announce)."""
@@ -273,7 +279,10 @@ class VehicleState:
             return None
         if not self.is_autopilot(msg):
             if self.system_id is None and kind in _EARLY_KINDS and msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:
-                self._early.append(msg)
+                if kind == "SYSTEM_TIME":
+                    self._early_time[msg.get_srcSystem()] = msg
+                else:
+                    self._early.append(msg)
             return None
         reason = self._drop_reason(msg, kind, local_now_s)
         if reason is not None:

@@ -310,3 +310,22 @@ def test_after_an_outage_positions_alone_do_not_bring_the_link_back() -> None:
     assert v.link_found(11.2, 3.0) and not v.link_lost(11.2, 3.0)
     v.handle(_heartbeat(1), 12.0)
     assert not v.link_found(15.1, 3.0) and v.link_lost(15.1, 3.0)  # 3.1 s after the last message
+
+
+def test_a_camera_event_heard_before_binding_outlasts_the_system_times_of_the_binding_wait() -> None:
+    # ArduCopter's deferred CAMERA_FEEDBACK is the first message on a new TCP connection; the vehicle is bound
+    # only after heartbeat_timeout_s of HEARTBEATs, each with a SYSTEM_TIME (ten a second from a SITL at 10×).
+    # Kept in one queue of 32, the SYSTEM_TIMEs of a 3.2 s wait pushed the camera event out (a CI resume test).
+    v = VehicleState(bind_after_s=3.0)
+    feedback = _parsed(1, "camera_feedback", 1_700_000_000_000_000, 1, 0, 7, 473977000, 85456000, 510.0, 10.0,
+                       0.0, 0.0, 0.0, 0.0, 0)
+    v.handle(feedback, 0.0)
+    for i in range(40):
+        t = i * 0.1
+        v.handle(_heartbeat(1), t)
+        v.handle(_parsed(1, "system_time", 1_700_000_000_000_000 + i * 100_000, 50_000 + i * 100), t)
+    assert v.known and v.system_id == 1
+    early = v.pop_early()
+    assert [m.get_type() for m in early] == ["SYSTEM_TIME", "CAMERA_FEEDBACK"]
+    assert early[0].time_boot_ms == 50_000 + 29 * 100  # the latest one before the binding (at i = 30)
+    assert early[1].img_idx == 7 and v.pop_early() == []
