@@ -216,6 +216,12 @@ class MissionConfig:
     vehicle whose next waypoint is late waits there instead of starting the end action; a vehicle whose
     companion is gone longer carries on with the end action by itself, and that ends the mission (unless
     ``resume_after_end_action``). 0: no hold, so the first upload to come late ends it (seconds)."""
+    keep_hold: bool = True
+    """On ArduPilot, while the companion is active and has more of the mission to send, it restarts the hold
+    (``DO_SET_MISSION_CURRENT`` to the hold item) every ``hold_s`` / 2 the vehicle waits there, so that the hold
+    runs out only when the companion is gone (its link cut, or itself), not when an upload is slow. PX4 cannot
+    restart a hold (it answers UNSUPPORTED); there the hold is as uploaded. Off: the hold runs out ``hold_s``
+    after the vehicle reached it, whatever the companion is doing."""
     resume_after_end_action: bool = False
     """Off (the default): once the vehicle has begun its mission's end-action item by itself (the hold ran out
     before the next upload landed, or while the link was down), the mission is over and the vehicle is left to

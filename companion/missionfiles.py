@@ -37,6 +37,7 @@ class MissionFiles:
         svc.replanner.reset()
         svc.mission.reset()
         svc.ending.reset()
+        svc.hold.reset()
         svc.budget.reset()
         svc.fusion.start_mission()
         self.attach_tlog()

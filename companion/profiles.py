@@ -65,6 +65,10 @@ class AutopilotProfile:
     burst_upload: bool = False
     """Send every item of an upload at once after the opening message (see :class:`companion.mission.
     MissionUpload`), in one transfer: ArduCopter restarts its current waypoint once per write it sees in AUTO."""
+    restarts_hold: bool = False
+    """``DO_SET_MISSION_CURRENT`` to the ``NAV_LOITER_TIME`` the vehicle is flying restarts its timer (ArduCopter,
+    measured: it left the 20 s hold 20.2 s after the command, 32.4 s after arriving). PX4 answers it
+    UNSUPPORTED (3) and leaves the hold when its time is up (measured; :class:`companion.hold.HoldKeeper`)."""
 
     @property
     def first_seq(self) -> int:
@@ -104,7 +108,8 @@ class AutopilotProfile:
 
 
 ARDUPILOT = AutopilotProfile("ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA, home_is_item0=True, atomic_upload=False,
-                             camera_messages=(MSG_CAMERA_FEEDBACK,), min_queue_depth=2, burst_upload=True)
+                             camera_messages=(MSG_CAMERA_FEEDBACK,), min_queue_depth=2, burst_upload=True,
+                             restarts_hold=True)
 PX4 = AutopilotProfile("px4", MAV_AUTOPILOT_PX4, home_is_item0=False, atomic_upload=True,
                        camera_messages=(MSG_CAMERA_TRIGGER, MSG_CAMERA_IMAGE_CAPTURED), min_queue_depth=1)
 PROFILES = {p.name: p for p in (ARDUPILOT, PX4)}

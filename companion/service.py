@@ -45,6 +45,7 @@ from companion.ending import EndAction
 from companion.flightparams import FlightSource
 from companion.fusion import Fusion
 from companion.geo import MissionArea
+from companion.hold import HoldKeeper
 from companion.housekeeping import Housekeeping
 from companion.inbox import Inbox
 from companion.link import Link, load_signing_key
@@ -119,6 +120,7 @@ class Service:
         self.budget = Budget(self)
         self.mission = MissionState(self)
         self.ending = EndAction(self)
+        self.hold = HoldKeeper(self)
         self.flight = FlightSource(self)
         self.inbox = Inbox(self)
         self.housekeeping = Housekeeping(self)
@@ -335,6 +337,7 @@ class Service:
         self.safety.switch_mode_when_uploaded()
         if self.uploads.wanted and not busy:
             self.uploads.upload()
+        self.hold.poll()
         if not r.planning_done and not self.planner.busy and self.mission.queued_ahead() < self.mission.queue_depth:
             self.replanner.plan_next()
         if self.mission.flying_to() >= r.uploaded_waypoints and r.waypoints and not r.planning_done:

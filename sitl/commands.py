@@ -138,7 +138,10 @@ class Dispatcher:
             ap.mission.start(t_s)
             return OK
         if c == M.MAV_CMD_DO_SET_MISSION_CURRENT:
-            return ap.mission.set_current(_int(p[0], -1), t_s)
+            seq = _int(p[0], -1)
+            if not ap.flavour.restarts_current and seq == ap.mission.current and ap.mission.active:
+                return M.MAV_RESULT_UNSUPPORTED
+            return ap.mission.set_current(seq, t_s)
         if c == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return ap.set_mode(ap.flavour.mode(ap.flavour.rtl_mode), t_s)
         if c == M.MAV_CMD_NAV_LAND:

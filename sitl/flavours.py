@@ -100,6 +100,10 @@ class Flavour:
     rtl_altitude_m: float
     takeoff_altitude_m: float
     land_speed_m_s: float
+    restarts_current: bool = True
+    """``DO_SET_MISSION_CURRENT`` to the item being flown starts it again, e.g. a ``NAV_LOITER_TIME``'s timer
+    (ArduCopter, measured); ``False``: it is answered UNSUPPORTED and the item goes on (PX4, measured on a hold:
+    it left the 20 s hold 19.6 s after arriving, the command sent 12.4 s in)."""
     deferred: frozenset[int] = frozenset()
     """Message ids sent as deferred messages, a flag per channel with the latest value rather than a queue: on a
     TCP port whose client went away the latest of each waits, and the next client gets it first (ArduPilot,
@@ -212,6 +216,7 @@ PX4 = Flavour(
     request_int=True,
     recoverable_invalid_sequence=False,
     partial_write=False,
+    restarts_current=False,
     retry_s=0.25,
     upload_timeout_s=5.0,
     default_rates_hz={

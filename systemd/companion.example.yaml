@@ -74,6 +74,8 @@ planner:
 mission:
   end_action: RTL                 # RTL, LAND or LOITER: the last item of every mission and the command at budget end
   hold_s: 10.0                    # loiter this long at the last queued waypoint before the end action (0: no hold)
+  keep_hold: true                 # ArduPilot: while the companion is active with more to send, it restarts the hold
+                                  # (so it runs out only when the companion is gone, not when an upload is slow)
   resume_after_end_action: false  # true: an ArduPilot vehicle that began its RTL item (hold over) is sent back to work
   reserve_s: 0.0                  # seconds of budget_s kept back from planning
   takeoff: true                   # missions uploaded on the ground start with NAV_TAKEOFF (needed to start AUTO there)

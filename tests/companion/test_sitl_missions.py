@@ -345,8 +345,10 @@ def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(t
     from companion.mav import MAV_CMD_DO_SET_MODE
 
     during = _uploads_blocked_after_three_images(monkeypatch, {})
+    # keep_hold off: the ArduPilot hold runs out while the companion is still there (on, it would be restarted
+    # until the budget ran out; test_a_live_companion_keeps_the_hold_from_running_out_while_its_upload_is_late).
     summary, service = mission(tmp_path, flavour, sensing="simulated", budget_s=200.0, during=during,
-                               overrides={"mission": {"resume_after_end_action": resume}})
+                               overrides={"mission": {"resume_after_end_action": resume, "keep_hold": False}})
     assert summary["state"] == "done", summary
     assert summary["upload_failures"] >= 1
     log = records(service)
@@ -361,6 +363,57 @@ def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(t
         # No mode command: the vehicle flies its RTL item as it is.
         assert not [r for r in log[ending:] if r["kind"] == "command" and r["command"] == MAV_CMD_DO_SET_MODE]
     assert not [r for r in records(service, "state") if r["state"] == "passive" and r["previous"] == "active"]
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", pytest.param("px4", marks=pytest.mark.slow)])
+def test_a_live_companion_keeps_the_hold_from_running_out_while_its_upload_is_late(tmp_path, monkeypatch,
+                                                                                 flavour) -> None:
+    """Uploads blocked from the third image for 3.5 holds of the vehicle's time (a slow, lossy link), the
+    companion's link otherwise alive. On ArduPilot the companion restarts the hold every half hold
+    (DO_SET_MISSION_CURRENT to the hold item), so the vehicle waits there, and when the uploads land again the
+    mission goes on to its budget. PX4 cannot restart a hold (the stand-in answers UNSUPPORTED, as the real one
+    does), so there the hold runs out and the vehicle flies its end action."""
+    from companion.link import Link
+    from companion.mav import MAV_CMD_DO_SET_MISSION_CURRENT
+
+    hold_s = 6.0
+    blocked: dict[str, Any] = {}
+    send = Link.send
+
+    def lossy(self, msg) -> bool:
+        if self.component_id == 191 and blocked.get("on") \
+                and msg.get_type() in ("MISSION_ITEM_INT", "MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"):
+            return True
+        return send(self, msg)
+
+    def during(service, sim, operator) -> None:
+        now = sim.time_s
+        if "from_s" not in blocked and service.state == "active" and service.record.measurements >= 3:
+            blocked.update(on=True, from_s=now, images=service.record.measurements)
+        elif blocked.get("on") and now - blocked["from_s"] > 3.5 * hold_s:
+            blocked["on"] = False
+
+    monkeypatch.setattr(Link, "send", lossy)
+    summary, service = mission(tmp_path, flavour, sensing="simulated", budget_s=120.0, during=during,
+                               timeout_s=60.0, overrides={"mission": {"hold_s": hold_s}})
+    assert summary["state"] == "done", summary
+    assert "from_s" in blocked, "the uploads were never blocked"
+    restarts = records(service, "hold_restarted")
+    ending = next(r for r in records(service, "state") if r["state"] == "ending")
+    if flavour == "px4":
+        assert restarts == []
+        assert "the vehicle began the end action by itself" in ending["reason"], ending
+        return
+    # Restarted every half hold while blocked (3.5 holds: 6 restarts, fewer if the vehicle reached the hold late),
+    # each accepted by the vehicle; never after the budget ran out.
+    assert len(restarts) >= 3 and all(r["waited_s"] >= hold_s / 2 for r in restarts), restarts
+    acks = [r for r in records(service, "command") if r["command"] == MAV_CMD_DO_SET_MISSION_CURRENT
+            and r["params"][0] in {x["seq"] for x in restarts}]
+    assert acks and all(r["ok"] for r in acks), acks
+    assert ending["reason"] == "budget spent", ending
+    assert summary["measurements"] >= blocked["images"] + 5, (summary["measurements"], blocked)
+    # One wait at the hold longer than the hold itself: without the restarts the vehicle would have left for home.
+    assert max(r["wait_s"] for r in records(service, "hover")) > hold_s * 1.2, records(service, "hover")
 
 
 @pytest.mark.slow  # ~11 s: a whole stand-in mission; CI runs it in its slow step
@@ -398,7 +451,7 @@ def test_a_disarm_seen_after_the_landing_still_ends_the_run_in_done(tmp_path, mo
     monkeypatch.setattr(Link, "poll", late_disarm)
     # With resume_after_end_action on, the mission's end is seen only at the disarm (off, at the RTL item).
     summary, service = mission(tmp_path, "ardupilot", sensing="simulated", budget_s=200.0, during=during,
-                               overrides={"mission": {"resume_after_end_action": True}})
+                               overrides={"mission": {"resume_after_end_action": True, "keep_hold": False}})
     assert summary["state"] == "done" and summary["measurements"] >= 3, summary
     assert records(service, "end")[-1]["reason"] == "the vehicle landed after its own end action"
     assert service.vehicle.landed_state == 1  # MAV_LANDED_STATE_ON_GROUND was known before the disarm

@@ -8,6 +8,10 @@ own thread and keeps a timeline of what happened (:attr:`TcpRelay.events`, monot
 :meth:`TcpRelay.sever_at_next_upload` cuts at the worst moment for the mission protocol: the companion's next
 MISSION_COUNT or MISSION_WRITE_PARTIAL_LIST reaches the vehicle, the items after it do not, so the vehicle is left
 waiting for an upload that the companion no longer knows about.
+
+:meth:`TcpRelay.block_uploads` keeps the connection up but drops every mission upload message from the companion
+(MISSION_COUNT, MISSION_WRITE_PARTIAL_LIST, MISSION_ITEM_INT) for a while, as a link slow and lossy enough that no
+upload lands; everything else (commands, downloads, the vehicle's side) goes through.
 """
 
 from __future__ import annotations
@@ -22,7 +26,14 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 _UPLOAD_STARTS = frozenset({"MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"})
+_UPLOAD_MESSAGES = _UPLOAD_STARTS | {"MISSION_ITEM_INT", "MISSION_ITEM"}
 _CUT_DELAY_S = 0.2
+
+
+def _stream_parser() -> mavlink.MAVLink:
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    return parser
 
 
 def _upload_start_end(parser: mavlink.MAVLink, data: bytes) -> int | None:
@@ -44,6 +55,9 @@ class _Relay:
         self._sever_at_upload: float | None = None
         self._cut_at: float | None = None
         """After an upload's start went through: nothing more from the companion, and the cut at this time."""
+        self._block_until: float | None = None
+        """Monotonic time until which the companion's upload messages are dropped (:meth:`block_uploads`)."""
+        self.blocked_messages = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.events: list[tuple[float, str]] = []
@@ -66,6 +80,16 @@ class _Relay:
         :meth:`sever` does (the upload's items are dropped)."""
         with self._lock:
             self._sever_at_upload = refuse_s
+
+    def block_uploads(self, seconds: float) -> None:
+        """Drop the companion's upload messages for ``seconds`` from now; the link stays up."""
+        with self._lock:
+            self._block_until = time.monotonic() + seconds
+        self._note(f"blocking uploads for {seconds:g} s")
+
+    def uploads_blocked(self) -> bool:
+        with self._lock:
+            return self._block_until is not None and time.monotonic() < self._block_until
 
     def cut_after(self, images: int, refuse_s: float) -> Callable[[Any], None]:
         """A :meth:`companion.fieldtest.FieldTest.fly` ``during`` that arms :meth:`sever_at_next_upload` once
@@ -107,6 +131,7 @@ class TcpRelay(_Relay):
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
         self._clients: set[socket.socket] = set()
+        self._filter = _stream_parser()
         self._listen_at: float | None = None
         # events: "accepted", "upstream refused: ...", "upload started: cutting", "severed", "listening"
         self._thread.start()
@@ -172,7 +197,16 @@ class TcpRelay(_Relay):
         cut = False
         if sock in self._clients and self._cut_at is not None:
             return  # the rest of the cut upload: dropped
-        if sock in self._clients:
+        if sock in self._clients and self.uploads_blocked():
+            # Message by message (a frame split across reads waits in the parser), upload messages left out.
+            msgs = self._filter.parse_buffer(data) or []
+            kept = [m for m in msgs if m.get_type() not in _UPLOAD_MESSAGES]
+            self.blocked_messages += len(msgs) - len(kept)
+            data = b"".join(bytes(m.get_msgbuf()) for m in kept)
+            if not data:
+                return
+        elif sock in self._clients:
+            self._filter = _stream_parser()  # a block that ends starts the next one afresh
             with self._lock:
                 armed = self._sever_at_upload
             if armed is not None:

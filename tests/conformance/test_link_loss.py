@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -360,3 +361,60 @@ def test_a_vehicle_that_began_its_rtl_item_in_the_outage_is_left_to_fly_home(tcp
           f"mission time {s['mission_time_s']:.1f} of {s['budget_s']:g} s; MISSION_CURRENT after the cut "
           f"{sorted(set(current))}; armed modes after the cut {sorted(modes)}; steering commands after the cut "
           f"{len(steering)}; landed {bool(log.of_kind('landed'))}")
+
+
+BLOCK_VEHICLE_S = 60.0
+"""How long (the vehicle's time) no upload lands: several legs to the hold, then six of the default 10 s holds."""
+
+
+def test_a_live_companion_keeps_the_vehicle_at_its_hold_while_no_upload_lands(tcp_vehicle: Vehicle,
+                                                                          tmp_path: Path) -> None:
+    """The link stays up but drops every upload message for 60 s of the vehicle's time (a link slow and lossy
+    enough that no upload lands), with the default 10 s hold. The vehicle flies what it holds and waits at its
+    hold; the companion restarts the hold every 5 s of the vehicle's time with DO_SET_MISSION_CURRENT to the
+    hold item (ArduCopter restarts a NAV_LOITER_TIME it flies on that command), so the vehicle does not begin
+    its RTL item while its companion is there. Once uploads land again the mission goes on to its budget."""
+    vehicle = tcp_vehicle
+    relay = TcpRelay(_upstream(vehicle.connection))
+    test = FieldTest(relay.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
+                     overrides={"problem": {"budget_s": 150.0}})
+    block: dict[str, Any] = {}
+
+    def during(log: Any) -> None:
+        if block or len(log.of_kind("measurement")) < 3:
+            return
+        if any(r["state"] == "active" for r in log.of_kind("state")):
+            block.update(wall=time.time(), images=len(log.of_kind("measurement")))
+            relay.block_uploads(BLOCK_VEHICLE_S / vehicle.speedup)
+
+    try:
+        result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0, during=during)
+    finally:
+        relay.close()
+    s, log = result.summary, result.log
+    assert block, "the mission never reached the block"
+    assert not result.timed_out and result.returncode == 0, (result.operator_log, result.stderr[-2000:])
+    assert s["state"] == "done", s
+    assert relay.blocked_messages > 0, relay.events
+    end_wall = block["wall"] + BLOCK_VEHICLE_S / vehicle.speedup
+    restarts = log.of_kind("hold_restarted")
+    during_block = [r for r in restarts if block["wall"] <= r["wall_time_s"] <= end_wall + 1.0]
+    assert len(during_block) >= 2, restarts
+    assert result.tlog is not None
+    later = _tlog_after(result.tlog, block["wall"])
+    jumps = [j for j in _set_current_outcomes(later) if j[0] in {r["seq"] for r in restarts}]
+    # Each restart accepted, and the vehicle still at the hold after it (its next MISSION_CURRENT).
+    assert jumps and all(ack == 0 and current == target for target, ack, current in jumps), jumps
+    ending = next(r for r in log.of_kind("state") if r["state"] == "ending")
+    assert "by itself" not in ending["reason"], ending
+    after = [r for r in log.of_kind("measurement") if r["wall_time_s"] > end_wall]
+    assert len(after) >= 3, (block, len(after))
+    longest = max(r["wait_s"] for r in log.of_kind("hover"))
+    assert longest > 10.0, log.of_kind("hover")  # longer than the hold: without the restarts it would have ended
+    assert log.of_kind("landed"), "the companion exited before the vehicle landed"
+    print(f"\nuploads blocked [{vehicle.name}]: {BLOCK_VEHICLE_S:g} s of the vehicle's time from image "
+          f"{block['images']}, {relay.blocked_messages} upload messages dropped; hold restarts {len(restarts)} "
+          f"(waited {[round(r['waited_s'], 1) for r in restarts]} s), DO_SET_MISSION_CURRENT (target, ack, next "
+          f"MISSION_CURRENT) {jumps}; longest hover {longest:.1f} s; images {s['measurements']} ({len(after)} "
+          f"after the block); ending {ending['reason']!r}; mission time {s['mission_time_s']:.1f} of "
+          f"{s['budget_s']:g} s; upload failures {s['upload_failures']}")

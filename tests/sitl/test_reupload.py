@@ -3,12 +3,13 @@ PX4 swaps atomically and retargets to the item marked current."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 
 from planning.problem import FlightModel
-from tests.sitl.client import Client, M, survey, waypoint
+from tests.sitl.client import Client, M, rtl, survey, waypoint
 
 A, B, C = (20.0, 0.0, 8.0), (20.0, 20.0, 8.0), (0.0, 20.0, 8.0)
 
@@ -120,3 +121,31 @@ def test_do_set_mission_current_jumps(make_sitl, flavour: str) -> None:
     assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == reported) is not None
     assert _capture_lats(sim)[0] == items[target].x  # the first image is taken at C
     assert client.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, len(items) + 3) == M.MAV_RESULT_FAILED
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_set_current_to_the_hold_being_flown_restarts_it_on_ardupilot_only(make_sitl, flavour: str) -> None:
+    """Measured on the real firmwares (companion/hold.py): DO_SET_MISSION_CURRENT to the NAV_LOITER_TIME the
+    vehicle flies restarts its timer on ArduCopter; PX4 answers UNSUPPORTED and leaves the hold on time."""
+    sim, client = make_sitl(flavour=flavour, speedup=20.0)
+    items = survey(flavour, sim.config.home, [A], end_rtl=False)
+    hold = dataclasses.replace(waypoint(sim.config.home, *A), command=M.MAV_CMD_NAV_LOITER_TIME,
+                               params=(10.0, 0.0, 0.0, 0.0))
+    items += [hold, rtl()]
+    seq = len(items) - 2
+    assert client.upload(items) == M.MAV_MISSION_ACCEPTED
+    assert client.arm() == M.MAV_RESULT_ACCEPTED
+    assert client.start_mission(flavour) == M.MAV_RESULT_ACCEPTED
+    _wait_current(client, seq, timeout_s=20.0)
+    arrived_s = sim.time_s
+    while sim.time_s < arrived_s + 6.0:
+        client.wait("HEARTBEAT", 1.0)
+    expected = {"ardupilot": M.MAV_RESULT_ACCEPTED, "px4": M.MAV_RESULT_UNSUPPORTED}[flavour]
+    assert client.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, seq) == expected
+    sent_s = sim.time_s
+    _wait_current(client, seq + 1, timeout_s=5.0)
+    left_s = sim.time_s
+    if flavour == "ardupilot":
+        assert left_s - sent_s == pytest.approx(10.0, abs=0.5)  # a fresh 10 s from the command
+    else:
+        assert left_s - arrived_s == pytest.approx(10.0, abs=0.5)  # the hold as uploaded
