@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 from companion.mav import (
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_LAST,
     MAV_CMD_NAV_LOITER_UNLIM,
     MAV_CMD_NAV_RETURN_TO_LAUNCH,
 )
@@ -80,28 +81,45 @@ class EndAction:
         v = svc.vehicle
         return svc.mission.at_end_item and (not v.armed or v.mode == svc.config.mission.end_action)
 
-    def _flying_own_end_item(self) -> bool:
+    def flying_own_end_item(self) -> bool:
         """The vehicle flies its mission's end-action item in the mission mode (ArduPilot's RTL item runs in
-        AUTO), and ``mission.resume_after_end_action`` is off, so that is the mission's end."""
+        AUTO), and ``mission.resume_after_end_action`` is off, so that is the mission's end.
+
+        Judged from the vehicle's items as the companion knows them (``uploads.vehicle_items``) at MISSION_CURRENT:
+        the end action's command there, or a DO item at the index where the vehicle was last seen at its end item
+        (ArduPilot reports its current NAV command; after a write that put a camera item at that index, it still
+        runs the end item it held before, and is not taken back from it). Never while an upload is in flight: the
+        vehicle's items are being rewritten then, and a vehicle flying the new waypoints at the indices of the old
+        hold and end item is not ending (on a 20 %-loss link that ended missions early, with no hover before).
+        A vehicle at an index beyond the items known holds a longer mission than the companion knows: not its
+        end. Items unknown (after a failed upload): the end item's index as the companion counts its mission."""
         svc = self.svc
         v = svc.vehicle
-        if svc.config.mission.resume_after_end_action or not svc.mission.at_end_item or not v.armed \
-                or v.mode != svc.config.handover.mode:
+        if svc.config.mission.resume_after_end_action or not v.armed or v.mode != svc.config.handover.mode:
             return False
-        # ``at_end_item`` is reckoned from the waypoints the companion counts as on board, which can lag the
-        # vehicle's mission after a resume: where the vehicle's items are known, its item at MISSION_CURRENT must
-        # be the end action's own command.
+        if svc.protocol.transfer is not None:
+            return False
         items, current = svc.uploads.vehicle_items, v.mission_current
-        if items is None or current is None or not 0 <= current < len(items):
-            return True
-        return items[current].command == END_COMMANDS[svc.config.mission.end_action]
+        if current is None:
+            return False
+        if items is None:
+            # Unknown items: the end item's own index as counted, exactly. A vehicle flying waypoints that landed
+            # unconfirmed is further on (a new waypoint takes the old hold's index, the next one the index after
+            # the old end: two items a waypoint), so "at or past the end" was taken for the end on a lossy link.
+            on_board = svc.mission.mine(svc.record.uploaded_waypoints)
+            return on_board is not None and current == on_board.end_seq(svc.profile)
+        if not 0 <= current < len(items):
+            return False
+        command = items[current].command
+        return command == END_COMMANDS[svc.config.mission.end_action] or (
+            command > MAV_CMD_NAV_LAST and svc.mission.end_seen_at(current))
 
     def left_to_its_end_item(self) -> bool:
         """Active, each pass: has the vehicle begun its mission's end-action item by itself, in the mission mode
         (the hold ran out before the next upload landed)? Then the mission is over and the vehicle is left to fly
         it (``mission.resume_after_end_action`` off): ``True``, the service ending (:meth:`poll` finishes it)."""
         svc = self.svc
-        if svc.record.budget_start_s is None or not self._flying_own_end_item():
+        if svc.record.budget_start_s is None or not self.flying_own_end_item():
             return False
         self._left_to_fly_it(f"the vehicle began the end action by itself (hold of {svc.config.mission.hold_s:g} s "
                              f"over before the next upload landed)")
@@ -127,7 +145,7 @@ class EndAction:
             self._end_of_budget("budget spent while the link was lost", svc.config.problem.budget_s)
         elif self._at_own_end():
             self.begin(BEGAN_WHILE_AWAY)
-        elif self._flying_own_end_item():
+        elif self.flying_own_end_item():
             self._left_to_fly_it(BEGAN_WHILE_AWAY)
             return True
         else:

@@ -95,6 +95,10 @@ class MissionState:
         # leave an RTL item for a write; measured on the real firmware).
         self.at_end_item = at_end or (self._end_seen_seq is not None and current == self._end_seen_seq)
 
+    def end_seen_at(self, seq: int) -> bool:
+        """Whether the vehicle was last seen at its mission's end-action item at sequence number ``seq``."""
+        return self._end_seen_seq is not None and self._end_seen_seq == seq
+
     def give_up_waypoints(self, reason: str | None) -> None:
         """The waypoints not measured yet will not be: each is logged as ``waypoint_missed``."""
         svc = self.svc

@@ -138,8 +138,10 @@ class Uploads:
             jumped_to = None if up.set_current is None or not svc.mission.at_end_item \
                 else mission.waypoint_of_seq(up.set_current, profile)
             svc.budget.uploaded(n_waypoints, jumped_to)
+            # Not from the end-action item the vehicle began while this upload was landing (by default it is
+            # left to fly it: the next pass ends the mission, companion/ending.py).
             if up.set_current is not None and not profile.atomic_upload and svc.state == "active" \
-                    and svc.safety.gate([]) is None:
+                    and svc.safety.gate([]) is None and not svc.ending.flying_own_end_item():
                 svc.protocol.queue_command(MAV_CMD_DO_SET_MISSION_CURRENT, (float(up.set_current),))
 
         start(0)

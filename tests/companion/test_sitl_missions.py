@@ -369,7 +369,7 @@ def test_a_vehicle_that_ends_the_mission_itself_after_late_uploads_finishes_it(t
 def test_a_live_companion_keeps_the_hold_from_running_out_while_its_upload_is_late(tmp_path, monkeypatch,
                                                                                  flavour) -> None:
     """Uploads blocked from the third image for 3.5 holds of the vehicle's time (a slow, lossy link), the
-    companion's link otherwise alive. On ArduPilot the companion restarts the hold every half hold
+    companion's link otherwise alive. On ArduPilot the companion restarts the hold every quarter hold
     (DO_SET_MISSION_CURRENT to the hold item), so the vehicle waits there, and when the uploads land again the
     mission goes on to its budget. PX4 cannot restart a hold (the stand-in answers UNSUPPORTED, as the real one
     does), so there the hold runs out and the vehicle flies its end action."""
@@ -404,11 +404,10 @@ def test_a_live_companion_keeps_the_hold_from_running_out_while_its_upload_is_la
         assert restarts == []
         assert "the vehicle began the end action by itself" in ending["reason"], ending
         return
-    # Restarted every half hold while blocked (3.5 holds: 6 restarts, fewer if the vehicle reached the hold late),
-    # each accepted by the vehicle; never after the budget ran out.
-    assert len(restarts) >= 3 and all(r["waited_s"] >= hold_s / 2 for r in restarts), restarts
+    # Restarted every quarter hold while blocked (fewer if the vehicle reached the hold late), each accepted.
+    assert len(restarts) >= 4 and all(r["waited_s"] >= hold_s / 4 for r in restarts), restarts
     acks = [r for r in records(service, "command") if r["command"] == MAV_CMD_DO_SET_MISSION_CURRENT
-            and r["params"][0] in {x["seq"] for x in restarts}]
+            and r["params"][0] in {x["item"] for x in restarts}]
     assert acks and all(r["ok"] for r in acks), acks
     assert ending["reason"] == "budget spent", ending
     assert summary["measurements"] >= blocked["images"] + 5, (summary["measurements"], blocked)

@@ -371,7 +371,7 @@ def test_a_live_companion_keeps_the_vehicle_at_its_hold_while_no_upload_lands(tc
                                                                           tmp_path: Path) -> None:
     """The link stays up but drops every upload message for 60 s of the vehicle's time (a link slow and lossy
     enough that no upload lands), with the default 10 s hold. The vehicle flies what it holds and waits at its
-    hold; the companion restarts the hold every 5 s of the vehicle's time with DO_SET_MISSION_CURRENT to the
+    hold; the companion restarts the hold every 2.5 s of the vehicle's time with DO_SET_MISSION_CURRENT to the
     hold item (ArduCopter restarts a NAV_LOITER_TIME it flies on that command), so the vehicle does not begin
     its RTL item while its companion is there. Once uploads land again the mission goes on to its budget."""
     vehicle = tcp_vehicle
@@ -402,7 +402,7 @@ def test_a_live_companion_keeps_the_vehicle_at_its_hold_while_no_upload_lands(tc
     assert len(during_block) >= 2, restarts
     assert result.tlog is not None
     later = _tlog_after(result.tlog, block["wall"])
-    jumps = [j for j in _set_current_outcomes(later) if j[0] in {r["seq"] for r in restarts}]
+    jumps = [j for j in _set_current_outcomes(later) if j[0] in {r["item"] for r in restarts}]
     # Each restart accepted, and the vehicle still at the hold after it (its next MISSION_CURRENT).
     assert jumps and all(ack == 0 and current == target for target, ack, current in jumps), jumps
     ending = next(r for r in log.of_kind("state") if r["state"] == "ending")
