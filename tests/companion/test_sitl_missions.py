@@ -307,9 +307,10 @@ def test_an_unanswered_rate_request_is_sent_again(tmp_path, monkeypatch) -> None
     assert summary["state"] == "done", summary
 
 
-def _uploads_blocked_after_three_images(monkeypatch, blocked: dict[str, bool]) -> Any:
-    """Not a single upload message gets through from the third image on while the companion is active, so the
-    vehicle flies its end action by itself; returns the ``during`` hook that switches the block."""
+def _uploads_blocked_after_three_images(monkeypatch, blocked: dict[str, Any], for_s: float | None = None) -> Any:
+    """Not a single upload message gets through from the third image on while the companion is active (or for
+    ``for_s`` simulated seconds; ``blocked`` then also says from when, and after how many images); returns the
+    ``during`` hook that switches the block."""
     from companion.link import Link
 
     send = Link.send
@@ -322,8 +323,9 @@ def _uploads_blocked_after_three_images(monkeypatch, blocked: dict[str, bool]) -
 
     def during(service, sim, operator) -> None:
         if "on" not in blocked and service.state == "active" and service.record.measurements >= 3:
-            blocked["on"] = True
-        elif blocked.get("on") and service.state != "active":
+            blocked.update(on=True, from_s=sim.time_s, images=service.record.measurements)
+        elif blocked.get("on") and (service.state != "active" if for_s is None
+                                    else sim.time_s - blocked["from_s"] > for_s):
             blocked["on"] = False
 
     monkeypatch.setattr(Link, "send", lossy)
@@ -373,27 +375,11 @@ def test_a_live_companion_keeps_the_hold_from_running_out_while_its_upload_is_la
     (DO_SET_MISSION_CURRENT to the hold item), so the vehicle waits there, and when the uploads land again the
     mission goes on to its budget. PX4 cannot restart a hold (the stand-in answers UNSUPPORTED, as the real one
     does), so there the hold runs out and the vehicle flies its end action."""
-    from companion.link import Link
     from companion.mav import MAV_CMD_DO_SET_MISSION_CURRENT
 
     hold_s = 6.0
     blocked: dict[str, Any] = {}
-    send = Link.send
-
-    def lossy(self, msg) -> bool:
-        if self.component_id == 191 and blocked.get("on") \
-                and msg.get_type() in ("MISSION_ITEM_INT", "MISSION_COUNT", "MISSION_WRITE_PARTIAL_LIST"):
-            return True
-        return send(self, msg)
-
-    def during(service, sim, operator) -> None:
-        now = sim.time_s
-        if "from_s" not in blocked and service.state == "active" and service.record.measurements >= 3:
-            blocked.update(on=True, from_s=now, images=service.record.measurements)
-        elif blocked.get("on") and now - blocked["from_s"] > 3.5 * hold_s:
-            blocked["on"] = False
-
-    monkeypatch.setattr(Link, "send", lossy)
+    during = _uploads_blocked_after_three_images(monkeypatch, blocked, for_s=3.5 * hold_s)
     summary, service = mission(tmp_path, flavour, sensing="simulated", budget_s=120.0, during=during,
                                timeout_s=60.0, overrides={"mission": {"hold_s": hold_s}})
     assert summary["state"] == "done", summary
