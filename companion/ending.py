@@ -14,21 +14,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from companion.mav import (
-    MAV_CMD_DO_SET_MODE,
-    MAV_CMD_NAV_LAND,
-    MAV_CMD_NAV_LAST,
-    MAV_CMD_NAV_LOITER_UNLIM,
-    MAV_CMD_NAV_RETURN_TO_LAUNCH,
-)
+from companion.geo import END_COMMANDS
+from companion.mav import MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_LAST
 from companion.mission import CommandLong, Outcome
 
 if TYPE_CHECKING:
     from companion.service import Service
 
 
-END_COMMANDS = {"RTL": MAV_CMD_NAV_RETURN_TO_LAUNCH, "LAND": MAV_CMD_NAV_LAND, "LOITER": MAV_CMD_NAV_LOITER_UNLIM}
-"""The mission item of each end action (:func:`companion.geo.end_item`)."""
 BEGAN_WHILE_AWAY = "the vehicle began the end action by itself while the link was lost"
 FLYING_ITS_END_ITEM = "the vehicle flies its mission's end-action item"
 """Why a mission ends when the vehicle began its end-action item in the mission mode."""

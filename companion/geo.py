@@ -274,6 +274,8 @@ def hold_item(area: MissionArea, position_m: Position, hold_s: float) -> Mission
 
 
 END_ACTIONS = ("RTL", "LAND", "LOITER")
+END_COMMANDS = {"RTL": MAV_CMD_NAV_RETURN_TO_LAUNCH, "LAND": MAV_CMD_NAV_LAND, "LOITER": MAV_CMD_NAV_LOITER_UNLIM}
+"""The mission item's command of each end action."""
 
 
 def end_item(action: str, area: MissionArea, last_m: Position) -> MissionItem:
@@ -281,7 +283,7 @@ def end_item(action: str, area: MissionArea, last_m: Position) -> MissionItem:
     if action == "RTL":
         return MissionItem(MAV_CMD_NAV_RETURN_TO_LAUNCH, MAV_FRAME_MISSION)
     lat, lon, alt = area.to_geodetic(last_m)
-    command = {"LAND": MAV_CMD_NAV_LAND, "LOITER": MAV_CMD_NAV_LOITER_UNLIM}.get(action)
+    command = END_COMMANDS.get(action)
     if command is None:
         raise ValueError(f"mission: end action must be one of {', '.join(END_ACTIONS)}, got {action!r}")
     return MissionItem(command, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=round(lat * 1e7), y=round(lon * 1e7),

@@ -128,8 +128,7 @@ class TcpRelay(_Relay):
         self._listener: socket.socket | None = self._listen(0)
         self.port: int = self._listener.getsockname()[1]
         self._pairs: dict[socket.socket, socket.socket] = {}
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
+        self._parser = _stream_parser()
         self._clients: set[socket.socket] = set()
         self._filter = _stream_parser()
         self._listen_at: float | None = None
@@ -174,8 +173,7 @@ class TcpRelay(_Relay):
         self._pairs[client] = up
         self._pairs[up] = client
         self._clients = {client}
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
+        self._parser = _stream_parser()
         self._note("accepted")
 
     def _pump(self, sock: socket.socket) -> None:
@@ -319,9 +317,7 @@ class UdpRelay(_Relay):
         with self._lock:
             armed = self._sever_at_upload
         if armed is not None:
-            parser = mavlink.MAVLink(None)
-            parser.robust_parsing = True
-            end = _upload_start_end(parser, data)
+            end = _upload_start_end(_stream_parser(), data)
             if end is not None:
                 data = data[:end]
                 self._cut_at = now + _CUT_DELAY_S
