@@ -22,7 +22,6 @@ if TYPE_CHECKING:
     from companion.service import Service
 
 
-BEGAN_WHILE_AWAY = "the vehicle began the end action by itself while the link was lost"
 FLYING_ITS_END_ITEM = "the vehicle flies its mission's end-action item"
 """Why a mission ends when the vehicle began its end-action item in the mission mode."""
 
@@ -124,27 +123,29 @@ class EndAction:
         self.begin(why)
         self._flying_it = True
 
-    def began_while_away(self) -> bool:
-        """After a link loss, once the vehicle's state is learnt again: is this mission over? It is when its
-        budget ran out while the link was down, or when the vehicle began the mission's end action by itself
-        (its hold ran out; in the end mode, down already, or flying the end-action item in the mission mode with
-        ``mission.resume_after_end_action`` off). Then the end is begun (and the mission finished
-        at once if the vehicle has landed) and ``True`` returned; ``False``: the companion goes on as after any
-        reconnect (passive, then the hand-over check)."""
+    def began_while_away(self, when: str = "while the link was lost") -> bool:
+        """After a link loss, once the vehicle's state is learnt again (and each pass after that until it is
+        handed over again, ``when`` "since the resync"): is this mission over? It is when its budget ran out
+        meanwhile, or when the vehicle began the mission's end action by itself (its hold ran out; in the end
+        mode, down already, or flying the end-action item in the mission mode with
+        ``mission.resume_after_end_action`` off). Then the end is begun (and the mission finished at once if the
+        vehicle has landed) and ``True`` returned; ``False``: the companion goes on as after any reconnect
+        (passive, then the hand-over check)."""
         svc = self.svc
         v = svc.vehicle
         svc.mission.note_end_item()
+        began = f"the vehicle began the end action by itself {when}"
         if svc.budget.left_s() <= 0:
-            self._end_of_budget("budget spent while the link was lost", svc.config.problem.budget_s)
+            self._end_of_budget(f"budget spent {when}", svc.config.problem.budget_s)
         elif self._at_own_end():
-            self.begin(BEGAN_WHILE_AWAY)
+            self.begin(began)
         elif self.flying_own_end_item():
-            self._left_to_fly_it(BEGAN_WHILE_AWAY)
+            self._left_to_fly_it(began)
             return True
         else:
             return False
         if not v.armed:
-            svc.finish("the vehicle landed while the link was lost")
+            svc.finish(f"the vehicle landed {when}")
         return True
 
     def budget_spent(self) -> None:

@@ -185,6 +185,21 @@ class Safety:
         if h.trigger != "user_command" and svc.record.waypoints:
             self._check_handover()
 
+    def take_back_after_sync(self) -> None:
+        """Passive just now after a resync (a link loss, a restart) in the middle of this mission: when the
+        resync's own download showed the companion's mission and the vehicle flies it in the hand-over mode, hand
+        over on that download instead of asking for the mission a second time. On a 20 %-loss link that second
+        download kept the companion passive for 8-40 s of the vehicle's time (22 reconnects of the stand-in at
+        10x, 25 December), while the vehicle's hold ran out unattended and its budget was not watched."""
+        svc = self.svc
+        h, v, r = svc.config.handover, svc.vehicle, svc.record
+        items, mine = svc.uploads.vehicle_items, svc.mission.mine()
+        if r.budget_start_s is None or r.finished or h.trigger == "user_command" or not svc.mission.flying() or \
+                v.mode != h.mode or not items or mine is None or not mine.accepts(items, svc.area, svc.profile):
+            return
+        self.checked_mode = v.mode
+        self.activate(f"handed over in {h.mode}")
+
     def activate(self, reason: str) -> None:
         """Handed over: ``active``. Waypoints committed but not on the vehicle (a resumed mission, a takeover
         mid-upload) go up now, not only with the next plan: the planner may still be starting, and the vehicle

@@ -264,6 +264,7 @@ class Service:
                 if r.budget_start_s is not None and not r.finished and self.ending.began_while_away():
                     return  # the vehicle flew this mission's end action while the link was down: it is over
                 self.set_state("passive", "vehicle state learnt")
+                self.safety.take_back_after_sync()
         elif self.state == "passive":
             self._passive()
         elif self.state == "active":
@@ -308,6 +309,8 @@ class Service:
         v, h, r = self.vehicle, self.config.handover, self.record
         if self.protocol.transfer is not None or self.planner.busy or not v.multicopter:
             return  # (not a multicopter: the companion only watches)
+        if self._over_since_the_resync():
+            return
         # Armed in the hand-over mode, the vehicle is starting the mission (ArduPilot AUTO climbs through the
         # NAV_TAKEOFF, PX4 arms in AUTO.MISSION): check it now, not once airborne, so a download slowed by a lossy
         # link does not make the first waypoints fly, and their images go unused, while the companion is passive.
@@ -323,6 +326,21 @@ class Service:
                     self.uploads.upload()
             return
         self.safety.handover()
+
+    def _over_since_the_resync(self) -> bool:
+        """Passive since a resync (after a link loss or a restart) with this mission begun and not finished, not
+        handed over again yet: did the vehicle end it meanwhile? The same judgement as at the resync
+        (:meth:`~companion.ending.Ending.began_while_away`: the budget spent, the end action begun, or the
+        vehicle down at its end item), each pass while the vehicle is disarmed or still in the hand-over mode (in
+        any other mode it was taken over, and the hand-over check decides as ever). The hand-over check's
+        download can take tens of seconds on a lossy link, and once the vehicle is down it is never made: a
+        vehicle whose hold ran out meanwhile flew home and landed, and the mission stayed unfinished for good."""
+        r, v = self.record, self.vehicle
+        if self.previous_state != "syncing" or r.budget_start_s is None or r.finished:
+            return False
+        if v.armed and v.mode != self.config.handover.mode:
+            return False
+        return self.ending.began_while_away("since the resync")
 
     # --- active ------------------------------------------------------------------------------------------------
     def _active(self) -> None:

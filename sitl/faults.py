@@ -16,6 +16,7 @@ CLI syntax (``--fault SPEC``, repeatable), each also a method of :class:`Faults`
 ``reject-upload[=N]``         refuse the next N mission uploads (MAV_MISSION_ERROR) (``reject_next_upload``)
 ``lose-final-ack[=N]``        swallow the final MISSION_ACK of the next N uploads (``lose_final_ack``)
 ``gps-glitch=AT:DURATION:NORTH:EAST``  reported position jumps by (NORTH, EAST) m  (``gps_glitch``)
+``lose-downloads=AT:DURATION``  every MISSION_REQUEST_LIST from AT for DURATION s is lost (``lose_download_requests``)
 ``unknown-param=NAME``        the vehicle has no parameter NAME (an older firmware): reads of it get no answer
 ============================  =======================================================================
 """
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -55,6 +56,8 @@ class FaultConfig:
     """Probability (%) that a message, either direction, is delivered twice."""
     link_drops: tuple[tuple[float, float], ...] = ()
     """``(at_s, duration_s)`` windows without any traffic."""
+    download_losses: tuple[tuple[float, float], ...] = ()
+    """``(at_s, duration_s)`` windows in which every MISSION_REQUEST_LIST to the vehicle is lost."""
     mode_changes_s: tuple[float, ...] = ()
     """Times at which the pilot takes over (LOITER on ArduPilot, Position on PX4)."""
     reject_uploads: int = 0
@@ -74,6 +77,8 @@ class FaultConfig:
             raise ValueError(f"fault: latency must be ≥ 0 seconds, got {self.latency_s!r}")
         for at_s, duration_s in self.link_drops:
             _check_window("drop", at_s, duration_s)
+        for at_s, duration_s in self.download_losses:
+            _check_window("lose-downloads", at_s, duration_s)
         for at_s in self.mode_changes_s:
             _check_window("mode-change", at_s, 0.0)
         for g in self.gps_glitches:
@@ -95,8 +100,8 @@ def _check_window(name: str, at_s: float, duration_s: float) -> None:
         raise ValueError(f"fault: {name} needs a start time and duration ≥ 0 seconds, got {at_s!r}, {duration_s!r}")
 
 
-_SPEC_HELP = ("loss=PCT, latency=S, duplicate=PCT, drop=AT:DURATION, mode-change=AT, reject-upload[=N], "
-              "lose-final-ack[=N], gps-glitch=AT:DURATION:NORTH:EAST, unknown-param=NAME")
+_SPEC_HELP = ("loss=PCT, latency=S, duplicate=PCT, drop=AT:DURATION, lose-downloads=AT:DURATION, mode-change=AT, "
+              "reject-upload[=N], lose-final-ack[=N], gps-glitch=AT:DURATION:NORTH:EAST, unknown-param=NAME")
 
 
 def _numbers(spec: str, value: str, count: int) -> list[float]:
@@ -122,6 +127,9 @@ def _apply_spec(config: FaultConfig, spec: str) -> FaultConfig:
     if name == "drop":
         at_s, duration_s = _numbers(spec, value, 2)
         return replace(config, link_drops=(*config.link_drops, (at_s, duration_s)))
+    if name == "lose-downloads":
+        at_s, duration_s = _numbers(spec, value, 2)
+        return replace(config, download_losses=(*config.download_losses, (at_s, duration_s)))
     if name == "mode-change":
         return replace(config, mode_changes_s=(*config.mode_changes_s, _numbers(spec, value, 1)[0]))
     if name in ("reject-upload", "lose-final-ack"):
@@ -149,6 +157,7 @@ class _State:
     reject_uploads: int
     lose_final_acks: int
     gps_glitches: list[GpsGlitch]
+    download_losses: list[tuple[float, float]] = field(default_factory=list)
     now_s: float = 0.0
     dropped: int = 0
     duplicated: int = 0
@@ -167,7 +176,7 @@ class Faults:
         self._lock = threading.Lock()
         self._s = _State(config.packet_loss_pct, config.latency_s, config.duplicate_pct, list(config.link_drops),
                          sorted(config.mode_changes_s), config.reject_uploads, config.lose_final_acks,
-                         list(config.gps_glitches))
+                         list(config.gps_glitches), list(config.download_losses))
 
     # -- switches (any thread) --------------------------------------------------------------------------------
     def set_packet_loss(self, pct: float) -> None:
@@ -198,6 +207,14 @@ class Faults:
     def lose_final_ack(self, count: int = 1) -> None:
         with self._lock:
             self._s.lose_final_acks += max(0, int(count))
+
+    def lose_download_requests(self, duration_s: float, at_s: float | None = None) -> None:
+        """Every MISSION_REQUEST_LIST sent to the vehicle in this window is lost (the rest of the link works):
+        each mission download the companion begins then fails, as on a lossy link, without losing the link."""
+        with self._lock:
+            start = self._s.now_s if at_s is None else at_s
+            _check_window("lose-downloads", start, duration_s)
+            self._s.download_losses.append((start, duration_s))
 
     def gps_glitch(self, north_m: float, east_m: float, duration_s: float, at_s: float | None = None) -> None:
         with self._lock:
@@ -234,6 +251,13 @@ class Faults:
                 s.duplicated += 1
                 copies = 2
             return [t_s + s.latency_s] * copies
+
+    def download_request_lost(self, t_s: float) -> bool:
+        """Whether a MISSION_REQUEST_LIST received at ``t_s`` is lost (:meth:`lose_download_requests`)."""
+        with self._lock:
+            lost = any(at <= t_s < at + d for at, d in self._s.download_losses)
+            self._s.dropped += lost
+            return lost
 
     def due_mode_changes(self, t_s: float) -> int:
         """How many pilot mode changes fall due by ``t_s`` (each is reported once)."""

@@ -220,6 +220,8 @@ class MissionServer:
         elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
             self._item(partner, msg, t_s)
         elif kind == "MISSION_REQUEST_LIST":
+            if self._faults.download_request_lost(t_s):
+                return
             if self._upload is not None:
                 self._ack(partner, mavlink.MAV_MISSION_DENIED)
             else:

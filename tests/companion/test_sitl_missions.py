@@ -88,6 +88,15 @@ def test_link_drop_goes_passive_then_resumes_cleanly(tmp_path) -> None:
     assert [s for s, _ in states[lost:]][:4] == ["connecting", "syncing", "passive", "active"]
     synced = records(service, "synced")
     assert len(synced) == 2 and synced[1]["companion_mission"] is True  # re-learnt by download first
+    # ... and handed over on that download: three in all (the first sync, the first hand-over check, the
+    # resync), not a fourth for a second hand-over check after the resync.
+    from pymavlink import mavutil
+
+    tlog = mavutil.mavlink_connection(str(service.log_dir / "traffic.tlog"))
+    downloads = 0
+    while (m := tlog.recv_match(type="MISSION_REQUEST_LIST")) is not None:
+        downloads += m.get_srcComponent() == 191
+    assert downloads == 3, downloads
     measured_after = [r for r in records(service, "measurement")
                       if r["seq"] > records(service, "synced")[1]["seq"]]
     assert measured_after and summary["upload_failures"] == 0
@@ -192,6 +201,38 @@ def test_a_mission_whose_budget_ran_out_during_a_link_loss_is_finished_after_the
     assert log.finished and log.of_kind("end")[-1]["summary"]["state"] == "done"
 
 
+@pytest.mark.slow  # ~8 s: a whole stand-in mission; CI runs it in its slow step
+def test_a_vehicle_that_lands_by_itself_while_the_hand_over_check_fails_finishes_the_mission(tmp_path) -> None:
+    """CI (stop 34) saw a 20 %-loss mission end its 150 s wall limit passive, with 7 images. After a reconnect
+    the companion is passive until a download shows its mission again, and on a lossy link that took 8-40 s of
+    the vehicle's time (measured); meanwhile the hold runs out and the vehicle flies home. Once it is down the
+    hand-over check is never made (nothing to hand over on the ground), so the mission was never finished. Here
+    every mission download fails after a 6 s outage (the stand-in loses each MISSION_REQUEST_LIST for 200 s),
+    the hold is 3 s: the vehicle flies its RTL item, lands and disarms while the companion cannot check. The
+    passive pass after the resync sees the vehicle down at its end item and finishes the mission."""
+    plan: dict[str, bool] = {"done": False}
+
+    def cut_then_no_downloads(service, sim, operator) -> None:
+        if not plan["done"] and service.state == "active" and service.record.measurements >= 2:
+            sim.faults.drop_link(6.0)
+            sim.faults.lose_download_requests(200.0)
+            plan["done"] = True
+
+    summary, service = mission(tmp_path, "ardupilot", budget_s=150.0, during=cut_then_no_downloads,
+                               timeout_s=60.0, overrides={"mission": {"hold_s": 3.0}})
+    assert plan["done"]
+    states = [(r["state"], r["reason"]) for r in records(service, "state")]
+    assert summary["state"] == "done", (summary, states)
+    lost = next(i for i, (s, why) in enumerate(states) if s == "connecting" and "link lost" in why)
+    assert [s for s, _ in states[lost:]] == ["connecting", "syncing", "passive", "ending", "done"], states[lost:]
+    assert states[-2][1] == "the vehicle began the end action by itself since the resync", states
+    assert states[-1][1] == "the vehicle landed since the resync", states
+    assert records(service, "synced")[-1]["items"] is None  # the resync's download failed too
+    assert records(service, "handover_check_failed")  # and so did the hand-over checks
+    assert summary["mission_time_s"] < summary["budget_s"], summary  # the landing ended it, not the budget
+    check_complete_log(service, summary)
+
+
 @pytest.mark.slow  # ~15 s: a whole mission at 20 % loss; CI runs it in its slow step
 def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
     # 120 s, not 40: at 20 % loss each way an upload takes 5-40 simulated seconds, so hover eats 20-65 % of the
@@ -201,7 +242,7 @@ def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
     # still in flight, and (mission.resume_after_end_action off) the mission ends there (seen: 1 image of 120 s).
     summary, service = mission(tmp_path, "ardupilot", faults=("loss=20",), sensing="simulated", budget_s=120.0,
                                timeout_s=150.0, overrides={"mission": {"hold_s": 60.0}})
-    assert summary["state"] == "done", summary
+    assert summary["state"] == "done", (summary, [(r["state"], r["reason"]) for r in records(service, "state")])
     assert summary["measurements"] >= 2
     assert summary["final_roi_trace"] < summary["initial_roi_trace"]
     assert summary["mission_time_s"] <= summary["budget_s"] + 1.0  # late uploads cost hover, never the budget
