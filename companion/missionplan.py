@@ -107,9 +107,12 @@ class CompanionMission:
 
     def accepts(self, downloaded: list[MissionItem], area: MissionArea, profile: AutopilotProfile) -> bool:
         """Whether the vehicle flies this mission, or an earlier or half-written version of it: its take-off,
-        waypoint and camera items are a prefix of this mission's, and only the hold and the end action (possibly
-        repeated, as between the steps of a partial upload) follow. Used to recognise the companion's mission
-        after a reconnection or a restart (ArduPilot's item 0 is not compared)."""
+        waypoint and camera items are a prefix of this mission's, and only holds and end actions (possibly
+        repeated, as between the steps of a partial upload) follow, ending with the end action. On ArduPilot
+        the end may be missing: it writes an upload's items as they arrive, so a whole upload cut by a link loss
+        leaves the new mission's first items and nothing after them (the next upload completes it). Used to
+        recognise the companion's mission after a reconnection or a restart (ArduPilot's item 0 is not
+        compared)."""
         mine = self.items(area, profile)
         skip = 1 if profile.home_is_item0 else 0
         body = downloaded[skip:]
@@ -119,10 +122,11 @@ class CompanionMission:
         if n == 0 or n > len(mine) - skip or any(not a.same_as(b) for a, b in zip(body[:n], mine[skip:skip + n],
                                                                                  strict=True)):
             return False
-        tail = body[n:]
-        end = mine[-1].command
-        return bool(tail) and tail[-1].command == end and all(t.command in (end, MAV_CMD_NAV_LOITER_TIME)
-                                                              for t in tail)
+        tail, end = body[n:], mine[-1].command
+        if not all(t.command in (end, MAV_CMD_NAV_LOITER_TIME) for t in tail):
+            return False
+        # Without its end action only where uploads are written live (a PX4 mission is replaced whole).
+        return (bool(tail) and tail[-1].command == end) or not profile.atomic_upload
 
     def first_difference(self, downloaded: list[MissionItem], area: MissionArea, profile: AutopilotProfile
                          ) -> dict[str, object] | None:

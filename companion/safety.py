@@ -208,7 +208,11 @@ class Safety:
         self.requested_modes.clear()
         svc.set_state("active", reason)
         svc.event("handover", reason=reason, mode=svc.vehicle.mode, start_m=svc.record.start_m)
-        svc.uploads.wanted = svc.record.uploaded_waypoints < len(svc.record.waypoints)
+        r, items, mine = svc.record, svc.uploads.vehicle_items, svc.mission.mine()
+        # Also when the vehicle holds less than was confirmed (an upload cut by a link loss, half-written).
+        half_written = items is not None and len(items) > 0 and mine is not None and \
+            not mine.matches(items, svc.area, svc.profile)
+        svc.uploads.wanted = r.uploaded_waypoints < len(r.waypoints) or half_written
 
     def _take_over_by_command(self) -> None:
         """MAV_CMD_USER_1 in flight: plan from here, upload, then switch to the hand-over mode."""

@@ -158,6 +158,7 @@ class _State:
     lose_final_acks: int
     gps_glitches: list[GpsGlitch]
     download_losses: list[tuple[float, float]] = field(default_factory=list)
+    upload_cut: tuple[int, float] | None = None
     now_s: float = 0.0
     dropped: int = 0
     duplicated: int = 0
@@ -216,6 +217,14 @@ class Faults:
             _check_window("lose-downloads", start, duration_s)
             self._s.download_losses.append((start, duration_s))
 
+    def cut_next_upload(self, at_seq: int, drop_s: float) -> None:
+        """The link drops for ``drop_s`` seconds as the next upload's item ``at_seq`` (or a later one) arrives:
+        that item and the rest of the upload are lost, the items before it are written (ArduPilot writes an
+        upload's items as they come, so its mission is left half-written until the vehicle gives the upload up)."""
+        _check_window("cut-upload", 0.0, drop_s)
+        with self._lock:
+            self._s.upload_cut = (max(0, int(at_seq)), drop_s)
+
     def gps_glitch(self, north_m: float, east_m: float, duration_s: float, at_s: float | None = None) -> None:
         with self._lock:
             start = self._s.now_s if at_s is None else at_s
@@ -251,6 +260,18 @@ class Faults:
                 s.duplicated += 1
                 copies = 2
             return [t_s + s.latency_s] * copies
+
+    def take_upload_cut(self, seq: int, t_s: float) -> bool:
+        """Whether the upload item ``seq`` arriving at ``t_s`` is where :meth:`cut_next_upload` cuts the link
+        (the drop then begins at ``t_s``)."""
+        with self._lock:
+            cut = self._s.upload_cut
+            if cut is None or seq < cut[0]:
+                return False
+            self._s.upload_cut = None
+            self._s.link_drops.append((t_s, cut[1]))
+            self._s.dropped += 1
+            return True
 
     def download_request_lost(self, t_s: float) -> bool:
         """Whether a MISSION_REQUEST_LIST received at ``t_s`` is lost (:meth:`lose_download_requests`)."""

@@ -177,6 +177,8 @@ class _Upload:
     last_item_s: float
     marked: list[bool] = field(default_factory=list)
     """PX4: which buffered items came flagged ``current``."""
+    cut: bool = False
+    """The link was cut in this upload (:meth:`~sitl.faults.Faults.cut_next_upload`): its later items are lost."""
 
 
 class MissionServer:
@@ -306,6 +308,9 @@ class MissionServer:
             if not self.flavour.recoverable_invalid_sequence:
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "WPM: Invalid sequence")
                 self._upload = None
+            return
+        if up.cut or self._faults.take_upload_cut(msg.seq, t_s):
+            up.cut = True  # lost with the link: the vehicle gives the upload up after its timeout
             return
         received = MissionItem.from_message(msg)
         item = received.stored(self.flavour.name)

@@ -154,5 +154,9 @@ def test_accepts_earlier_and_half_written_versions_of_the_mission(profile) -> No
     assert new.accepts(half, AREA, profile)
     other = CompanionMission(((20.0, 20.0, 14.0),), hold_s=10.0).items(AREA, profile)
     assert not new.accepts(other, AREA, profile)
-    assert not new.accepts(n[:-1], AREA, profile)  # no end action at the end
+    # No end action at the end: a whole upload cut by a link loss on ArduPilot, which writes items as they come
+    # (then the first items of the new mission and nothing after them); never so on PX4 (atomic uploads).
+    for cut in (n[:-1], n[:len(o)], n[:3]):
+        assert new.accepts(cut, AREA, profile) is (not profile.atomic_upload), cut
     assert not new.accepts([], AREA, profile)
+    assert not new.accepts(n[:len(o)] + other[1:], AREA, profile)  # nor followed by other waypoints

@@ -233,6 +233,41 @@ def test_a_vehicle_that_lands_by_itself_while_the_hand_over_check_fails_finishes
     check_complete_log(service, summary)
 
 
+@pytest.mark.slow  # ~8 s: a whole stand-in mission; CI runs it in its slow step
+def test_a_mission_left_without_its_end_by_a_cut_upload_is_taken_back_and_completed(tmp_path) -> None:
+    """ArduPilot writes an upload's items as they arrive. A link loss in the middle of one that grows the
+    mission leaves the vehicle the new mission's first items and nothing after them: no hold, no end action.
+    That is still the companion's mission, half-written, but the hand-over check refused it ("not the
+    companion's": the tail had to end with the end action), so after the reconnect the companion stayed passive
+    while the vehicle hovered at the end of what it had (seen in 2 of 21 reconnects on a 20 %-loss link, 72 and
+    102 s passive). Here the link is cut for 10 s as the first item past the old end arrives."""
+    plan: dict[str, Any] = {}
+
+    def cut_the_growing_upload(service, sim, operator) -> None:
+        items = service.uploads.vehicle_items
+        if "at" not in plan and service.state == "active" and service.record.measurements >= 2 and \
+                service.protocol.transfer is None and items:
+            plan["at"] = len(items)
+            sim.faults.cut_next_upload(len(items), 10.0)  # past the vehicle's 8 s upload timeout
+
+    summary, service = mission(tmp_path, "ardupilot", budget_s=80.0, during=cut_the_growing_upload,
+                               timeout_s=60.0)
+    states = [(r["state"], r["reason"]) for r in records(service, "state")]
+    assert summary["state"] == "done", (summary, states)
+    lost = next(i for i, (s, why) in enumerate(states) if s == "connecting" and "link lost" in why)
+    assert [s for s, _ in states[lost:]][:4] == ["connecting", "syncing", "passive", "active"], states[lost:]
+    synced = records(service, "synced")[-1]
+    assert synced["items"] == plan["at"] and synced["companion_mission"] is True, (synced, plan)
+    log = records(service)
+    back = next(r for r in log if r["kind"] == "state" and r["state"] == "active" and r["seq"] > synced["seq"])
+    assert [r for r in log if r["kind"] == "handover_refused"] == []
+    after = [r for r in log if r["seq"] > back["seq"]]
+    assert any(r["kind"] == "upload" and r["ok"] for r in after)  # the half-written mission completed
+    assert any(r["kind"] == "measurement" for r in after)
+    assert summary["upload_failures"] == 0
+    check_complete_log(service, summary)
+
+
 @pytest.mark.slow  # ~15 s: a whole mission at 20 % loss; CI runs it in its slow step
 def test_packet_loss_20_percent_mission_still_flown(tmp_path) -> None:
     # 120 s, not 40: at 20 % loss each way an upload takes 5-40 simulated seconds, so hover eats 20-65 % of the
