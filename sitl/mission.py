@@ -241,7 +241,8 @@ class MissionServer:
         if t_s - up.last_item_s > self.flavour.upload_timeout_s:
             self._upload = None
             self._statustext(mavlink.MAV_SEVERITY_WARNING, "Mission upload timed out")
-            self._ack(up.partner, mavlink.MAV_MISSION_OPERATION_CANCELLED)
+            if self.flavour.name != "px4":  # the real PX4 gives up silently (benchmarks/cut_upload_probe.py)
+                self._ack(up.partner, mavlink.MAV_MISSION_OPERATION_CANCELLED)
         elif t_s - up.last_request_s >= self.flavour.retry_s:
             self._request(up, t_s)
 

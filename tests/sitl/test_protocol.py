@@ -140,6 +140,7 @@ def test_vehicle_re_requests_a_missing_item_then_gives_up(make_sitl, flavour: st
         assert cancelled is not None and cancelled.type == M.MAV_MISSION_OPERATION_CANCELLED
     else:
         assert client.wait("STATUSTEXT", 2.0, lambda m: "timed out" in m.text) is not None
+        assert client.wait("MISSION_ACK", 1.0) is None  # PX4 gives the upload up without a MISSION_ACK
 
 
 @pytest.mark.parametrize(("flavour", "continues"), [("ardupilot", True), ("px4", False)])
