@@ -29,7 +29,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from companion.mav import MAV_CMD_DO_SET_MISSION_CURRENT, MAV_CMD_NAV_LOITER_TIME
+from companion.mav import (
+    MAV_CMD_DO_SET_MISSION_CURRENT,
+    MAV_CMD_MISSION_START,
+    MAV_CMD_NAV_LAST,
+    MAV_CMD_NAV_LOITER_TIME,
+    MISSION_STATE_COMPLETE,
+    MISSION_STATE_NOT_STARTED,
+)
 from companion.mission import CommandLong, MissionUpload, Outcome
 
 if TYPE_CHECKING:
@@ -141,3 +148,51 @@ class HoldKeeper:
         if p.command is not None and p.command.command == MAV_CMD_DO_SET_MISSION_CURRENT:
             return False
         return MAV_CMD_DO_SET_MISSION_CURRENT not in p.queued_commands
+
+
+class MissionRestarter:
+    """Sets a finished mission going again when it has grown.
+
+    A mission whose end the vehicle never got is flown to its last item and then finished: ArduCopter hovers
+    there in AUTO, MISSION_CURRENT's ``mission_state`` COMPLETE. A whole upload cut by a link loss leaves such a
+    mission (ArduCopter writes an upload's items as they arrive: the new mission's first items, no hold or end
+    action after them; ``benchmarks/cut_upload_probe.py``). An upload that appends to it does not make the vehicle
+    go on, and ``DO_SET_MISSION_CURRENT`` alone only sets the index (``mission_state`` NOT_STARTED);
+    ``MAV_CMD_MISSION_START`` (0, 0) then flies it from there (all measured on the real ArduCopter). So on
+    ArduPilot, active, nothing else in flight: a vehicle airborne in the hand-over mode with its mission COMPLETE
+    and a NAV item after MISSION_CURRENT in the items as known gets ``DO_SET_MISSION_CURRENT`` to that item and
+    ``MAV_CMD_MISSION_START``; one NOT_STARTED gets the start alone. At most once every 2 s of the vehicle's time.
+    """
+
+    RETRY_S = 2.0
+
+    def __init__(self, service: Service) -> None:
+        self.svc = service
+        self._sent_s: float | None = None
+
+    def poll(self) -> None:
+        svc = self.svc
+        v, p = svc.vehicle, svc.protocol
+        if v.profile is None or svc.profile.atomic_upload or v.mission_state not in (MISSION_STATE_COMPLETE,
+                                                                                  MISSION_STATE_NOT_STARTED):
+            return
+        if p.transfer is not None or p.command is not None or p.queued_commands:
+            return
+        items, current, now = svc.uploads.vehicle_items, v.mission_current, svc.autopilot_clock.now()
+        if not items or current is None or now is None or v.mode != svc.config.handover.mode or \
+                not svc.mission.flying():
+            return
+        if self._sent_s is not None and now - self._sent_s < self.RETRY_S:
+            return
+        target = None
+        if v.mission_state == MISSION_STATE_COMPLETE:
+            target = next((s for s in range(current + 1, len(items)) if items[s].command <= MAV_CMD_NAV_LAST), None)
+            if target is None:
+                return  # nothing after it yet: the next upload brings it
+        if svc.safety.gate([]) is not None:
+            return
+        self._sent_s = now
+        if target is not None:
+            p.queue_command(MAV_CMD_DO_SET_MISSION_CURRENT, (float(target),))
+        p.queue_command(MAV_CMD_MISSION_START, (0.0, 0.0))
+        svc.event("mission_restarted", state=v.mission_state, current=current, target=target)

@@ -45,7 +45,7 @@ from companion.ending import EndAction
 from companion.flightparams import FlightSource
 from companion.fusion import Fusion
 from companion.geo import MissionArea
-from companion.hold import HoldKeeper
+from companion.hold import HoldKeeper, MissionRestarter
 from companion.housekeeping import Housekeeping
 from companion.inbox import Inbox
 from companion.link import Link, load_signing_key
@@ -121,6 +121,7 @@ class Service:
         self.mission = MissionState(self)
         self.ending = EndAction(self)
         self.hold = HoldKeeper(self)
+        self.restarter = MissionRestarter(self)
         self.flight = FlightSource(self)
         self.inbox = Inbox(self)
         self.housekeeping = Housekeeping(self)
@@ -356,6 +357,7 @@ class Service:
         if self.uploads.wanted and not busy:
             self.uploads.upload()
         self.hold.poll()
+        self.restarter.poll()
         if not r.planning_done and not self.planner.busy and self.mission.queued_ahead() < self.mission.queue_depth:
             self.replanner.plan_next()
         if self.mission.flying_to() >= r.uploaded_waypoints and r.waypoints and not r.planning_done:

@@ -140,6 +140,8 @@ class VehicleState:
         """``(lat_deg, lon_deg, alt_msl_m)`` from HOME_POSITION."""
         self.mission_current: int | None = None
         self.mission_total: int | None = None
+        self.mission_state = 0
+        """MISSION_CURRENT.mission_state (MAV_MISSION_STATE; 0, unknown, from autopilots that do not send it)."""
         self.last_reached: int | None = None
         self.boot_time_s: float | None = None
         """Latest autopilot time since boot seen in any message."""
@@ -310,6 +312,7 @@ class VehicleState:
         elif kind == "MISSION_CURRENT":
             self.mission_current = int(msg.seq)
             self.mission_total = int(getattr(msg, "total", 0)) or self.mission_total
+            self.mission_state = int(getattr(msg, "mission_state", 0))
         elif kind == "MISSION_ITEM_REACHED":
             self.last_reached = int(msg.seq)
         elif kind == "SYSTEM_TIME":

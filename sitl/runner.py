@@ -103,10 +103,16 @@ class MissionRunner:
         self.run_from(start, t_s)
 
     def start(self, t_s: float) -> None:
-        """MAV_CMD_MISSION_START in AUTO: the waiting take-off begins."""
+        """MAV_CMD_MISSION_START in AUTO: the waiting take-off begins; a finished mission given a new index
+        (NOT_STARTED, :meth:`set_current`) is flown from there."""
         if self.waiting_for_start:
             self.waiting_for_start = False
             self.run_from(self.current, t_s, announce=False)
+        elif not self.active and self.state == M.MISSION_STATE_NOT_STARTED and self.ap.armed and \
+                self.ap.in_mission_mode and self.ap.flavour.name == "ardupilot":
+            self.active = True
+            self.state = M.MISSION_STATE_ACTIVE
+            self.run_from(self.current, t_s)
         elif not self.active:
             self.enter(t_s)
 
@@ -115,7 +121,11 @@ class MissionRunner:
         if not self.store.first_index <= seq < len(self.store):
             return M.MAV_RESULT_FAILED
         self.current = seq
-        if self.ap.in_mission_mode and self.ap.armed:
+        if self.state == M.MISSION_STATE_COMPLETE and self.ap.flavour.name == "ardupilot" and self.ap.armed:
+            # The real ArduCopter does not fly a finished mission again on this: the index is set, NOT_STARTED,
+            # and MAV_CMD_MISSION_START flies it from there (measured; companion/hold.py, MissionRestarter).
+            self.state = M.MISSION_STATE_NOT_STARTED
+        elif self.ap.in_mission_mode and self.ap.armed:
             self.active = True
             self.state = M.MISSION_STATE_ACTIVE
             self.run_from(seq, t_s)

@@ -53,6 +53,9 @@ class _Relay:
     def __init__(self) -> None:
         self._sever_for: float | None = None
         self._sever_at_upload: float | None = None
+        self._through_seq: int | None = None
+        """With :meth:`sever_at_next_upload`: the cut upload's items before this index still reach the vehicle."""
+        self._upload_begun = False
         self._cut_at: float | None = None
         """After an upload's start went through: nothing more from the companion, and the cut at this time."""
         self._block_until: float | None = None
@@ -75,11 +78,14 @@ class _Relay:
         with self._lock:
             self._sever_for = refuse_s
 
-    def sever_at_next_upload(self, refuse_s: float) -> None:
+    def sever_at_next_upload(self, refuse_s: float, through_seq: int | None = None) -> None:
         """Let the companion's next MISSION_COUNT / MISSION_WRITE_PARTIAL_LIST through, then cut as
-        :meth:`sever` does (the upload's items are dropped)."""
+        :meth:`sever` does (the upload's items are dropped). ``through_seq``: its items before that index go
+        through too, and the cut comes at the first item from there on (TCP relay)."""
         with self._lock:
             self._sever_at_upload = refuse_s
+            self._through_seq = through_seq
+            self._upload_begun = False
 
     def block_uploads(self, seconds: float) -> None:
         """Drop the companion's upload messages for ``seconds`` from now; the link stays up."""
@@ -131,6 +137,7 @@ class TcpRelay(_Relay):
         self._parser = _stream_parser()
         self._clients: set[socket.socket] = set()
         self._filter = _stream_parser()
+        self._items = _stream_parser()
         self._listen_at: float | None = None
         # events: "accepted", "upstream refused: ...", "upload started: cutting", "severed", "listening"
         self._thread.start()
@@ -174,6 +181,7 @@ class TcpRelay(_Relay):
         self._pairs[up] = client
         self._clients = {client}
         self._parser = _stream_parser()
+        self._items = _stream_parser()
         self._note("accepted")
 
     def _pump(self, sock: socket.socket) -> None:
@@ -206,8 +214,10 @@ class TcpRelay(_Relay):
         elif sock in self._clients:
             self._filter = _stream_parser()  # a block that ends starts the next one afresh
             with self._lock:
-                armed = self._sever_at_upload
-            if armed is not None:
+                armed, through = self._sever_at_upload, self._through_seq
+            if armed is not None and through is not None:
+                data, cut = self._items_before(data, through)
+            elif armed is not None:
                 end = _upload_start_end(self._parser, data)
                 if end is not None:
                     data, cut = data[:end], True
@@ -220,6 +230,20 @@ class TcpRelay(_Relay):
             # vehicle's side would lose the MISSION_COUNT it has not read yet.
             self._cut_at = time.monotonic() + _CUT_DELAY_S
             self._note("upload started: cutting")
+
+    def _items_before(self, data: bytes, through: int) -> tuple[bytes, bool]:
+        """``data`` message by message up to the first item at index ``through`` or later of an upload that
+        began (MISSION_COUNT / MISSION_WRITE_PARTIAL_LIST) since :meth:`sever_at_next_upload`; whether that item
+        came (then the cut is due, and nothing after it goes through)."""
+        kept = []
+        for m in self._items.parse_buffer(data) or []:
+            if m.get_type() in _UPLOAD_STARTS:
+                self._upload_begun = True
+            elif self._upload_begun and m.get_type() in ("MISSION_ITEM_INT", "MISSION_ITEM") and m.seq >= through:
+                self._upload_begun = False
+                return b"".join(kept), True
+            kept.append(bytes(m.get_msgbuf()))
+        return b"".join(kept), False
 
     def _run(self) -> None:
         try:

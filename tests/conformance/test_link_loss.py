@@ -26,6 +26,7 @@ import pytest
 
 from companion.commands.dryrun import vehicle_home
 from companion.fieldtest import FieldTest
+from companion.mav import MAV_CMD_NAV_LOITER_TIME, MAV_CMD_NAV_RETURN_TO_LAUNCH
 from tests.conformance.camera import GeotaggingCamera, check_recovered
 from tests.conformance.conftest import SPEEDUP, Vehicle, _builtin
 from tests.conformance.relay import TcpRelay
@@ -418,3 +419,64 @@ def test_a_live_companion_keeps_the_vehicle_at_its_hold_while_no_upload_lands(tc
           f"MISSION_CURRENT) {jumps}; longest hover {longest:.1f} s; images {s['measurements']} ({len(after)} "
           f"after the block); ending {ending['reason']!r}; mission time {s['mission_time_s']:.1f} of "
           f"{s['budget_s']:g} s; upload failures {s['upload_failures']}")
+
+
+def test_a_mission_half_written_by_a_cut_upload_is_taken_back_and_completed(tcp_vehicle: Vehicle,
+                                                                          tmp_path: Path) -> None:
+    """ArduCopter writes an upload's items as they arrive (``benchmarks/cut_upload_probe.py``). The link is cut
+    as the first item past the end of what the vehicle holds arrives in an upload that grows the mission, and
+    stays cut longer than the vehicle's 8 s upload timeout: the vehicle gives the upload up with the new
+    mission's first items and no hold or end action after them. After the reconnect the companion must see its
+    own mission in that, hand over, and complete it (it refused it until session 26, and stayed passive while
+    the vehicle hovered at the end of what it had)."""
+    vehicle = tcp_vehicle
+    relay = TcpRelay(_upstream(vehicle.connection))
+    test = FieldTest(relay.connection, vehicle.operator, tmp_path / "mission", vehicle.home, seed=3,
+                     overrides=_long_hold(vehicle))
+    armed: dict[str, Any] = {}
+    refuse_s = max(REFUSE_S, 12.0 / vehicle.speedup + 1.0)
+
+    def during(log: Any) -> None:
+        if armed or len(log.of_kind("measurement")) < CUT_AFTER_IMAGES:
+            return
+        ups = [u for u in log.of_kind("upload") if u["ok"]]
+        if ups and any(r["state"] == "active" for r in log.of_kind("state")):
+            armed.update(items=len(ups[-1]["items"]), uploads=len(ups))
+            relay.sever_at_next_upload(refuse_s, through_seq=len(ups[-1]["items"]))
+
+    try:
+        result = test.fly(timeout_s=150.0 * 3 / vehicle.speedup + 120.0 + refuse_s, during=during)
+    finally:
+        relay.close()
+    s, log = result.summary, result.log
+    assert armed and relay.times("severed"), (armed, relay.events)
+    assert not result.timed_out and result.returncode == 0, (result.operator_log, result.stderr[-2000:])
+    cut_wall = relay.severed_wall_s
+    assert cut_wall is not None
+    states = [(r["previous"], r["state"], r["reason"]) for r in log.of_kind("state")]
+    assert s["state"] == "done", (s, states)
+    lost, after_lost, found, synced, back = loss_and_return(log.records)
+    assert log.of_kind("handover_refused") == []
+    # What the vehicle held after the cut, from the resync's download in the .tlog: the new mission's first
+    # items, the last of them not the end action (the mission half-written).
+    assert result.tlog is not None
+    later = _tlog_after(result.tlog, cut_wall)
+    count = next(m for m in later if m.get_type() == "MISSION_COUNT" and m.get_srcComponent() == 1)
+    held = {m.seq: m.command for m in later if m.get_type() == "MISSION_ITEM_INT" and m.get_srcComponent() == 1
+            and m.seq < count.count}
+    assert count.count == armed["items"] and held.get(count.count - 1) not in (None, MAV_CMD_NAV_RETURN_TO_LAUNCH,
+                                                                              MAV_CMD_NAV_LOITER_TIME), held
+    ups_after = [u for u in log.of_kind("upload") if u["seq"] > back["seq"]]
+    assert ups_after and ups_after[0]["ok"], ups_after[:1]
+    images_after = [r for r in log.of_kind("measurement") if r["seq"] > back["seq"]]
+    # The vehicle had flown what it held to its end (mission COMPLETE, hovering); the grown mission was set
+    # going again (DO_SET_MISSION_CURRENT, MAV_CMD_MISSION_START: companion.hold.MissionRestarter).
+    restarts = log.of_kind("mission_restarted")
+    assert len(images_after) >= 3, (len(images_after), restarts, s)
+    assert s["upload_failures"] == 0, s
+    print(f"\nhalf-written mission [{vehicle.name}]: cut at item {armed['items']} of upload {armed['uploads'] + 1}; "
+          f"the vehicle then held {count.count} items, the last {held.get(count.count - 1)}; states after the "
+          f"cut {[st[1] for st in states if st]}; back {back['reason']!r}; first upload after it ok, "
+          f"{ups_after[0]['items_sent']} items sent; mission restarts (at, to) "
+          f"{[(r['current'], r['target']) for r in restarts]}; images {s['measurements']} ({len(images_after)} after); "
+          f"state {s['state']}")

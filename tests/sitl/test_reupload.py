@@ -76,13 +76,22 @@ def test_ardupilot_shorter_mission_completes_and_hovers_until_set_current(make_s
     state = sim.state()
     assert (state.mode, state.armed, state.rel_alt_m) == ("AUTO", True, pytest.approx(8.0))
     assert sim.true_position_m()[:2] == pytest.approx(B[:2], abs=0.02)  # degE7 rounding
-    # The companion's way out: append a new tail (partial write) and DO_SET_MISSION_CURRENT to it.
+    # The companion's way out (companion.hold.MissionRestarter): append a new tail (partial write),
+    # DO_SET_MISSION_CURRENT to it, which on a finished mission only sets the index (NOT_STARTED: the vehicle
+    # hovers on), then MAV_CMD_MISSION_START (0, 0). All measured on the real ArduCopter (session 26).
     tail = waypoint(sim.config.home, *C)
     client.mav.mission_write_partial_list_send(1, 1, 3, 3, 0)
     assert client.wait("MISSION_REQUEST", 2.0, lambda m: m.seq == 3) is not None
     client.send_item(3, tail)
     assert client.wait("MISSION_ACK", 2.0).type == M.MAV_MISSION_ACCEPTED
+    assert sim.autopilot.mission.reported_state == M.MISSION_STATE_COMPLETE  # grown, but not going on
     assert client.command(M.MAV_CMD_DO_SET_MISSION_CURRENT, 3) == M.MAV_RESULT_ACCEPTED
+    assert sim.autopilot.mission.reported_state == M.MISSION_STATE_NOT_STARTED
+    set_s = sim.time_s
+    while sim.time_s < set_s + 3.0:
+        client.wait("HEARTBEAT", 1.0)
+    assert sim.true_position_m()[:2] == pytest.approx(B[:2], abs=0.02)  # still hovering at B
+    assert client.command(M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_ACCEPTED
     assert client.wait("MISSION_ITEM_REACHED", 20.0, lambda m: m.seq == 3) is not None
     assert sim.true_position_m()[:2] == pytest.approx(C[:2], abs=0.02)  # and hovers there: mission complete
 
@@ -149,3 +158,4 @@ def test_set_current_to_the_hold_being_flown_restarts_it_on_ardupilot_only(make_
         assert left_s - sent_s == pytest.approx(10.0, abs=0.5)  # a fresh 10 s from the command
     else:
         assert left_s - arrived_s == pytest.approx(10.0, abs=0.5)  # the hold as uploaded
+
