@@ -331,15 +331,16 @@ class Service:
     def _over_since_the_resync(self) -> bool:
         """Passive since a resync (after a link loss or a restart) with this mission begun and not finished, not
         handed over again yet: did the vehicle end it meanwhile? The same judgement as at the resync
-        (:meth:`~companion.ending.Ending.began_while_away`: the budget spent, the end action begun, or the
-        vehicle down at its end item), each pass while the vehicle is disarmed or still in the hand-over mode (in
-        any other mode it was taken over, and the hand-over check decides as ever). The hand-over check's
+        (:meth:`~companion.ending.EndAction.began_while_away`: the budget spent, the end action begun, or the
+        vehicle down at its end item), each pass while the vehicle is disarmed, still in the hand-over mode, or in
+        the end action's mode (PX4 flies its RTL item in AUTO.RTL); in any other mode it was taken over, and the
+        hand-over check decides as ever. The hand-over check's
         download can take tens of seconds on a lossy link, and once the vehicle is down it is never made: a
         vehicle whose hold ran out meanwhile flew home and landed, and the mission stayed unfinished for good."""
         r, v = self.record, self.vehicle
         if self.previous_state != "syncing" or r.budget_start_s is None or r.finished:
             return False
-        if v.armed and v.mode != self.config.handover.mode:
+        if v.armed and v.mode not in (self.config.handover.mode, self.config.mission.end_action):
             return False
         return self.ending.began_while_away("since the resync")
 
