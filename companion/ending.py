@@ -98,7 +98,7 @@ class EndAction:
             # Unknown items: the end item's own index as counted, exactly. A vehicle flying waypoints that landed
             # unconfirmed is further on (a new waypoint takes the old hold's index, the next one the index after
             # the old end: two items a waypoint), so "at or past the end" was taken for the end on a lossy link.
-            on_board = svc.mission.mine(svc.record.uploaded_waypoints)
+            on_board = svc.mission.on_board()
             return on_board is not None and current == on_board.end_seq(svc.profile)
         if not 0 <= current < len(items):
             return False

@@ -125,7 +125,7 @@ class HoldKeeper:
             return current
         if known is None:
             # Unknown since a failed upload: the hold's index as the companion counts its mission.
-            on_board = svc.mission.mine(svc.record.uploaded_waypoints)
+            on_board = svc.mission.on_board()
             if on_board is not None and current == on_board.tail_seq(svc.profile):
                 return current
         transfer = svc.protocol.transfer

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from companion.geo import MissionItem
 from companion.missionplan import CompanionMission
 from planning.problem import Position
 
@@ -42,6 +43,17 @@ class MissionState:
         m = svc.config.mission
         speed = svc.config.problem.flight.max_speed_m_s if m.set_speed else None
         return CompanionMission(tuple(kept), m.end_action, r.takeoff_m, m.hold_s, speed, m.acceptance_radius_m)
+
+    def on_board(self) -> CompanionMission | None:
+        """The companion's mission as far as the vehicle holds it (``record.uploaded_waypoints``)."""
+        return self.mine(self.svc.record.uploaded_waypoints)
+
+    def is_mine(self, items: list[MissionItem] | None) -> bool:
+        """Whether a mission downloaded from the vehicle is the companion's, or an earlier or half-written
+        version of it (:meth:`CompanionMission.accepts`)."""
+        svc = self.svc
+        mine = self.mine()
+        return mine is not None and items is not None and mine.accepts(items, svc.area, svc.profile)
 
     def flying(self) -> bool:
         v = self.svc.vehicle
@@ -86,7 +98,7 @@ class MissionState:
         """Active, each pass: whether the vehicle is at the end-action item of the mission it holds."""
         svc = self.svc
         current = svc.vehicle.mission_current
-        on_board = self.mine(svc.record.uploaded_waypoints)
+        on_board = self.on_board()
         at_end = on_board is not None and current is not None and current >= on_board.end_seq(svc.profile)
         if at_end:
             self._end_seen_seq = current

@@ -193,9 +193,8 @@ class Safety:
         10x, 25 December), while the vehicle's hold ran out unattended and its budget was not watched."""
         svc = self.svc
         h, v, r = svc.config.handover, svc.vehicle, svc.record
-        items, mine = svc.uploads.vehicle_items, svc.mission.mine()
         if r.budget_start_s is None or r.finished or h.trigger == "user_command" or not svc.mission.flying() or \
-                v.mode != h.mode or not items or mine is None or not mine.accepts(items, svc.area, svc.profile):
+                v.mode != h.mode or not svc.uploads.vehicle_items or not svc.mission.is_mine(svc.uploads.vehicle_items):
             return
         self.checked_mode = v.mode
         self.activate(f"handed over in {h.mode}")
@@ -259,10 +258,10 @@ class Safety:
                 svc.event("handover_check_failed", reason="mission download failed; downloading again")
                 return
             svc.uploads.vehicle_items = items
-            mine = svc.mission.mine()
-            if mine is not None and mine.accepts(items, svc.area, svc.profile) and svc.vehicle.mode == mode:
+            if svc.mission.is_mine(items) and svc.vehicle.mode == mode:
                 self.activate(f"handed over in {mode}")
             else:
+                mine = svc.mission.mine()
                 diff = None if mine is None else mine.first_difference(items, svc.area, svc.profile)
                 svc.event("handover_refused", reason="the vehicle's mission is not the companion's",
                           first_difference=diff)

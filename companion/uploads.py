@@ -44,8 +44,7 @@ class Uploads:
         svc = self.svc
 
         def synced(items: list[MissionItem] | None) -> None:
-            mine = svc.mission.mine()
-            same = mine is not None and items is not None and mine.accepts(items, svc.area, svc.profile)
+            same = svc.mission.is_mine(items)
             svc.event("synced", items=None if items is None else len(items), companion_mission=same)
             self.vehicle_items = [] if items is None else items
 
